@@ -1,0 +1,1 @@
+"""gripforce.estimators: grip force from video (spatial, temporal and Kalman-fused streams)."""
