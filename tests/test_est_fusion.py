@@ -1,0 +1,119 @@
+"""Kalman fusion: step by step against filterpy, EM against pykalman, skipped streams."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from estimators import fusion
+
+
+def _simulate(T: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    t = np.arange(T)
+    f = 5 + 4 * np.sin(2 * np.pi * t / 90.0) + 2 * np.sin(2 * np.pi * t / 37.0)
+    df = np.diff(f, prepend=f[0])
+    z = np.column_stack([f + rng.normal(0, 1.0, T), df + rng.normal(0, 0.05, T)])
+    return f, z
+
+
+def test_filter_matches_filterpy_step_by_step() -> None:
+    _, z = _simulate(200, 1)
+    Q = np.array([[1e-3, 1e-5], [1e-5, 1e-3]])
+    R = np.array([[1.0, 0.01], [0.01, 0.0025]])
+    x0 = np.array([z[0, 0], 0.0])
+    P0 = np.diag([1.0, 0.01])
+    ours = fusion.kalman_filter(z, Q, R, x0, P0)
+    kf = KalmanFilter(dim_x=2, dim_z=2)
+    kf.F, kf.H, kf.Q, kf.R = fusion.F.copy(), np.eye(2), Q.copy(), R.copy()
+    kf.x, kf.P = x0.copy(), P0.copy()
+    for k in range(z.shape[0]):
+        if k > 0:
+            kf.predict()
+            assert np.linalg.norm(np.ravel(kf.x) - ours.x_pred[k]) < 1e-10
+            assert np.linalg.norm(kf.P - ours.P_pred[k]) < 1e-10
+        kf.update(z[k])
+        assert np.linalg.norm(np.ravel(kf.x) - ours.x_filt[k]) < 1e-10
+        assert np.linalg.norm(kf.P - ours.P_filt[k]) < 1e-10
+
+
+def test_rts_matches_filterpy() -> None:
+    _, z = _simulate(150, 2)
+    Q = np.diag([1e-3, 1e-3])
+    R = np.diag([1.0, 0.0025])
+    x0 = np.array([z[0, 0], 0.0])
+    P0 = np.diag([1.0, 0.01])
+    res = fusion.kalman_filter(z, Q, R, x0, P0)
+    x_s, P_s, _ = fusion.rts_smooth(res)
+    kf = KalmanFilter(dim_x=2, dim_z=2)
+    kf.F, kf.Q = fusion.F.copy(), Q
+    xs_fp, Ps_fp, _, _ = kf.rts_smoother(res.x_filt[:, :, None], res.P_filt)
+    assert np.allclose(x_s, xs_fp[:, :, 0], atol=1e-10)
+    assert np.allclose(P_s, Ps_fp, atol=1e-10)
+
+
+def test_skipped_stream_matches_one_row_update() -> None:
+    _, z = _simulate(50, 3)
+    z[10:20, 0] = np.nan  # spatial stream failed
+    z[30:33, :] = np.nan  # both failed: pure prediction
+    Q = np.diag([1e-3, 1e-3])
+    R = np.array([[1.0, 0.01], [0.01, 0.0025]])
+    x0, P0 = np.array([z[0, 0], 0.0]), np.diag([1.0, 0.01])
+    ours = fusion.kalman_filter(z, Q, R, x0, P0)
+    kf2 = KalmanFilter(dim_x=2, dim_z=2)
+    kf2.F, kf2.Q, kf2.R, kf2.x, kf2.P = fusion.F.copy(), Q, R.copy(), x0.copy(), P0.copy()
+    kf2.H = np.eye(2)
+    kf1 = KalmanFilter(dim_x=2, dim_z=1)
+    kf1.F, kf1.Q, kf1.R = fusion.F.copy(), Q, R[1:, 1:].copy()
+    kf1.H = np.array([[0.0, 1.0]])
+    for k in range(z.shape[0]):
+        if k > 0:
+            kf2.predict()
+        if np.isfinite(z[k]).all():
+            kf2.update(z[k])
+        elif np.isfinite(z[k, 1]):
+            kf1.x, kf1.P = kf2.x.copy(), kf2.P.copy()
+            kf1.update(z[k, 1:])
+            kf2.x, kf2.P = kf1.x.copy(), kf1.P.copy()
+        assert np.linalg.norm(np.ravel(kf2.x) - ours.x_filt[k]) < 1e-9
+    assert np.allclose(ours.x_filt[31], fusion.F @ ours.x_filt[30])
+
+
+def test_em_matches_pykalman() -> None:
+    pykalman = pytest.importorskip("pykalman")
+    _, z = _simulate(300, 4)
+    Q0, R0 = fusion.paper_initial_covariances((15.0 / 1023) ** 2)
+    x0, P0 = np.array([z[0, 0], 0.0]), np.diag(np.diag(R0))
+    ours = fusion.em(z, Q0, R0, x0, P0, n_iter=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pk = pykalman.KalmanFilter(
+            transition_matrices=fusion.F,
+            observation_matrices=np.eye(2),
+            transition_covariance=Q0,
+            observation_covariance=R0,
+            initial_state_mean=x0,
+            initial_state_covariance=P0,
+            em_vars=["transition_covariance", "observation_covariance"],
+        ).em(z, n_iter=5)
+    assert np.allclose(ours.Q, pk.transition_covariance, rtol=1e-6, atol=1e-12)
+    assert np.allclose(ours.R, pk.observation_covariance, rtol=1e-6, atol=1e-12)
+    # EM never decreases the likelihood
+    assert np.all(np.diff(ours.loglik) > -1e-6)
+
+
+def test_fusion_beats_spatial_alone() -> None:
+    f, z = _simulate(2000, 5)
+    kf = fusion.KalmanFusion(scale=(15.0 / 1023) ** 2).fit(z[:1000, 0], z[:1000, 1])
+    fused = kf.fuse(z[1000:, 0], z[1000:, 1])
+    smooth = kf.fuse(z[1000:, 0], z[1000:, 1], smooth=True)
+    truth = f[1000:]
+    mse_sp = np.mean((z[1000:, 0] - truth) ** 2)
+    mse_f = np.mean((fused[:, 0] - truth) ** 2)
+    mse_s = np.mean((smooth[:, 0] - truth) ** 2)
+    assert mse_f < 0.5 * mse_sp
+    assert mse_s < mse_f
+    assert kf.R_[0, 0] == pytest.approx(1.0, rel=0.3)
