@@ -1,0 +1,412 @@
+"""General preprocessing of every frame: skin, markers, and the paper's similarity transform.
+
+Per frame (``Preprocessor.process``):
+
+1. A *work image*: the frame shrunk (``cv2.INTER_AREA``) to ``work_width_px`` wide. Skin and the
+   coarse marker search run there; everything that needs detail goes back to the full frame.
+2. Skin. Baseline = the paper's "threshold + morphology": fixed YCrCb thresholds
+   (Cr 133..173, Cb 77..127 by default) followed by an opening and a closing. Adaptive (default):
+   a Gaussian colour model in (Cr, Cb) *seeded* from the baseline pixels of the hand and kept
+   per episode as an exponentially forgetting running estimate (time constant
+   ``skin_adapt_frames``); a pixel is skin when its Mahalanobis distance to the model is below
+   ``skin_maha``. The model only ever sees pixels (never labels) and only past frames, so it is
+   what an online estimator can run too. In both cases the *hand* is the largest connected skin
+   component close to the yellow marker; skin-hued clutter elsewhere is dropped.
+3. Marker 1: the yellow marker, HSV threshold + opening, the roundest sufficiently large blob
+   (fill ratio of its enclosing circle), then a sub-pixel centre on the full frame: the centroid
+   of a soft "yellowness" weight, calibrated between the marker interior and its surroundings
+   (anti-aliased edge pixels count by how yellow they are).
+4. Marker 2: the centroid of the hand component. Central marker: the midpoint of 1 and 2.
+5. The similarity transform: marker 1 -> (0, 0), X axis from marker 1 towards marker 2,
+   |marker 1 - central marker| = 1 (so marker 2 is at (2, 0), the central marker at (1, 0)).
+
+A frame where any step fails is returned with ``ok=False`` and a ``reason``; nothing is filled
+in from neighbouring frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from dataset.errors import UsageError
+
+
+@dataclass(frozen=True, kw_only=True)
+class PreprocessParams:
+    """Parameters of the general preprocessing (all pixel sizes at the work resolution)."""
+
+    # width of the work image (skin, coarse marker search), px
+    work_width_px: int = 480
+    # baseline skin thresholds in YCrCb (OpenCV 8-bit scale), inclusive
+    skin_cr: tuple[int, int] = (133, 173)
+    skin_cb: tuple[int, int] = (77, 127)
+    # morphology: elliptic kernel size (px) and iterations of opening and closing
+    morph_kernel_px: int = 3
+    morph_open_iter: int = 1
+    morph_close_iter: int = 2
+    # adaptive per-episode skin colour model on top of the baseline
+    adaptive_skin: bool = True
+    # Mahalanobis distance threshold of the adaptive model (chroma plane)
+    skin_maha: float = 3.0
+    # time constant of the running colour model, frames
+    skin_adapt_frames: float = 60.0
+    # yellow marker: hue range (OpenCV 0..179), minimum saturation and value (0..255)
+    marker_hue: tuple[int, int] = (18, 40)
+    marker_s_min: int = 110
+    marker_v_min: int = 110
+    # minimum blob area at the work resolution, px
+    marker_min_area_px: int = 4
+    # minimum fill ratio of the blob's enclosing circle (1 for a disc)
+    marker_min_roundness: float = 0.6
+    # the hand component must come within this many marker-to-frame-width fractions
+    hand_max_gap_frac: float = 0.08
+    # minimum skin area of the hand at the work resolution, px
+    hand_min_area_px: int = 200
+    # minimum |marker 1 - central marker| in full-frame px for a usable transform
+    min_scale_px: float = 8.0
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.work_width_px < 64:
+            problems.append(f"work_width_px must be >= 64, got {self.work_width_px}")
+        for name in ("skin_cr", "skin_cb", "marker_hue"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi <= 255:
+                problems.append(f"{name} must be 0 <= lo <= hi <= 255, got {(lo, hi)}")
+        if self.skin_maha <= 0:
+            problems.append(f"skin_maha must be > 0, got {self.skin_maha}")
+        if self.skin_adapt_frames < 1:
+            problems.append(f"skin_adapt_frames must be >= 1, got {self.skin_adapt_frames}")
+        if not 0 < self.marker_min_roundness <= 1:
+            problems.append(
+                f"marker_min_roundness must be in (0, 1], got {self.marker_min_roundness}"
+            )
+        if problems:
+            raise UsageError("; ".join(problems))
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class Marker:
+    """A marker centre (x, y) in full-frame px and its radius in px."""
+
+    center_px: np.ndarray
+    radius_px: float
+
+
+@dataclass(frozen=True)
+class FrameGeometry:
+    """Result of preprocessing one frame.
+
+    ``m1_px``, ``m2_px``, ``c_px``: marker 1, marker 2, central marker (x, y), full-frame px.
+    ``scale_px``: |m1 - c| in px (one normalised unit). ``angle_rad``: direction m1 -> m2 in the
+    image. ``skin``: hand mask at the work resolution (uint8 0/1, H_w x W_w), ``work_scale``:
+    work px per full-frame px. ``ok`` False with ``reason`` when the frame failed.
+    """
+
+    ok: bool
+    reason: str
+    m1_px: np.ndarray
+    m2_px: np.ndarray
+    scale_px: float
+    angle_rad: float
+    skin: np.ndarray | None
+    work_scale: float
+
+    @property
+    def c_px(self) -> np.ndarray:
+        return 0.5 * (self.m1_px + self.m2_px)
+
+    def norm_to_image(self) -> np.ndarray:
+        """Affine (2, 3) mapping normalised (u, v) to full-frame (x, y) px."""
+        ca, sa = np.cos(self.angle_rad), np.sin(self.angle_rad)
+        s = self.scale_px
+        return np.array([[s * ca, -s * sa, self.m1_px[0]], [s * sa, s * ca, self.m1_px[1]]])
+
+    def image_to_norm(self, xy: np.ndarray) -> np.ndarray:
+        """Full-frame px (N, 2) -> normalised (N, 2) (the paper's similarity transform)."""
+        return similarity_to_norm(np.asarray(xy, float), self.m1_px, self.m2_px)
+
+
+def _failed(reason: str, work_scale: float = 1.0) -> FrameGeometry:
+    nan2 = np.full(2, np.nan)
+    return FrameGeometry(False, reason, nan2, nan2, float("nan"), float("nan"), None, work_scale)
+
+
+def similarity_to_norm(xy: np.ndarray, m1: np.ndarray, m2: np.ndarray) -> np.ndarray:
+    """Map points (N, 2) to the paper's frame: m1 -> (0,0), X towards m2, |m1 - c| = 1."""
+    d = np.asarray(m2, float) - np.asarray(m1, float)
+    s = 0.5 * float(np.hypot(*d))
+    if not s > 0:
+        raise UsageError("markers 1 and 2 coincide; the similarity transform is undefined")
+    ca, sa = d / (2 * s)
+    rel = (np.asarray(xy, float) - m1) / s
+    return np.column_stack([ca * rel[:, 0] + sa * rel[:, 1], -sa * rel[:, 0] + ca * rel[:, 1]])
+
+
+def _kernel(size: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+
+
+def skin_threshold(ycrcb: np.ndarray, params: PreprocessParams) -> np.ndarray:
+    """The paper's baseline: fixed YCrCb threshold + opening + closing -> uint8 0/1 mask."""
+    lo = np.array([0, params.skin_cr[0], params.skin_cb[0]], np.uint8)
+    hi = np.array([255, params.skin_cr[1], params.skin_cb[1]], np.uint8)
+    m = cv2.inRange(ycrcb, lo, hi)
+    k = _kernel(params.morph_kernel_px)
+    if params.morph_open_iter:
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k, iterations=params.morph_open_iter)
+    if params.morph_close_iter:
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=params.morph_close_iter)
+    return (m > 0).astype(np.uint8)
+
+
+def yellow_mask(hsv: np.ndarray, params: PreprocessParams) -> np.ndarray:
+    """Yellow marker threshold in HSV + opening -> uint8 0/1 mask."""
+    lo = np.array([params.marker_hue[0], params.marker_s_min, params.marker_v_min], np.uint8)
+    hi = np.array([params.marker_hue[1], 255, 255], np.uint8)
+    m = cv2.inRange(hsv, lo, hi)
+    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _kernel(3))
+    return (m > 0).astype(np.uint8)
+
+
+def _yellowness(bgr: np.ndarray) -> np.ndarray:
+    b, g, r = (bgr[..., i].astype(np.float32) for i in range(3))
+    return np.minimum(r, g) - b
+
+
+def find_marker(
+    frame_bgr: np.ndarray, params: PreprocessParams, *, work_bgr: np.ndarray | None = None
+) -> Marker | None:
+    """Find the yellow round marker; ``None`` if there is no round yellow blob.
+
+    ``frame_bgr`` is the full frame (H, W, 3) uint8; ``work_bgr`` optionally the same frame
+    already shrunk to the work resolution. Returns the sub-pixel centre in full-frame px.
+    """
+    h, w = frame_bgr.shape[:2]
+    if work_bgr is None:
+        work_bgr = shrink(frame_bgr, params.work_width_px)
+    ws = work_bgr.shape[1] / w
+    m = yellow_mask(cv2.cvtColor(work_bgr, cv2.COLOR_BGR2HSV), params)
+    n, lab, stats, cent = cv2.connectedComponentsWithStats(m, connectivity=8)
+    best, best_score = None, 0.0
+    for i in range(1, n):
+        area = stats[i, cv2.CC_STAT_AREA]
+        if area < params.marker_min_area_px:
+            continue
+        ys, xs = np.nonzero(
+            lab[stats[i, 1] : stats[i, 1] + stats[i, 3], stats[i, 0] : stats[i, 0] + stats[i, 2]]
+            == i
+        )
+        pts = np.column_stack([xs + stats[i, 0], ys + stats[i, 1]]).astype(np.float32)
+        (_, _), rad = cv2.minEnclosingCircle(pts)
+        roundness = area / (np.pi * max(rad, 0.5) ** 2)
+        roundness = min(1.0, roundness * (1 + 1.0 / max(rad, 1.0)))  # small-blob pixel bias
+        if roundness < params.marker_min_roundness:
+            continue
+        score = area * roundness
+        if score > best_score:
+            best, best_score = (cent[i], np.sqrt(area / np.pi)), score
+    if best is None:
+        return None
+    (cx, cy), r_w = best
+    # refine on the full frame
+    r = r_w / ws
+    cx, cy = cx / ws + 0.5 / ws - 0.5, cy / ws + 0.5 / ws - 0.5  # work px centre -> full px
+    pad = int(np.ceil(r * 1.6 + 3))
+    x0, x1 = max(int(cx) - pad, 0), min(int(cx) + pad + 2, w)
+    y0, y1 = max(int(cy) - pad, 0), min(int(cy) + pad + 2, h)
+    roi = frame_bgr[y0:y1, x0:x1]
+    if roi.size == 0:
+        return None
+    yl = _yellowness(roi)
+    yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+    for _ in range(2):
+        d = np.hypot(xx - cx, yy - cy)
+        inner = d < max(r - 1.5, 0.75)
+        ring = (d > r + 1.5) & (d < r + 3.5)
+        if not inner.any() or not ring.any():
+            return None
+        y_in, y_bg = float(np.median(yl[inner])), float(np.median(yl[ring]))
+        if y_in - y_bg < 10:
+            return None
+        wgt = np.clip((yl - y_bg) / (y_in - y_bg), 0.0, 1.0)
+        wgt[d > r + 1.5] = 0.0
+        tot = float(wgt.sum())
+        if tot <= 0:
+            return None
+        cx, cy = float((wgt * xx).sum() / tot), float((wgt * yy).sum() / tot)
+        r = float(np.sqrt(tot / np.pi))
+    return Marker(np.array([cx, cy]), r)
+
+
+def shrink(frame_bgr: np.ndarray, width_px: int) -> np.ndarray:
+    """Shrink a frame to ``width_px`` wide with area averaging (never enlarges)."""
+    h, w = frame_bgr.shape[:2]
+    if w <= width_px:
+        return frame_bgr
+    height = max(1, round(h * width_px / w))
+    return cv2.resize(frame_bgr, (width_px, height), interpolation=cv2.INTER_AREA)
+
+
+class SkinModel:
+    """Running Gaussian colour model in the (Cr, Cb) plane with exponential forgetting."""
+
+    def __init__(self, adapt_frames: float) -> None:
+        self.alpha = 1.0 / adapt_frames
+        self.mean: np.ndarray | None = None
+        self.cov: np.ndarray | None = None
+
+    def update(self, crcb: np.ndarray) -> None:
+        """Blend in the statistics of seed pixels (N, 2)."""
+        if crcb.shape[0] < 20:
+            return
+        mu = crcb.mean(axis=0)
+        cov = np.cov(crcb, rowvar=False) + np.eye(2) * 1.0
+        if self.mean is None:
+            self.mean, self.cov = mu, cov
+            return
+        a = self.alpha
+        d = mu - self.mean
+        self.mean = self.mean + a * d
+        self.cov = (1 - a) * self.cov + a * cov + a * (1 - a) * np.outer(d, d)
+
+    def mask(self, ycrcb: np.ndarray, maha: float) -> np.ndarray:
+        """uint8 0/1 mask of pixels within ``maha`` Mahalanobis distance of the model."""
+        assert self.mean is not None and self.cov is not None
+        x = ycrcb[..., 1:3].reshape(-1, 2).astype(np.float32) - self.mean.astype(np.float32)
+        inv = np.linalg.inv(self.cov).astype(np.float32)
+        d2 = (x @ inv * x).sum(axis=1)
+        return (d2 < maha**2).reshape(ycrcb.shape[:2]).astype(np.uint8)
+
+
+class Preprocessor:
+    """Stateful per-episode preprocessing (the adaptive skin model lives here).
+
+    Feed frames in video order with ``process(frame_bgr)``; call ``reset()`` between videos.
+    """
+
+    def __init__(self, params: PreprocessParams | None = None) -> None:
+        self.params = params or PreprocessParams()
+        self.skin_model = SkinModel(self.params.skin_adapt_frames)
+
+    def reset(self) -> None:
+        self.skin_model = SkinModel(self.params.skin_adapt_frames)
+
+    def _hand_component(
+        self, mask: np.ndarray, m1_w: np.ndarray, width: int
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        p = self.params
+        n, lab, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if n <= 1:
+            return None
+        gap_max = p.hand_max_gap_frac * width
+        best, best_area = None, 0
+        for i in range(1, n):
+            area = stats[i, cv2.CC_STAT_AREA]
+            if area < p.hand_min_area_px or area <= best_area:
+                continue
+            x, y, w, h = stats[i, :4]
+            gx = max(x - m1_w[0], 0, m1_w[0] - (x + w))
+            gy = max(y - m1_w[1], 0, m1_w[1] - (y + h))
+            if np.hypot(gx, gy) > gap_max:
+                continue
+            best, best_area = i, area
+        if best is None:
+            return None
+        return (lab == best).astype(np.uint8), cent[best]
+
+    def process(self, frame_bgr: np.ndarray) -> FrameGeometry:
+        """Preprocess one frame (H, W, 3) uint8 BGR -> ``FrameGeometry``."""
+        p = self.params
+        if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3:
+            raise UsageError(f"frames must be HxWx3 BGR, got shape {frame_bgr.shape}")
+        h, w = frame_bgr.shape[:2]
+        work = shrink(frame_bgr, p.work_width_px)
+        ws = work.shape[1] / w
+        marker = find_marker(frame_bgr, p, work_bgr=work)
+        if marker is None:
+            return _failed("marker not found", ws)
+        m1_w = (marker.center_px + 0.5) * ws - 0.5
+        ycrcb = cv2.cvtColor(work, cv2.COLOR_BGR2YCrCb)
+        base = skin_threshold(ycrcb, p)
+        hand = self._hand_component(base, m1_w, work.shape[1])
+        if p.adaptive_skin:
+            if hand is not None:
+                seed = cv2.erode(hand[0], _kernel(3))
+                self.skin_model.update(ycrcb[seed > 0][:, 1:3].astype(np.float64))
+            if self.skin_model.mean is not None:
+                m = self.skin_model.mask(ycrcb, p.skin_maha)
+                k = _kernel(p.morph_kernel_px)
+                m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k, iterations=p.morph_open_iter)
+                m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=p.morph_close_iter)
+                hand = self._hand_component(m, m1_w, work.shape[1]) or hand
+        if hand is None:
+            return _failed("no hand skin near the marker", ws)
+        skin, c2_w = hand
+        m2 = (np.asarray(c2_w, float) + 0.5) / ws - 0.5
+        d = m2 - marker.center_px
+        scale = 0.5 * float(np.hypot(*d))
+        if scale < p.min_scale_px:
+            return _failed("markers 1 and 2 too close", ws)
+        return FrameGeometry(
+            True, "", marker.center_px, m2, scale, float(np.arctan2(d[1], d[0])), skin, ws
+        )
+
+
+def warp_to_norm(
+    image: np.ndarray,
+    geom: FrameGeometry,
+    *,
+    u_range: tuple[float, float],
+    v_range: tuple[float, float],
+    px_per_unit: float,
+    image_scale: float = 1.0,
+    nearest: bool = False,
+) -> np.ndarray:
+    """Resample ``image`` onto a normalised-coordinate grid (the similarity transform).
+
+    Output pixel (i, j) samples normalised point (u_range[0] + (j + 0.5) / px_per_unit,
+    v_range[0] + (i + 0.5) / px_per_unit). ``image_scale`` is image px per full-frame px
+    (the work scale for the work-resolution skin mask). When the grid is much coarser than
+    the image, the image is first reduced with a Gaussian pyramid to avoid aliasing.
+    """
+    A = geom.norm_to_image().copy()  # norm -> full px
+    A[:, :2] *= 1.0 / px_per_unit
+    A[:, 2] += A[:, 0] * (u_range[0] * px_per_unit + 0.5) + A[:, 1] * (
+        v_range[0] * px_per_unit + 0.5
+    )
+    # full px -> image px
+    A = A * image_scale
+    A[:, 2] += 0.5 * image_scale - 0.5
+    out_w = max(1, round((u_range[1] - u_range[0]) * px_per_unit))
+    out_h = max(1, round((v_range[1] - v_range[0]) * px_per_unit))
+    src = image
+    ratio = geom.scale_px * image_scale / px_per_unit  # image px per output px
+    if not nearest:
+        # crop the needed box first, then pyramid down
+        corners = np.array([[0, 0, 1], [out_w, 0, 1], [0, out_h, 1], [out_w, out_h, 1]], float)
+        xy = corners @ A.T
+        pad = 4 * max(ratio, 1)
+        x0 = int(max(np.floor(xy[:, 0].min() - pad), 0))
+        y0 = int(max(np.floor(xy[:, 1].min() - pad), 0))
+        x1 = int(min(np.ceil(xy[:, 0].max() + pad), image.shape[1]))
+        y1 = int(min(np.ceil(xy[:, 1].max() + pad), image.shape[0]))
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return np.zeros((out_h, out_w) + image.shape[2:], image.dtype)
+        src = image[y0:y1, x0:x1]
+        A[:, 2] -= [x0, y0]
+        while ratio >= 2.0 and min(src.shape[:2]) >= 8:
+            src = cv2.pyrDown(src)
+            A = A * 0.5
+            # pyrDown: output pixel i is centred on input pixel 2i
+            ratio /= 2
+    flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    return cv2.warpAffine(
+        src, A, (out_w, out_h), flags=flags | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT
+    )

@@ -1,0 +1,107 @@
+"""Preprocessing: marker to < 1 px, skin and hand, similarity transform, failures marked."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from test_est_synth import draw_scene
+
+from dataset.errors import UsageError
+from estimators.preprocess import (
+    PreprocessParams,
+    Preprocessor,
+    find_marker,
+    similarity_to_norm,
+    warp_to_norm,
+)
+
+
+def test_marker_subpixel_on_rendered_circles() -> None:
+    rng = np.random.default_rng(0)
+    p = PreprocessParams(work_width_px=320)
+    errs = []
+    for _ in range(25):
+        h, w = 360, 640
+        img = np.full((h, w, 3), (90, 100, 110), np.uint8)
+        img = cv2.add(img, rng.integers(0, 20, (h, w, 3), dtype=np.uint8))
+        cx, cy, r = rng.uniform(100, 540), rng.uniform(80, 280), rng.uniform(5, 14)
+        # skin touching the marker, and a yellow non-round distractor (a bar)
+        cv2.ellipse(
+            img,
+            (int(cx + 2 * r), int(cy)),
+            (int(4 * r), int(3 * r)),
+            0,
+            0,
+            360,
+            (120, 150, 210),
+            -1,
+        )
+        cv2.rectangle(img, (10, 10), (90, 16), (30, 220, 235), -1)
+        s = 256
+        cv2.circle(
+            img, (round(cx * s), round(cy * s)), round(r * s), (30, 220, 235), -1, cv2.LINE_AA, 8
+        )
+        m = find_marker(img, p)
+        assert m is not None
+        errs.append(np.hypot(*(m.center_px - [cx, cy])))
+        assert m.radius_px == pytest.approx(r, abs=1.0)
+    assert max(errs) < 1.0
+    assert np.mean(errs) < 0.25
+
+
+def test_no_marker_is_a_marked_failure() -> None:
+    g = Preprocessor(PreprocessParams(work_width_px=320)).process(draw_scene(0.5, marker=False))
+    assert not g.ok and "marker" in g.reason
+    assert np.isnan(g.m1_px).all()
+    g = Preprocessor(PreprocessParams(work_width_px=320)).process(draw_scene(0.5, hand=False))
+    assert not g.ok and "skin" in g.reason
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_hand_markers_and_transform(adaptive: bool) -> None:
+    pre = Preprocessor(PreprocessParams(work_width_px=320, adaptive_skin=adaptive))
+    m1 = (120.3, 121.7)
+    for k in range(3):
+        g = pre.process(draw_scene(0.2 * k, m1=m1, seed=k))
+        assert g.ok, g.reason
+        assert np.hypot(*(g.m1_px - m1)) < 1.0
+        # marker 2 lies roughly towards the palm (angle 0.1 rad), clutter box ignored
+        assert abs(g.angle_rad - 0.1) < 0.15
+        assert 30 < g.scale_px < 60
+        q = g.image_to_norm(np.stack([g.m1_px, g.m2_px, g.c_px]))
+        assert np.allclose(q, [[0, 0], [2, 0], [1, 0]], atol=1e-9)
+        assert g.skin is not None and g.skin.shape == (240, 320)
+        assert g.skin[5:30, 280:312].sum() == 0  # skin-hued box is not the hand
+
+
+def test_similarity_transform_properties() -> None:
+    m1, m2 = np.array([10.0, 20.0]), np.array([10.0, 60.0])  # marker 2 straight below
+    q = similarity_to_norm(np.array([[10.0, 40.0], [30.0, 20.0]]), m1, m2)
+    assert np.allclose(q, [[1, 0], [0, -1]])  # +x image is -Y in this frame
+    with pytest.raises(UsageError):
+        similarity_to_norm(np.zeros((1, 2)), m1, m1)
+
+
+@pytest.mark.parametrize("ppu", [40.0, 20.0, 10.0])
+def test_warp_to_norm_puts_points_where_they_belong(ppu: float) -> None:
+    img = np.zeros((400, 600, 3), np.uint8)
+    pre = Preprocessor(PreprocessParams(work_width_px=300))
+    scene = draw_scene(0.0, size=(600, 400), m1=(200.0, 200.0), angle_rad=0.5, scale_px=60)
+    g = pre.process(scene)
+    assert g.ok
+    target = np.array([[0.5, 0.3]])
+    A = g.norm_to_image()
+    xy = target[0] @ A[:, :2].T + A[:, 2]
+    cv2.circle(
+        img, (round(xy[0] * 16), round(xy[1] * 16)), 3 * 16, (255, 255, 255), -1, cv2.LINE_AA, 4
+    )
+    out = warp_to_norm(img, g, u_range=(-1, 1), v_range=(-1, 1), px_per_unit=ppu)
+    gray = out[..., 0].astype(float)
+    yy, xx = np.mgrid[0 : gray.shape[0], 0 : gray.shape[1]]
+    cu = (gray * xx).sum() / gray.sum()
+    cv = (gray * yy).sum() / gray.sum()
+    u = -1 + (cu + 0.5) / ppu
+    v = -1 + (cv + 0.5) / ppu
+    assert abs(u - 0.5) < 0.15 / ppu
+    assert abs(v - 0.3) < 0.15 / ppu
