@@ -9,8 +9,8 @@ from test_est_synth import draw_scene
 
 from dataset.errors import UsageError
 from estimators.preprocess import (
-    PreprocessParams,
     Preprocessor,
+    PreprocessParams,
     find_marker,
     similarity_to_norm,
     warp_to_norm,

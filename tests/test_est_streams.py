@@ -7,7 +7,7 @@ import pytest
 from test_est_synth import draw_scene
 
 from estimators import spatial, temporal
-from estimators.preprocess import PreprocessParams, Preprocessor
+from estimators.preprocess import Preprocessor, PreprocessParams
 
 
 def _geom(img: np.ndarray, pre: Preprocessor | None = None):
