@@ -770,21 +770,19 @@ def find_settled_window(
     if t.size == 0:
         raise CalibrationError("no readings to settle on")
     t0 = t[0]
-    ends = np.searchsorted(t, t0 + crit.skip_s + crit.window_s, side="left")
-    i1 = int(ends)
-    last = (0, t.size, False)
-    while i1 <= t.size:
-        t_end = t[i1 - 1] if i1 > 0 else t0
-        i0 = int(np.searchsorted(t, t_end - crit.window_s, side="left"))
-        if t[i0] < t0 + crit.skip_s:
-            i0 = int(np.searchsorted(t, t0 + crit.skip_s, side="left"))
-        if i1 - i0 >= 3:
-            last = (i0, i1, False)
-            if window_is_settled(t[i0:i1], c[i0:i1], crit):
-                return i0, i1, True
-        if t_end - t0 >= crit.max_wait_s:
-            break
-        i1 += max(1, (i1 - i0) // 10)
+    i_limit = int(np.searchsorted(t, t0 + crit.max_wait_s, side="right"))
+    i_skip = int(np.searchsorted(t, t0 + crit.skip_s, side="left"))
+    first = max(int(np.searchsorted(t, t0 + crit.skip_s + crit.window_s, side="left")), 1)
+    step = max(1, int(np.searchsorted(t, t0 + crit.window_s / 10.0)))
+    ends = list(range(min(first, i_limit), i_limit, step)) + [i_limit]
+    last = (i_skip if i_skip < t.size else 0, t.size, False)
+    for i1 in ends:
+        i0 = max(int(np.searchsorted(t, t[i1 - 1] - crit.window_s, side="left")), i_skip)
+        if i1 - i0 < 3:
+            continue
+        last = (i0, i1, False)
+        if window_is_settled(t[i0:i1], c[i0:i1], crit):
+            return i0, i1, True
     return last
 
 
