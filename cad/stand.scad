@@ -10,7 +10,7 @@
 //   (the camera looks along +x); y: left/right as the camera sees it; z: up.
 // The tweezers' parameters come from tweezers.scad (included below), so the post
 // always matches the tool: override them here with -D as for tweezers.scad.
-// Nothing needs support: the 1/4" screw head recess has a 45 degree conical roof,
+// Nothing needs support: the 1/4" screw head recess has a conical roof (42 degrees from vertical),
 // the horizontal M3 holes in the post are teardrops.
 
 gripforce_library = true;  // include the tweezers' parameters and modules only
@@ -67,7 +67,7 @@ tool_tip_z = tool_rear_z - body_length;
 post_top = tool_rear_z;
 stand_x0 = -deck_len / 2;
 stand_x1 = post_x + post_t + rib_len;
-cone_h = (camera_screw_head_d - camera_hole_d) / 2;  // 45 degree roof of the head recess
+cone_h = 1.1 * (camera_screw_head_d - camera_hole_d) / 2;  // roof of the head recess, 42 deg from vertical
 head_recess_h = deck_h - camera_plate_t;             // floor to the top of the conical roof
 m3_screw_len = post_t + body_height - nut_depth;     // grip length for the M3 screws
 
@@ -127,7 +127,7 @@ module stand() {
           linear_extrude(height = rib_w)
             polygon([[0, 0], [rib_len + eps, 0], [rib_len + eps, base_t], [0, rib_h]]);
     }
-    // 1/4"-20 camera screw: through hole, head recess from below with a 45 degree roof
+    // 1/4"-20 camera screw: through hole, head recess from below with a conical roof
     translate([0, 0, -1]) cylinder(h = deck_h + 2, d = camera_hole_d, $fn = facets);
     translate([0, 0, -1]) cylinder(h = head_recess_h - cone_h + 1, d = camera_screw_head_d, $fn = facets);
     translate([0, 0, head_recess_h - cone_h - eps])

@@ -82,7 +82,7 @@ nut_depth = 2.5; // [0:0.1:8]
 
 /* [Rendering] */
 // Facets of a full circle
-facets = 64; // [16:4:256]
+facets = 64; // [16:8:256]
 
 /* [Hidden] */
 eps = 0.01;
@@ -152,12 +152,12 @@ assert(mount_hole_spacing >= max(mount_hole_d, nut_cc) + min_wall,
 assert(nut_af == 0 || nut_af > mount_hole_d, str("nut_af must be 0 or > mount_hole_d, got ", nut_af));
 assert(nut_depth >= 0 && nut_depth + min_wall <= body_height,
        str("nut_depth must be >= 0 and leave min_wall, got ", nut_depth));
-assert(facets >= 16 && facets % 4 == 0, str("facets must be a multiple of 4 and >= 16, got ", facets));
+assert(facets >= 16 && facets % 8 == 0, str("facets must be a multiple of 8 and >= 16, got ", facets));
 
 // ---- geometry ----
 module rounded_rect(size, r) {
   if (r <= 0) square(size);
-  else translate([r, r]) offset(r = r) square([size[0] - 2 * r, size[1] - 2 * r]);
+  else translate([r, r]) offset(r = r, $fn = facets) square([size[0] - 2 * r, size[1] - 2 * r]);
 }
 
 // Pocket for one FSR pad, opening towards +y at y = 0 (floor at y = -pocket_depth):
