@@ -1,0 +1,284 @@
+"""Build an episode from a recording, a video and a calibration (``rig dataset build``).
+
+1. Read the recording (``dataset.recording``) and, unless ``raw``, convert its ADC counts to
+   newtons with the calibration (``dataset.calibration``; a file without a curve for each of
+   the two sensors, or for other sensor ids than the recording names, is refused).
+2. One sequential pass over the video (``dataset.led.scan_video``): frame times from
+   ``CAP_PROP_POS_MSEC``; the LED region found automatically (or ``led_roi``) and its green
+   brightness per frame.
+3. LED edges to a fraction of a frame (``dataset.led.find_led_edges``), the clock fit with the
+   spacing check (``dataset.sync.fit_clock``).
+4. Labels per frame (``dataset.labels.frame_labels``) and the episode file
+   (``dataset.episode.write_episode``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dataset.errors import FormatError, UsageError
+from dataset.labels import Labels, frame_labels, raw_count_flags
+from dataset.led import FinderConfig, LedEdges, Roi, VideoScan, find_led_edges, scan_video
+from dataset.sync import SyncResult, fit_clock
+
+#: Default exposure: a 180-degree shutter at 59.94 fps (1/120 s), the usual video setting and
+#: the virtual camera's default. Pass the real shutter time: sub-frame timing depends on it.
+DEFAULT_EXPOSURE_S = 1 / 120
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildResult:
+    """What :func:`build_episode` did."""
+
+    out: Path
+    content_sha256: str
+    n_frames: int
+    n_valid: int
+    fps: float
+    sync: SyncResult
+    edges: LedEdges
+    roi: Roi
+    auto_roi: bool
+    label_units: str
+    label_range: tuple[float, float]
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "out": str(self.out),
+            "content_sha256": self.content_sha256,
+            "n_frames": self.n_frames,
+            "n_valid": self.n_valid,
+            "fps": self.fps,
+            "sync": self.sync.to_dict(),
+            "led_roi": self.roi.as_text(),
+            "auto_roi": self.auto_roi,
+            "label_units": self.label_units,
+            "label_range": list(self.label_range),
+            "warnings": list(self.warnings),
+            "timings_s": self.timings_s,
+        }
+
+
+def _load_recording(path: Path):  # -> dataset.recording.Recording
+    from dataset.recording import Recording
+
+    rec = Recording.open(path)
+    if rec.n_samples < 2:
+        raise FormatError(f"{path}: the recording has {rec.n_samples} samples; nothing to label")
+    return rec
+
+
+def _led_ms(rec: Any) -> float:
+    v = rec.attrs.get("led_ms")
+    try:
+        led_ms = float(v)
+    except (TypeError, ValueError):
+        raise FormatError(
+            f"{rec.path}: recording has no usable 'led_ms' attribute ({v!r})"
+        ) from None
+    if not led_ms > 0:
+        raise FormatError(f"{rec.path}: led_ms must be > 0, got {led_ms}")
+    return led_ms
+
+
+def _calibrated_force(rec: Any, calibration: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    import json
+
+    from dataset.calibration import SENSOR_CHANNEL, Calibration, counts_to_newtons
+
+    cal = Calibration.load(calibration)
+    adc = np.asarray(rec.adc)
+    force = np.empty(adc.shape, dtype=np.float64)
+    flags = np.empty(adc.shape, dtype=np.uint8)
+    for name, ch in SENSOR_CHANNEL.items():
+        sid = rec.attrs.get(f"sensor_id_{name}") or rec.attrs.get(f"{name}_sensor_id")
+        curve = cal.curve(name, sensor_id=str(sid) if sid else None)
+        force[:, ch], flags[:, ch] = counts_to_newtons(adc[:, ch], curve)
+    return force, flags, json.loads(calibration.read_text(encoding="utf-8"))
+
+
+def build_episode(
+    recording: str | os.PathLike[str],
+    video: str | os.PathLike[str],
+    calibration: str | os.PathLike[str] | None,
+    out: str | os.PathLike[str],
+    led_roi: Roi | str | None = None,
+    raw: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    *,
+    exposure_s: float = DEFAULT_EXPOSURE_S,
+    tolerance_ppm: float = 5000.0,
+    finder: FinderConfig | None = None,
+) -> BuildResult:
+    """Build one episode file (see the module docstring). Returns a :class:`BuildResult`.
+
+    ``progress(frames_done, frames_total)`` is called during the video pass.
+    Raises UsageError / FormatError / CalibrationError / SyncError (all exit 2 in the CLI).
+    """
+    t0 = time.perf_counter()
+    recording, video, out = Path(recording), Path(video), Path(out)
+    if out.exists():
+        raise UsageError(f"{out} already exists; choose another name or delete it")
+    if not out.parent.is_dir():
+        raise UsageError(f"cannot write {out}: directory {out.parent} does not exist")
+    if raw and calibration is not None:
+        raise UsageError("--raw builds ADC-count labels without calibration; drop --calibration")
+    if not raw and calibration is None:
+        raise UsageError("pass --calibration cal.json (or --raw for ADC-count labels)")
+    if isinstance(led_roi, str):
+        led_roi = Roi.parse(led_roi)
+    if not video.is_file():
+        raise UsageError(f"video {str(video)!r} does not exist")
+
+    rec = _load_recording(recording)
+    led_ms = _led_ms(rec)
+    on_mcu_us, off_mcu_us = rec.led_edges_mcu_us()
+    if raw:
+        force = np.asarray(rec.adc, dtype=np.float64)
+        flags = raw_count_flags(rec.adc)
+        cal_json = None
+        units = "adc_counts"
+    else:
+        assert calibration is not None
+        force, flags, cal_json = _calibrated_force(rec, Path(calibration))
+        units = "N"
+    t_rec = time.perf_counter()
+
+    scan: VideoScan = scan_video(video, roi=led_roi, finder=finder, progress=progress)
+    t_scan = time.perf_counter()
+    if scan.n_frames >= 2:
+        period = float(np.median(np.diff(scan.t_video_s)))
+    else:
+        raise FormatError(f"{video}: only {scan.n_frames} frame(s)")
+    if not 0 < exposure_s <= period * 1.001:
+        raise UsageError(
+            f"exposure must be in (0, {period * 1e3:.2f}] ms (one frame), got {exposure_s * 1e3:g}"
+        )
+    where = f"the LED region {scan.roi.as_text()} of {video.name}"
+    edges = find_led_edges(scan.brightness, scan.t_video_s, exposure_s, where=where)
+    rate_hz = rec.rate_hz or 100.0
+    sync = fit_clock(
+        on_mcu_us=on_mcu_us,
+        off_mcu_us=off_mcu_us,
+        on_video_s=edges.on.t_video_s,
+        off_video_s=None if edges.off is None else edges.off.t_video_s,
+        led_ms=led_ms,
+        frame_period_s=period,
+        video_end_s=float(scan.t_video_s[-1] + exposure_s),
+        mcu_end_us=int(rec.t_mcu_us[-1]),
+        tolerance_ppm=tolerance_ppm,
+        sample_period_s=1.0 / rate_hz,
+    )
+    sample_t_video = sync.mcu_to_video_s(rec.t_mcu_us)
+    order_ok = np.all(np.diff(rec.t_mcu_us) > 0)
+    if not order_ok:
+        raise FormatError(f"{recording}: t_mcu_us is not strictly increasing")
+    led_off_video = sync.mcu_to_video_s(off_mcu_us).item() if off_mcu_us is not None else None
+    if edges.off is not None:
+        led_off_video = edges.off.t_video_s
+    labels: Labels = frame_labels(
+        frame_t_video_s=scan.t_video_s,
+        exposure_s=exposure_s,
+        sample_t_video_s=sample_t_video,
+        force=force,
+        sample_flags=flags,
+        led_on_video_s=edges.on.t_video_s,
+        led_off_video_s=led_off_video,
+        fps=1.0 / period,
+        max_gap_s=1.5 / rate_hz,
+    )
+    t_lab = time.perf_counter()
+
+    from dataset.episode import EpisodeData, file_sha256, write_episode
+
+    frames = {
+        "t_video_s": scan.t_video_s,
+        "force_N": labels.force_N,
+        "force_mean_N": labels.force_mean_N,
+        "dforce_N": labels.dforce_N,
+        "dforce_raw_N": labels.dforce_raw_N,
+        "valid": labels.valid,
+        "invalid_reason": labels.invalid_reason,
+        "flags": labels.flags,
+        "led_brightness": scan.brightness,
+    }
+    led_info = {
+        "roi": list(scan.roi.as_tuple()),
+        "auto_roi": scan.auto_roi,
+        "found_at_frame": scan.found_at_frame,
+        "on": asdict(edges.on),
+        "off": None if edges.off is None else asdict(edges.off),
+        "off_level": edges.off_level,
+        "on_level": edges.on_level,
+        "noise": edges.noise,
+        "exposure_s": exposure_s,
+    }
+    warnings = tuple(edges.warnings) + tuple(sync.warnings)
+    if not rec.complete:
+        warnings += (f"recording was not closed cleanly: {rec.recovered_note}",)
+    raw_arrays = {
+        "seq": rec.seq,
+        "t_mcu_us": rec.t_mcu_us,
+        "adc": rec.adc,
+        "led": rec.led,
+        "flags": rec.flags,
+        "t_host_ns": rec.t_host_ns,
+    }
+    sync_d = sync.to_dict()
+    sync_d["exposure_s"] = exposure_s
+    sync_d["led_on_frame"] = edges.on.frame
+    sync_d["led_off_frame"] = None if edges.off is None else edges.off.frame
+    data = EpisodeData(
+        frames=frames,
+        fps=1.0 / period,
+        exposure_s=exposure_s,
+        width=scan.width,
+        height=scan.height,
+        label_units=units,
+        video_path=video,
+        video_sha256=file_sha256(video),
+        sync=sync_d,
+        led=led_info,
+        calibration=cal_json,
+        raw=raw_arrays,
+        raw_attrs=dict(rec.attrs),
+        recording_path=recording,
+        recording_sha256=file_sha256(recording),
+        warnings=warnings,
+    )
+    digest = write_episode(out, data)
+    t_end = time.perf_counter()
+    fin = labels.force_mean_N[labels.valid]
+    rng = (float(fin.min()), float(fin.max())) if fin.size else (float("nan"), float("nan"))
+    return BuildResult(
+        out=out,
+        content_sha256=digest,
+        n_frames=int(scan.n_frames),
+        n_valid=int(labels.valid.sum()),
+        fps=1.0 / period,
+        sync=sync,
+        edges=edges,
+        roi=scan.roi,
+        auto_roi=scan.auto_roi,
+        label_units=units,
+        label_range=rng,
+        warnings=warnings,
+        timings_s={
+            "recording": t_rec - t0,
+            "video_pass": t_scan - t_rec,
+            "video_decode_cpu": scan.decode_s,
+            "led_cpu": scan.led_s,
+            "labels": t_lab - t_scan,
+            "write": t_end - t_lab,
+            "total": t_end - t0,
+        },
+    )

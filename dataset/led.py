@@ -1,0 +1,575 @@
+"""Find the sync LED in a video and time its on and off edges to a fraction of a frame.
+
+Two layers:
+
+- Pure functions on a per-frame brightness trace: :func:`find_led_edges` checks that the trace
+  steps up exactly once (and down at most once) and times each edge from the partially
+  exposed frame, :func:`subframe_on_time` / :func:`subframe_off_time` do the sub-frame maths.
+- :func:`scan_video` reads the video once, sequentially, trusting ``CAP_PROP_POS_MSEC`` for
+  each frame's time. Without an ROI it looks for the LED on a coarse grid of block means of
+  the green channel (:class:`LedFinder`); once one small region has stepped up sharply and
+  stayed up, only that region is read from every later frame.
+
+Sub-frame timing. Frame ``j`` integrates light over its exposure window
+``[t_j, t_j + E]`` (``t_j`` = the frame's presentation time = exposure start, ``E`` = exposure
+time, ``E <= T`` the frame period). With the trace normalised between the local off and on
+levels, a frame's value ``p_j`` is the lit fraction of its exposure. For an on edge at
+``t_on``: ``p_j = clip(t_j + E - t_on, 0, E) / E``; for an off edge at ``t_off``:
+``p_j = clip(t_off - t_j, 0, E) / E``. With ``k`` the first frame past half-way, only frames
+``k - 1`` and ``k`` can be partial, and ``S = p_{k-1} + p_k`` gives the switch time in closed
+form (see the two functions). When ``E < T`` and ``S`` is within noise of 1, the switch fell
+in the unexposed gap between frames and the middle of the gap is returned.
+Brightness is taken as linear in the pixel values (mean over the region).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dataset.errors import FormatError, SyncError, UsageError
+
+#: Width of the no-LED-found hint so users know what to pass.
+ROI_HINT = "pass --led-roi x,y,w,h (pixels) around the LED"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Roi:
+    """A pixel rectangle: columns ``x..x+w``, rows ``y..y+h``."""
+
+    x: int
+    y: int
+    w: int
+    h: int
+
+    def __post_init__(self) -> None:
+        if self.x < 0 or self.y < 0 or self.w <= 0 or self.h <= 0:
+            raise UsageError(f"LED ROI must have x,y >= 0 and w,h > 0, got {self.as_text()}")
+
+    @classmethod
+    def parse(cls, text: str) -> Roi:
+        """Parse ``"x,y,w,h"`` (pixels)."""
+        parts = text.replace(" ", "").split(",")
+        try:
+            x, y, w, h = (int(p) for p in parts)
+        except ValueError:
+            raise UsageError(f"--led-roi must be x,y,w,h in integer pixels, got {text!r}") from None
+        return cls(x=x, y=y, w=w, h=h)
+
+    def as_text(self) -> str:
+        return f"{self.x},{self.y},{self.w},{self.h}"
+
+    def as_tuple(self) -> tuple[int, int, int, int]:
+        return (self.x, self.y, self.w, self.h)
+
+    def check_inside(self, width: int, height: int) -> None:
+        if self.x + self.w > width or self.y + self.h > height:
+            raise UsageError(
+                f"--led-roi {self.as_text()} lies outside the {width}x{height} video frame"
+            )
+
+
+# ---------------------------------------------------------------------------------------------
+# Sub-frame edge timing (pure)
+
+
+def subframe_on_time(
+    t_prev_s: float, t_k_s: float, p_prev: float, p_k: float, exposure_s: float, noise_p: float
+) -> float:
+    """Switch-on time (s, video clock) from the last off-ish frame ``k-1`` and first on-ish ``k``.
+
+    ``p_prev``, ``p_k``: lit fractions of frames ``k-1`` and ``k`` (``p_k >= 0.5``).
+    ``S = p_prev + p_k``; ``S > 1``: the LED lit during frame ``k-1``'s exposure,
+    ``t_on = t_{k-1} + E (2 - S)``; ``S < 1``: during frame ``k``'s, ``t_on = t_k + E (1 - S)``.
+    ``|S - 1| <= noise_p`` with a gap between exposures: middle of the gap.
+    """
+    s = float(np.clip(p_prev, 0.0, 1.0) + np.clip(p_k, 0.0, 1.0))
+    gap_start = t_prev_s + exposure_s
+    gap_s = t_k_s - gap_start
+    if gap_s > 1e-6 and abs(s - 1.0) <= noise_p:
+        return gap_start + gap_s / 2
+    if s >= 1.0:
+        return t_prev_s + exposure_s * (2.0 - s)
+    return t_k_s + exposure_s * (1.0 - s)
+
+
+def subframe_off_time(
+    t_prev_s: float, t_k_s: float, p_prev: float, p_k: float, exposure_s: float, noise_p: float
+) -> float:
+    """Switch-off time (s, video clock) from the last on-ish frame ``k-1`` and first off-ish ``k``.
+
+    ``S = p_prev + p_k``; ``S < 1``: the LED went dark during frame ``k-1``'s exposure,
+    ``t_off = t_{k-1} + E S``; ``S > 1``: during frame ``k``'s, ``t_off = t_k + E (S - 1)``.
+    """
+    s = float(np.clip(p_prev, 0.0, 1.0) + np.clip(p_k, 0.0, 1.0))
+    gap_start = t_prev_s + exposure_s
+    gap_s = t_k_s - gap_start
+    if gap_s > 1e-6 and abs(s - 1.0) <= noise_p:
+        return gap_start + gap_s / 2
+    if s <= 1.0:
+        return t_prev_s + exposure_s * s
+    return t_k_s + exposure_s * (s - 1.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LedEdge:
+    """One LED switch seen in the video."""
+
+    #: "on" or "off".
+    kind: str
+    #: Video-clock time of the switch (s).
+    t_video_s: float
+    #: First frame at least half lit (on) / at most half lit (off).
+    frame: int
+    #: Lit fractions of frames ``frame - 1`` and ``frame`` between the local levels.
+    p_prev: float
+    p_frame: float
+    #: Local brightness levels (trace units) before and after the edge.
+    level_before: float
+    level_after: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class LedEdges:
+    """The result of :func:`find_led_edges`."""
+
+    on: LedEdge
+    #: None when the video ends with the LED still lit.
+    off: LedEdge | None
+    off_level: float
+    on_level: float
+    #: Noise of the trace (trace units, robust std of frame-to-frame steps / sqrt 2).
+    noise: float
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def spacing_s(self) -> float | None:
+        return None if self.off is None else self.off.t_video_s - self.on.t_video_s
+
+
+def _two_levels(b: np.ndarray) -> tuple[float, float]:
+    """Off/on levels of a bimodal trace by iterated mid-point thresholding (1-D 2-means)."""
+    lo, hi = float(np.min(b)), float(np.max(b))
+    thr = (lo + hi) / 2
+    for _ in range(50):
+        below, above = b[b <= thr], b[b > thr]
+        if below.size == 0 or above.size == 0:
+            break
+        lo, hi = float(np.median(below)), float(np.median(above))
+        new = (lo + hi) / 2
+        if abs(new - thr) < 1e-9:
+            break
+        thr = new
+    return lo, hi
+
+
+def _transitions(b: np.ndarray, lo: float, hi: float) -> tuple[list[int], list[int], bool]:
+    """Hysteresis (25% / 75%) state changes: (rises, falls, initially_on). Indices = first frame
+    of the new state."""
+    c = hi - lo
+    up, down = lo + 0.75 * c, lo + 0.25 * c
+    state = bool(b[0] > lo + 0.5 * c)
+    initial = state
+    rises: list[int] = []
+    falls: list[int] = []
+    for i, v in enumerate(b):
+        if not state and v > up:
+            state = True
+            rises.append(i)
+        elif state and v < down:
+            state = False
+            falls.append(i)
+    return rises, falls, initial
+
+
+def find_led_edges(
+    brightness: np.ndarray,
+    t_video_s: np.ndarray,
+    exposure_s: float,
+    *,
+    min_contrast: float = 8.0,
+    min_snr: float = 8.0,
+    where: str = "the LED region",
+    level_frames: int = 4,
+) -> LedEdges:
+    """Time the LED's on and (optional) off edge in a per-frame brightness trace.
+
+    ``brightness``: (F,) mean green level of the LED region per frame (any linear units);
+    ``t_video_s``: (F,) exposure start of each frame (s, video clock); ``exposure_s``: exposure
+    time E (s), ``0 < E <= frame period``. Raises :class:`SyncError` when the trace has no clear
+    step, starts lit, or steps up or down more than once.
+    """
+    b = np.asarray(brightness, dtype=np.float64)
+    t = np.asarray(t_video_s, dtype=np.float64)
+    if b.ndim != 1 or b.shape != t.shape:
+        raise UsageError(f"brightness and t_video_s must be (F,) arrays, got {b.shape}, {t.shape}")
+    if b.size < 8:
+        raise SyncError(f"video too short to find the LED: {b.size} frames")
+    if not exposure_s > 0:
+        raise UsageError(f"exposure must be > 0 s, got {exposure_s}")
+    lo, hi = _two_levels(b)
+    d = np.diff(b)
+    noise = float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2)) + 1e-6
+    contrast = hi - lo
+    if contrast < max(min_contrast, min_snr * noise):
+        raise SyncError(
+            f"no LED found in {where}: brightness varies by only {contrast:.1f} levels "
+            f"(noise {noise:.2f}); {ROI_HINT}"
+        )
+    rises, falls, initially_on = _transitions(b, lo, hi)
+    if initially_on:
+        raise SyncError(
+            f"{where} is already lit in the first frame: start the camera before the recording "
+            f"(or {ROI_HINT})"
+        )
+    if len(rises) != 1 or len(falls) > 1:
+        rt = ", ".join(f"{t[i]:.2f}" for i in rises[:6])
+        ft = ", ".join(f"{t[i]:.2f}" for i in falls[:6])
+        raise SyncError(
+            f"several candidate LED edges in {where}: rises at [{rt}] s and falls at [{ft}] s, "
+            f"expected one on and at most one off edge; check the video or {ROI_HINT}"
+        )
+    warnings: list[str] = []
+    period_s = float(np.median(np.diff(t))) if t.size > 1 else exposure_s
+    if exposure_s > period_s * 1.001:
+        raise UsageError(
+            f"exposure {exposure_s * 1e3:.2f} ms is longer than the frame period "
+            f"{period_s * 1e3:.2f} ms"
+        )
+
+    def edge(kind: str, k_state: int, k_next: int | None) -> LedEdge:
+        # Local levels just outside the transition, within the runs on either side.
+        before_lo = max(0, k_state - 2 - level_frames)
+        seg_before = b[before_lo : max(before_lo + 1, k_state - 2)]
+        after_hi = min(b.size if k_next is None else k_next - 1, k_state + 2 + level_frames)
+        seg_after = b[k_state + 1 : max(k_state + 2, after_hi)]
+        if seg_before.size == 0 or seg_after.size == 0:
+            raise SyncError(f"LED {kind} edge at frame {k_state} is too close to the video's end")
+        lev_before, lev_after = float(np.median(seg_before)), float(np.median(seg_after))
+        if kind == "on":
+            off_lev, on_lev = lev_before, lev_after
+        else:
+            on_lev, off_lev = lev_before, lev_after
+        span = on_lev - off_lev
+        if span < 0.5 * contrast:
+            raise SyncError(f"LED {kind} edge at frame {k_state} is not a clean step")
+        p = (b - off_lev) / span
+        # k = first frame past half-way, searched back from the hysteresis crossing.
+        k = k_state
+        if kind == "on":
+            while k - 1 > 0 and p[k - 1] >= 0.5:
+                k -= 1
+            while k + 1 < b.size and p[k] < 0.5:
+                k += 1
+        else:
+            while k - 1 > 0 and p[k - 1] <= 0.5:
+                k -= 1
+            while k + 1 < b.size and p[k] > 0.5:
+                k += 1
+        if k < 1:
+            raise SyncError(f"LED {kind} edge is at the first frame; cannot time it")
+        noise_p = max(3.0 * noise / span, 0.08)
+        fn = subframe_on_time if kind == "on" else subframe_off_time
+        t_edge = fn(float(t[k - 1]), float(t[k]), float(p[k - 1]), float(p[k]), exposure_s, noise_p)
+        return LedEdge(
+            kind=kind,
+            t_video_s=t_edge,
+            frame=k,
+            p_prev=float(p[k - 1]),
+            p_frame=float(p[k]),
+            level_before=lev_before,
+            level_after=lev_after,
+        )
+
+    on = edge("on", rises[0], falls[0] if falls else None)
+    off = edge("off", falls[0], None) if falls else None
+    if off is None:
+        warnings.append("the video ends with the LED still lit: no off edge")
+    return LedEdges(
+        on=on, off=off, off_level=lo, on_level=hi, noise=noise, warnings=tuple(warnings)
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Finding the LED region (streaming, on block means)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FinderConfig:
+    """How :class:`LedFinder` looks for the LED."""
+
+    #: Block size (px) of the search grid; None: max(4, width // 160).
+    block_px: int | None = None
+    #: Frames averaged before / after a candidate step (the LED must stay lit that long).
+    pre_frames: int = 20
+    post_frames: int = 60
+    #: A step must raise the green channel by this many levels ...
+    min_step: float = 12.0
+    #: ... by this many times the larger within-window std (+ 0.5 level floor) ...
+    min_score: float = 8.0
+    #: ... and (at its strongest block) more than red and blue by this fraction of the step.
+    min_greenness: float = 0.2
+    #: The lit region may cover at most this fraction of the frame.
+    max_area_fraction: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.block_px is not None and self.block_px < 1:
+            raise UsageError(f"block_px must be >= 1, got {self.block_px}")
+        if self.pre_frames < 2 or self.post_frames < 2:
+            raise UsageError("pre_frames and post_frames must be >= 2")
+
+
+class LedFinder:
+    """Streaming LED search: feed BGR frames, get an :class:`Roi` once found.
+
+    Each frame is reduced to a grid of block means (uint8 B, G, R; ``cv2.resize`` INTER_AREA),
+    kept until the LED is found so that the trace of the frames already seen can be recovered
+    (the ROI is block-aligned: the mean of its block means is the mean of its pixels, up to
+    the rounding of each block mean to an integer level).
+
+    A candidate at frame k and block b: the mean green level over ``post_frames`` after k
+    exceeds the mean over ``pre_frames`` before k by ``min_step`` and by ``min_score`` times
+    the larger std within either window (an LED is steady; moving hands and texture are not),
+    the step is green (``dG - max(dR, dB) >= min_greenness * dG``: skin and white light are
+    not), and the blocks that step with it (>= half its step, connected) are a small region.
+    """
+
+    def __init__(self, width: int, height: int, config: FinderConfig | None = None) -> None:
+        self.config = config or FinderConfig()
+        self.block = self.config.block_px or max(4, width // 160)
+        self.gw, self.gh = width // self.block, height // self.block
+        if self.gw < 1 or self.gh < 1:
+            raise UsageError(f"frame {width}x{height} is smaller than one search block")
+        self.width, self.height = width, height
+        self._grids: list[np.ndarray] = []
+        self._checked_to = 0
+        self.roi: Roi | None = None
+        self.roi_blocks: tuple[int, int, int, int] | None = None
+        self.step_frame: int | None = None
+        self.best_step = 0.0
+        self.best_where = (0, 0)
+        self.best_frame = -1
+
+    def feed(self, frame_bgr: np.ndarray) -> Roi | None:
+        """Add one (H, W, 3) uint8 BGR frame; returns the ROI once it has been found."""
+        import cv2
+
+        crop = frame_bgr[: self.gh * self.block, : self.gw * self.block]
+        grid = cv2.resize(crop, (self.gw, self.gh), interpolation=cv2.INTER_AREA)
+        return self.feed_grid(grid)
+
+    def feed_grid(self, grid: np.ndarray) -> Roi | None:
+        """Add one frame's (gh, gw, 3) block-mean grid (B, G, R)."""
+        self._grids.append(np.asarray(grid))
+        n = len(self._grids)
+        cfg = self.config
+        if self.roi is None and n >= cfg.pre_frames + cfg.post_frames + 3 and n % 8 == 0:
+            self._check()
+        return self.roi
+
+    def finish(self) -> Roi | None:
+        """Check the last frames too (call at the end of the video)."""
+        if self.roi is None and len(self._grids) >= self.config.pre_frames + 8:
+            self._check(final=True)
+        return self.roi
+
+    def _check(self, final: bool = False) -> None:
+        cfg = self.config
+        n = len(self._grids)
+        P = cfg.pre_frames
+        C = cfg.post_frames if not final else max(4, min(cfg.post_frames, n - P - 3))
+        k_lo = max(self._checked_to, P + 1)
+        k_hi = n - C - 1  # exclusive
+        if k_hi <= k_lo:
+            return
+        first = k_lo - 1 - P
+        slab = np.stack(self._grids[first : k_hi + 1 + C]).astype(np.float32)  # (T, gh, gw, 3)
+        zeros = np.zeros((1, *slab.shape[1:]), np.float64)
+        cs = np.concatenate([zeros, np.cumsum(slab, 0, dtype=np.float64)])
+        g = slab[..., 1].astype(np.float64)
+        cs2 = np.concatenate([zeros[..., 1], np.cumsum(g * g, 0)])
+        ks = np.arange(k_lo, k_hi) - first
+        pre_m = (cs[ks - 1] - cs[ks - 1 - P]) / P  # (K, gh, gw, 3)
+        post_m = (cs[ks + 1 + C] - cs[ks + 1]) / C
+        pre_var = (cs2[ks - 1] - cs2[ks - 1 - P]) / P - pre_m[..., 1] ** 2
+        post_var = (cs2[ks + 1 + C] - cs2[ks + 1]) / C - post_m[..., 1] ** 2
+        sd = np.sqrt(np.maximum(np.maximum(pre_var, post_var), 0.0))
+        d = post_m - pre_m
+        step = d[..., 1]
+        flat = (step >= cfg.min_step) & (step >= cfg.min_score * (sd + 0.5))
+        green = step - np.maximum(d[..., 0], d[..., 2]) >= cfg.min_greenness * step
+        seed_ok = flat & green
+        masked = np.where(green, step, 0.0)
+        i_best = np.unravel_index(int(np.argmax(masked)), masked.shape)
+        if masked[i_best] > self.best_step:
+            self.best_step = float(masked[i_best])
+            self.best_where = (int(i_best[2]) * self.block, int(i_best[1]) * self.block)
+            self.best_frame = int(ks[i_best[0]] + first)
+        self._checked_to = k_hi
+        if not seed_ok.any():
+            return
+        import cv2
+
+        for kk in np.flatnonzero(seed_ok.any(axis=(1, 2))):
+            st = np.where(seed_ok[kk], step[kk], 0.0)
+            by, bx = np.unravel_index(int(np.argmax(st)), st.shape)
+            mask = (flat[kk] & (step[kk] >= 0.5 * st[by, bx])).astype(np.uint8)
+            _, labels = cv2.connectedComponents(mask, connectivity=8)
+            region = labels == labels[by, bx]
+            if region.sum() > cfg.max_area_fraction * region.size + 1:
+                continue  # a lighting change, not an LED
+            ys, xs = np.nonzero(region)
+            y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+            self.roi_blocks = (y0, y1, x0, x1)
+            b = self.block
+            self.roi = Roi(x=x0 * b, y=y0 * b, w=(x1 - x0) * b, h=(y1 - y0) * b)
+            self.step_frame = int(ks[kk] + first)
+            return
+
+    def past_trace(self) -> np.ndarray:
+        """(n,) mean green level of the ROI in every frame fed so far (after it was found)."""
+        if self.roi_blocks is None:
+            raise RuntimeError("no ROI yet")
+        y0, y1, x0, x1 = self.roi_blocks
+        g = np.stack(self._grids)[:, y0:y1, x0:x1, 1].astype(np.float64)
+        return g.mean(axis=(1, 2))
+
+    def release(self) -> None:
+        """Drop the stored grids (after the trace was recovered)."""
+        self._n_seen = len(self._grids)
+        self._grids = []
+
+    def where_text(self) -> str:
+        x, y = self.best_where
+        where = (f"at x={x},y={y} (frame {self.best_frame})" if self.best_frame >= 0 else "")
+        return (
+            f"searched the whole {self.width}x{self.height} frame in {self.block}px blocks over "
+            f"{len(self._grids)} frames for a steady green step; the strongest was "
+            f"{self.best_step:.1f} levels {where}".rstrip()
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading the video
+
+
+@dataclass(frozen=True, kw_only=True)
+class VideoScan:
+    """What one sequential pass over the video gives."""
+
+    #: (F,) exposure start of each frame on the video clock (s), from CAP_PROP_POS_MSEC.
+    t_video_s: np.ndarray
+    #: (F,) mean green level of the LED region.
+    brightness: np.ndarray
+    roi: Roi
+    #: True when the region was found automatically.
+    auto_roi: bool
+    fps: float
+    width: int
+    height: int
+    n_frames: int
+    #: Frame index where the search locked on (auto only).
+    found_at_frame: int | None = None
+    #: CPU seconds spent on decoding vs on LED work (for the benchmark).
+    decode_s: float = 0.0
+    led_s: float = 0.0
+
+
+def open_video(path: str | Path):  # -> cv2.VideoCapture
+    """Open a video with OpenCV or raise :class:`FormatError`."""
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"video {str(p)!r} does not exist")
+    cap = cv2.VideoCapture(str(p))
+    if not cap.isOpened():
+        raise FormatError(f"cannot read video {str(p)!r}: not a video OpenCV/FFmpeg can decode")
+    return cap
+
+
+def scan_video(
+    path: str | Path,
+    *,
+    roi: Roi | None = None,
+    finder: FinderConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> VideoScan:
+    """Read the whole video once: frame times and the LED region's green brightness.
+
+    Without ``roi`` the LED is searched for (:class:`LedFinder`); raises :class:`SyncError`
+    saying where it looked when nothing steps up like an LED.
+    """
+    import time
+
+    import cv2
+
+    cap = open_video(path)
+    try:
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+        total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if roi is not None:
+            roi.check_inside(width, height)
+        lf = None if roi is not None else LedFinder(width, height, finder)
+        times: list[float] = []
+        trace: list[float] = []
+        decode_s = led_s = 0.0
+        n = 0
+        while True:
+            c0 = time.process_time()
+            ok, frame = cap.read()
+            c1 = time.process_time()
+            decode_s += c1 - c0
+            if not ok:
+                break
+            times.append(cap.get(cv2.CAP_PROP_POS_MSEC) * 1e-3)
+            if roi is not None:
+                trace.append(float(frame[roi.y : roi.y + roi.h, roi.x : roi.x + roi.w, 1].mean()))
+            else:
+                assert lf is not None
+                lf.feed(frame)
+                if lf.roi is not None:
+                    roi = lf.roi
+                    trace = list(lf.past_trace())
+                    lf.release()
+            led_s += time.process_time() - c1
+            n += 1
+            if progress is not None and n % 30 == 0:
+                progress(n, total)
+        if progress is not None:
+            progress(n, total)
+    finally:
+        cap.release()
+    if n == 0:
+        raise FormatError(f"video {str(path)!r} has no decodable frames")
+    found_at = None
+    if lf is not None:
+        if roi is None and lf.finish() is not None:
+            roi = lf.roi
+            trace = list(lf.past_trace())
+        if roi is None:
+            raise SyncError(f"no LED found in {str(path)!r}: {lf.where_text()}; {ROI_HINT}")
+        found_at = lf.step_frame
+    t = np.asarray(times)
+    if np.any(np.diff(t) <= 0):
+        raise FormatError(f"video {str(path)!r} has non-increasing frame times")
+    assert roi is not None
+    return VideoScan(
+        t_video_s=t,
+        brightness=np.asarray(trace, dtype=np.float64),
+        roi=roi,
+        auto_roi=lf is not None,
+        fps=fps,
+        width=width,
+        height=height,
+        n_frames=n,
+        found_at_frame=found_at,
+        decode_s=decode_s,
+        led_s=led_s,
+    )
