@@ -1,9 +1,229 @@
-"""`rig` subcommands: record (filled in by its issue)."""
+"""`rig record` (stream the rig into a crash-safe HDF5 recording) and `rig inspect`.
+
+Library code: rig/recorder.py (the loop), dataset/recording.py (the file format).
+"""
 
 from __future__ import annotations
 
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
 import typer
+from rich.console import Group
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
+
+from dataset.errors import UsageError
+from rig.cli._common import err, err_console, print_json
+
+_SPARK = "▁▂▃▄▅▆▇█"
+#: full scale of the bars: 10-bit ADC codes, or newtons with a calibration
+_FULL_COUNTS = 1023
+_FULL_N = 20.0
+
+
+def sparkline(values: np.ndarray, *, width: int = 32, lo: float = 0.0, hi: float = 1023.0) -> str:
+    """A one-line sparkline of the last ``width`` values scaled from ``lo`` to ``hi``."""
+    v = np.asarray(values, dtype=float)[-width:]
+    if v.size == 0:
+        return ""
+    span = hi - lo if hi > lo else 1.0
+    idx = np.clip(((v - lo) / span * (len(_SPARK) - 1)).round(), 0, len(_SPARK) - 1)
+    return "".join(_SPARK[int(i)] for i in idx)
+
+
+def bar(fraction: float, *, width: int = 20) -> str:
+    """A horizontal bar ``width`` characters wide, ``fraction`` in [0, 1] filled."""
+    f = min(max(float(fraction), 0.0), 1.0)
+    n = round(f * width)
+    return "█" * n + "·" * (width - n)
+
+
+def render_status(status: Any, output: str) -> Group:
+    """The live view of one :class:`rig.recorder.RecordStatus`."""
+    el = status.elapsed_s
+    head = Text()
+    head.append("● REC ", style="bold red")
+    head.append(f"{output}  ")
+    head.append(f"elapsed {int(el // 60):02d}:{el % 60:04.1f}")
+    head.append(f"  (MCU {status.mcu_elapsed_s:.1f} s")
+    head.append(f" of {status.duration_s:g} s)" if status.duration_s else ")")
+    if status.led is None:
+        head.append("   LED -")
+    elif status.led:
+        head.append("   LED ", style="")
+        head.append("● on", style="bold green")
+    else:
+        head.append("   LED ○ off")
+    health = Text(
+        f"samples {status.n_samples}   rate {status.rate_hz:7.1f} Hz   "
+        f"gaps {status.gaps} ({status.samples_missing} missing)   "
+        f"CRC errors {status.crc_errors}   junk {status.junk_bytes} B   "
+        f"overflows {status.overflows}   stalls {status.stalls}"
+        + (f"   camera {status.camera_frames} frames" if status.camera_frames else "")
+    )
+    table = Table.grid(padding=(0, 2))
+    for _ in range(4):
+        table.add_column()
+    hist = status.history_adc
+    for i, name in enumerate(("left (A0)", "right (A1)")):
+        if status.last_adc is None:
+            table.add_row(name, "-", "", "")
+            continue
+        counts = status.last_adc[i]
+        if status.force_N is not None:
+            value = f"{status.force_N[i]:6.2f} N ({counts:4d})"
+            frac = status.force_N[i] / _FULL_N
+        else:
+            value = f"{counts:4d} counts"
+            frac = counts / _FULL_COUNTS
+        table.add_row(name, value, bar(frac), sparkline(hist[:, i]) if hist.size else "")
+    parts: list[Any] = [head, health, table]
+    if status.stalled:
+        parts.append(Text(f"STALLED: no sample for {status.stall_s:.1f} s", style="bold yellow"))
+    return Group(*parts)
+
+
+def _parse_camera(value: str) -> int | None:
+    v = value.strip().lower()
+    if v in ("", "none", "off"):
+        return None
+    try:
+        index = int(v)
+    except ValueError:
+        raise UsageError(
+            f"--camera must be a camera index (0, 1, ...) or 'none', got {value!r}"
+        ) from None
+    if index < 0:
+        raise UsageError(f"--camera must be >= 0 or 'none', got {value!r}")
+    return index
+
+
+def record_cmd(
+    port: str = typer.Option(..., "--port", "-p", help="Serial port or URL of the rig (pty too)."),
+    output: Path = typer.Option(..., "--output", "-o", help="Recording to write (.h5)."),
+    duration: float | None = typer.Option(
+        None, "--duration", "-d", help="Stop after this many seconds (MCU clock). Default: Ctrl-C."
+    ),
+    led_ms: int = typer.Option(100_000, "--led-ms", help="LED on-time from the first sample, ms."),
+    rate: int = typer.Option(100, "--rate", help="Sample rate, 10..1000 Hz."),
+    subject: str = typer.Option("", "--subject", help="Subject id, stored in the file."),
+    notes: str = typer.Option("", "--notes", help="Free-text notes, stored in the file."),
+    camera: str = typer.Option(
+        "none", "--camera", help="Webcam index to capture beside the recording, or 'none'."
+    ),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing output file."),
+    calibration: Path | None = typer.Option(
+        None, "--calibration", help="Calibration JSON: show the live force in newtons."
+    ),
+    max_samples: int | None = typer.Option(
+        None, "--max-samples", help="Stop after this many samples.", hidden=True
+    ),
+) -> None:
+    """Record the rig's two FSR channels to a crash-safe HDF5 file until Ctrl-C or --duration.
+
+    Example: rig record --port /dev/ttyACM0 -o s01.h5 --subject s01 --duration 120
+    """
+    from rig.recorder import RecordConfig, record
+
+    config = RecordConfig(
+        port=port,
+        output=output,
+        duration_s=duration,
+        max_samples=max_samples,
+        rate_hz=rate,
+        led_ms=led_ms,
+        subject=subject,
+        notes=notes,
+        camera=_parse_camera(camera),
+        force=force,
+        calibration=calibration,
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        if stop.is_set():  # a second Ctrl-C: stop harder (the file is still closed in finally)
+            raise KeyboardInterrupt
+        stop.set()
+
+    in_main = threading.current_thread() is threading.main_thread()
+    old: dict[int, Any] = {}
+    if in_main:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+    live = Live(console=err_console, refresh_per_second=4, transient=False, auto_refresh=False)
+    def on_status(status: Any) -> None:
+        for m in status.messages:
+            live.console.print(m, markup=False, highlight=False)
+        live.update(render_status(status, output.name), refresh=True)
+
+    try:
+        with live:
+            result = record(config, stop=stop, on_status=on_status)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    err(
+        f"{result.n_samples} samples ({result.duration_s:.2f} s MCU time) written to "
+        f"{result.path}: {result.gaps} gaps ({result.samples_missing} missing), "
+        f"{result.crc_errors} CRC errors, {result.stalls} stalls; ended by {result.end_reason}"
+    )
+    if result.video_path is not None:
+        err(f"{result.camera_frames} camera frames in {result.video_path}")
+    if not result.ok:
+        err(f"error: {result.message}")
+        raise typer.Exit(1)
+
+
+def inspect_cmd(
+    path: Path = typer.Argument(..., help="A recording (.h5) made by `rig record`."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Summarise a recording: duration, samples, rate, gaps, errors, LED edges, schema version.
+
+    Example: rig inspect s01.h5 --json
+    """
+    from dataset.recording import Recording
+
+    s = Recording.open(path).summary()
+    if as_json:
+        print_json(s)
+        return
+    lines = [
+        f"file            {s['path']}",
+        f"schema          {s['schema']} v{s['schema_version']}"
+        + ("" if s["complete"] else f"  (NOT closed cleanly: {s['recovered_note']})"),
+        f"subject         {s['subject'] or '-'}   start {s['start_utc'] or '-'}",
+        f"firmware        {s['firmware_version'] or '-'}",
+        f"duration        {s['duration_s']:.3f} s (MCU clock), {s['host_duration_s']:.3f} s host",
+        f"samples         {s['samples']}",
+        f"rate            {_fmt(s['rate_hz_measured'])} Hz measured, "
+        f"{_fmt(s['rate_hz_nominal'])} Hz nominal",
+        f"gaps            {s['gaps']} ({s['samples_missing']} samples missing)",
+        f"errors          {s['crc_errors']} CRC, {s['junk_bytes']} junk bytes, "
+        f"{s['overflows']} overflows, {s['stalls']} stalls",
+        f"LED on          {_fmt(s['led_on_s'])} s (t_mcu_us {_fmt(s['led_on_mcu_us'])})",
+        f"LED off         {_fmt(s['led_off_s'])} s (t_mcu_us {_fmt(s['led_off_mcu_us'])})",
+        f"ended by        {s['end_reason'] or '-'}",
+    ]
+    if s["camera_frames"] is not None:
+        lines.append(f"camera frames   {s['camera_frames']}")
+    typer.echo("\n".join(lines))
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the `rig` app."""
+    app.command("record")(record_cmd)
+    app.command("inspect")(inspect_cmd)
