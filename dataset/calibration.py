@@ -828,27 +828,38 @@ def align_reference(
 
     xc = correlate(b, a, mode="full", method="fft")
     lags = correlation_lags(b.size, a.size, mode="full")
-    # Normalise by overlap so partial overlaps are not favoured or penalised.
+    # Unnormalised correlation of mean-free signals: largest where the shapes match over the
+    # longest overlap (a short overlap that happens to match cannot win).
     overlap = np.minimum(b.size, a.size + lags) - np.maximum(0, lags)
-    overlap = np.maximum(overlap, 1)
-    nc = xc / overlap
-    min_overlap = 0.3 * min(a.size, b.size)
-    ok = overlap >= min_overlap
+    ok = overlap >= 0.3 * min(a.size, b.size)
     lag_t = lags * dt_s + (gr[0] - gf[0])
     if max_lag_s is not None:
         ok &= np.abs(lag_t) <= max_lag_s
     if not ok.any():
         raise CalibrationError("reference and FSR traces do not overlap in time enough to align")
-    nc_ok = np.where(ok, nc, -np.inf)
-    k = int(np.argmax(nc_ok))
-    lag = float(lag_t[k])
-    if 0 < k < nc.size - 1 and ok[k - 1] and ok[k + 1]:
-        y0, y1, y2 = nc[k - 1], nc[k], nc[k + 1]
+    k = int(np.argmax(np.where(ok, xc, -np.inf)))
+    coarse = float(lag_t[k])
+
+    # Refine: Pearson correlation over the overlap, on a fine grid of lags around the peak.
+    def pearson(lag: float) -> float:
+        tq = gf + lag
+        inside = (tq >= tr[0]) & (tq <= tr[-1])
+        if inside.sum() < 10:
+            return -1.0
+        r = np.corrcoef(a[inside], np.interp(tq[inside], tr, fr))[0, 1]
+        return float(r) if np.isfinite(r) else -1.0
+
+    fine = coarse + np.linspace(-3 * dt_s, 3 * dt_s, 61)
+    rs = np.array([pearson(v) for v in fine])
+    j = int(np.argmax(rs))
+    lag = float(fine[j])
+    if 0 < j < rs.size - 1:
+        y0, y1, y2 = rs[j - 1], rs[j], rs[j + 1]
         den = y0 - 2 * y1 + y2
         if den < 0:
-            lag += float(0.5 * (y0 - y2) / den) * dt_s
-    peak = float(nc[k])
-    if peak < 0.5:
+            lag += float(0.5 * (y0 - y2) / den) * float(fine[1] - fine[0])
+    peak = pearson(lag)
+    if not np.isfinite(peak) or peak < 0.5:
         raise CalibrationError(
             f"the reference force does not match the FSR reading (best correlation {peak:.2f}); "
             "check that the load cell was under the same sensor and the CSV is t_s,force_N"
@@ -898,8 +909,8 @@ def reference_points(
     levels = np.linspace(lo, hi, n_levels)
     half = 0.5 * (levels[1] - levels[0]) if n_levels > 1 else 0.5
     pts: list[LoadPoint] = []
-    # Zero-load points from the unloaded part, if there is one.
-    rest = f < 0.02 * float(np.max(f))
+    # A zero-load point from the unloaded part (reference below 0.05 N), if there is one.
+    rest = f < 0.05
     if rest.sum() >= min_samples:
         pts.append(LoadPoint(load_N=0.0, direction="up", counts_mean=float(np.mean(c[rest])),
                              counts_std=float(np.std(c[rest])), n_samples=int(rest.sum())))
