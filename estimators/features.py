@@ -1,0 +1,391 @@
+"""Streaming per-frame feature extraction and its per-episode cache.
+
+``FrameFeaturizer.push(frame)`` turns one frame into *fine* per-frame statistics (exact HSV
+value counts of the fingertip skin, a fine 2-D flow histogram; see spatial.py and temporal.py)
+plus the frame's geometry. Nothing that depends on the training data (histogram limits) is
+applied here, so the cache is valid for every split; limits are learned later from the
+training rows only and applied by ``spatial_features`` / ``temporal_features``.
+
+``extract_episode(episode, params)`` streams the episode's video (decoded in a thread, bounded
+queue) through the featurizer and writes rows to the cache in blocks: memory stays constant
+whatever the video length (the frames are never held; only the fine rows, ~5 kB per frame,
+sit in the cache file until they are read back).
+
+Cache: one HDF5 file *next to the episode*, ``<episode stem>.features-<key>.h5``, schema
+``gripforce.features`` v1, where ``key`` is a hash of the feature parameters and the feature
+code version. It is reused only if its parameters, the episode's ``video_sha256`` and frame
+count match and it was completed (``complete`` attribute, set last; files are written under a
+temporary name and renamed, so a crash never leaves a half cache that looks complete).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dataset.errors import FormatError, UsageError
+from estimators.preprocess import Preprocessor, PreprocessParams
+from estimators.spatial import N_FINE_TOTAL, SpatialParams, spatial_fine
+from estimators.temporal import TemporalFineExtractor, TemporalParams
+
+FEATURE_CODE_VERSION = 1
+CACHE_SCHEMA = "gripforce.features"
+CACHE_SCHEMA_VERSION = 1
+_BLOCK = 256
+
+#: failure codes per frame (``reason`` column)
+REASONS = {
+    0: "ok",
+    1: "marker not found",
+    2: "no hand skin near the marker",
+    3: "markers 1 and 2 too close",
+    9: "other",
+}
+
+
+def _reason_code(text: str) -> int:
+    for k, v in REASONS.items():
+        if v == text:
+            return k
+    return 9
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeatureParams:
+    """All parameters that change the cached per-frame statistics."""
+
+    preprocess: PreprocessParams = field(default_factory=PreprocessParams)
+    spatial: SpatialParams = field(default_factory=SpatialParams)
+    temporal: TemporalParams = field(default_factory=TemporalParams)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "code_version": FEATURE_CODE_VERSION,
+            "preprocess": self.preprocess.to_dict(),
+            "spatial": self.spatial.to_dict(),
+            "temporal": self.temporal.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FeatureParams:
+        def conv(klass: type, sub: dict[str, Any]) -> Any:
+            fields = klass.__dataclass_fields__
+            kw = {
+                k: (tuple(v) if isinstance(v, list) else v) for k, v in sub.items() if k in fields
+            }
+            return klass(**kw)
+
+        return cls(
+            preprocess=conv(PreprocessParams, d.get("preprocess", {})),
+            spatial=conv(SpatialParams, d.get("spatial", {})),
+            temporal=conv(TemporalParams, d.get("temporal", {})),
+        )
+
+    def key(self) -> str:
+        """16 hex digits identifying these parameters (and the feature code version)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class RawFeatures:
+    """Per-frame fine statistics of one video (F frames).
+
+    ``spatial_fine`` (F, 692) H/S/V value counts; ``temporal_fine`` (F, n_fine) fine flow
+    histograms; ``ok_spatial`` / ``ok_temporal`` (F,) bool (False: failed, the rows are zero);
+    ``geometry`` (F, 6) float: m1 x, m1 y, m2 x, m2 y (px), scale (px), angle (rad), NaN
+    where preprocessing failed; ``reason`` (F,) uint8 failure code (see ``REASONS``).
+    """
+
+    spatial_fine: np.ndarray
+    temporal_fine: np.ndarray
+    ok_spatial: np.ndarray
+    ok_temporal: np.ndarray
+    geometry: np.ndarray
+    reason: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.ok_spatial.shape[0])
+
+
+class FrameFeaturizer:
+    """One frame in, one row of fine statistics out (stateful: flow needs the previous frame)."""
+
+    def __init__(self, params: FeatureParams) -> None:
+        self.params = params
+        self.pre = Preprocessor(params.preprocess)
+        self.tex = TemporalFineExtractor(params.temporal)
+        self.n_fine_t = params.temporal.n_fine
+
+    def push(
+        self, frame_bgr: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, bool, bool, np.ndarray, int]:
+        g = self.pre.process(frame_bgr)
+        geom = np.full(6, np.nan)
+        sp = np.zeros(N_FINE_TOTAL, np.int64)
+        ok_s = False
+        if g.ok:
+            geom[:] = (*g.m1_px, *g.m2_px, g.scale_px, g.angle_rad)
+            sp = spatial_fine(frame_bgr, g, self.params.spatial)
+            ok_s = bool(sp[:180].sum() > 0)
+        tf = self.tex.push(frame_bgr, g)
+        ok_t = tf is not None and bool(tf.sum() > 0)
+        if tf is None:
+            tf = np.zeros(self.n_fine_t, np.int64)
+        return sp, tf, ok_s, ok_t, geom, (0 if g.ok else _reason_code(g.reason))
+
+
+def threaded(frames: Iterable[np.ndarray], maxsize: int = 8) -> Iterator[np.ndarray]:
+    """Decode ahead in a thread (OpenCV releases the GIL while decoding); bounded queue."""
+    q: queue.Queue = queue.Queue(maxsize=maxsize)
+    stop = threading.Event()
+    done = object()
+
+    def work() -> None:
+        try:
+            for f in frames:
+                while not stop.is_set():
+                    try:
+                        q.put(f, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(done)
+        except BaseException as exc:  # re-raised in the consumer
+            q.put(exc)
+
+    t = threading.Thread(target=work, daemon=True, name="gripforce-decode")
+    t.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while t.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                t.join(timeout=0.05)
+
+
+class _Sink:
+    """Collect rows in blocks, in memory or into an HDF5 file (constant memory)."""
+
+    def __init__(self, n_fine_t: int, h5: Any | None) -> None:
+        self.h5 = h5
+        self.n_fine_t = n_fine_t
+        self.rows: list[tuple] = []
+        self.parts: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("sf", "tf", "oks", "okt", "geom", "reason")
+        }
+        self.n = 0
+        if h5 is not None:
+            opts = {"chunks": True, "compression": "gzip", "compression_opts": 1}
+            h5.create_dataset(
+                "spatial_fine", (0, N_FINE_TOTAL), np.uint32, maxshape=(None, N_FINE_TOTAL), **opts
+            )
+            h5.create_dataset(
+                "temporal_fine", (0, n_fine_t), np.uint32, maxshape=(None, n_fine_t), **opts
+            )
+            h5.create_dataset("ok_spatial", (0,), bool, maxshape=(None,), chunks=True)
+            h5.create_dataset("ok_temporal", (0,), bool, maxshape=(None,), chunks=True)
+            h5.create_dataset("geometry", (0, 6), np.float64, maxshape=(None, 6), chunks=True)
+            h5.create_dataset("reason", (0,), np.uint8, maxshape=(None,), chunks=True)
+
+    def add(self, row: tuple) -> None:
+        self.rows.append(row)
+        if len(self.rows) >= _BLOCK:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.rows:
+            return
+        sf = np.array([r[0] for r in self.rows], np.uint32)
+        tf = np.array([r[1] for r in self.rows], np.uint32)
+        oks = np.array([r[2] for r in self.rows], bool)
+        okt = np.array([r[3] for r in self.rows], bool)
+        geom = np.array([r[4] for r in self.rows], np.float64)
+        reason = np.array([r[5] for r in self.rows], np.uint8)
+        k = len(self.rows)
+        if self.h5 is None:
+            for name, arr in zip(self.parts, (sf, tf, oks, okt, geom, reason), strict=True):
+                self.parts[name].append(arr)
+        else:
+            for name, arr in (
+                ("spatial_fine", sf),
+                ("temporal_fine", tf),
+                ("ok_spatial", oks),
+                ("ok_temporal", okt),
+                ("geometry", geom),
+                ("reason", reason),
+            ):
+                ds = self.h5[name]
+                ds.resize(self.n + k, axis=0)
+                ds[self.n : self.n + k] = arr
+        self.n += k
+        self.rows = []
+
+    def result(self) -> RawFeatures:
+        self.flush()
+        if self.h5 is not None:
+            return _read(self.h5)
+        cat = {k: (np.concatenate(v) if v else None) for k, v in self.parts.items()}
+        if cat["sf"] is None:
+            return RawFeatures(
+                np.zeros((0, N_FINE_TOTAL), np.uint32),
+                np.zeros((0, self.n_fine_t), np.uint32),
+                np.zeros(0, bool),
+                np.zeros(0, bool),
+                np.zeros((0, 6)),
+                np.zeros(0, np.uint8),
+            )
+        return RawFeatures(cat["sf"], cat["tf"], cat["oks"], cat["okt"], cat["geom"], cat["reason"])
+
+
+def _read(h5: Any) -> RawFeatures:
+    return RawFeatures(
+        np.asarray(h5["spatial_fine"][()]),
+        np.asarray(h5["temporal_fine"][()]),
+        np.asarray(h5["ok_spatial"][()]),
+        np.asarray(h5["ok_temporal"][()]),
+        np.asarray(h5["geometry"][()]),
+        np.asarray(h5["reason"][()]),
+    )
+
+
+def extract_frames(
+    frames: Iterable[np.ndarray],
+    params: FeatureParams,
+    *,
+    n_frames: int | None = None,
+    progress: Callable[[int, int | None], None] | None = None,
+    h5: Any | None = None,
+    decode_thread: bool = True,
+) -> RawFeatures:
+    """Fine statistics of every frame of ``frames`` (BGR uint8), in order.
+
+    With ``h5`` (an open, writable h5py group) rows go there in blocks and are read back at
+    the end; otherwise they are kept in memory (small clips, tests).
+    """
+    fz = FrameFeaturizer(params)
+    sink = _Sink(params.temporal.n_fine, h5)
+    it = threaded(frames) if decode_thread else iter(frames)
+    for i, frame in enumerate(it):
+        sink.add(fz.push(frame))
+        if progress is not None and (i % 16 == 0):
+            progress(i + 1, n_frames)
+    res = sink.result()
+    if progress is not None:
+        progress(len(res), n_frames)
+    return res
+
+
+def cache_path(episode_path: str | os.PathLike[str], params: FeatureParams) -> Path:
+    """Where the feature cache of an episode lives: next to it, keyed by the parameters."""
+    p = Path(episode_path)
+    return p.with_name(f"{p.stem}.features-{params.key()}.h5")
+
+
+def _cache_ok(path: Path, params: FeatureParams, video_sha256: str, n_frames: int) -> bool:
+    import h5py
+
+    if not path.is_file():
+        return False
+    try:
+        with h5py.File(path, "r") as fh:
+            a = fh.attrs
+            return (
+                a.get("schema") == CACHE_SCHEMA
+                and int(a.get("schema_version", -1)) == CACHE_SCHEMA_VERSION
+                and bool(a.get("complete", False))
+                and a.get("key") == params.key()
+                and a.get("video_sha256") == video_sha256
+                and int(a.get("n_frames", -1)) == n_frames
+            )
+    except OSError:
+        return False
+
+
+def extract_episode(
+    episode: Any,
+    params: FeatureParams,
+    *,
+    cache: bool = True,
+    progress: Callable[[int, int | None], None] | None = None,
+) -> RawFeatures:
+    """Fine statistics of every frame of a ``dataset.episode.Episode``, cached next to it."""
+    import h5py
+
+    n = len(episode)
+    path = cache_path(episode.path, params)
+    if cache and _cache_ok(path, params, episode.video_sha256, n):
+        with h5py.File(path, "r") as fh:
+            res = _read(fh)
+        if progress is not None:
+            progress(n, n)
+        return res
+    frames = (f for _, f in episode.iter_frames())
+    if not cache:
+        res = extract_frames(frames, params, n_frames=n, progress=progress)
+    else:
+        tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+        if tmp.exists():
+            tmp.unlink()
+        try:
+            with h5py.File(tmp, "w-") as fh:
+                fh.attrs["schema"] = CACHE_SCHEMA
+                fh.attrs["schema_version"] = CACHE_SCHEMA_VERSION
+                fh.attrs["key"] = params.key()
+                fh.attrs["params_json"] = json.dumps(params.to_dict(), sort_keys=True)
+                fh.attrs["video_sha256"] = episode.video_sha256
+                fh.attrs["episode_content_sha256"] = episode.content_sha256
+                fh.attrs["complete"] = False
+                res = extract_frames(frames, params, n_frames=n, progress=progress, h5=fh)
+                fh.attrs["n_frames"] = len(res)
+                fh.attrs["complete"] = True
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+    if len(res) != n:
+        raise FormatError(f"{episode.path}: video gave {len(res)} frames, episode has {n}")
+    return res
+
+
+def read_video_frames(path: str | os.PathLike[str]) -> tuple[Iterator[np.ndarray], float, int]:
+    """Frames of a video file in order, its frame rate and (approximate) frame count."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise UsageError(f"cannot open video {str(path)!r} (missing, or not a video?)")
+    fps = float(cap.get(cv2.CAP_PROP_FPS)) or 60000 / 1001
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+
+    def gen() -> Iterator[np.ndarray]:
+        try:
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    return
+                yield frame
+        finally:
+            cap.release()
+
+    return gen(), fps, n

@@ -1,0 +1,205 @@
+"""Per-stream regressors with honest model selection (the auto-sklearn replacement).
+
+``StreamModel(...).fit(X, y, blocks)``:
+
+1. Time-blocked cross-validation *inside the training rows only*: the rows of every training
+   run (``blocks``: a block id per row, e.g. "episode 0, training range 1") are cut into
+   ``n_folds`` contiguous folds by time; each fold is predicted by models fitted on the other
+   folds with ``guard`` rows on both sides of the held-out fold removed from their training
+   set (neighbouring frames are near-duplicates, so random K-fold would be a leak).
+2. Several model families are scored by their out-of-fold (OOF) MSE: ridge regression on
+   standardised features, k-nearest neighbours, extra trees, histogram gradient boosting.
+3. Ensemble selection (Caruana et al. 2004, what auto-sklearn builds its ensembles with):
+   greedy forward selection with replacement over the candidates' OOF predictions, minimising
+   the OOF MSE; the weights are how often each candidate was picked. This contains "the best
+   single model" as a special case.
+4. The selected candidates are refitted on all training rows; ``predict`` is the weighted
+   average. ``oof_`` keeps the ensemble's OOF predictions (used to fit the Kalman filter's
+   covariances without training-set optimism). ``summary()`` goes into the model manifest.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin, clone
+from sklearn.ensemble import ExtraTreesRegressor, HistGradientBoostingRegressor
+from sklearn.linear_model import RidgeCV
+from sklearn.neighbors import KNeighborsRegressor
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from sklearn.utils.validation import check_is_fitted
+
+from dataset.errors import UsageError
+
+
+def candidate_models(random_state: int = 0, n_jobs: int = 2) -> dict[str, BaseEstimator]:
+    """The model families searched by default (name -> unfitted estimator)."""
+    return {
+        "ridge": make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 4, 15))),
+        "knn": make_pipeline(
+            StandardScaler(), KNeighborsRegressor(n_neighbors=15, weights="distance")
+        ),
+        "extra_trees": ExtraTreesRegressor(
+            n_estimators=100,
+            min_samples_leaf=3,
+            max_features=0.33,
+            n_jobs=n_jobs,
+            random_state=random_state,
+        ),
+        "hist_gb": HistGradientBoostingRegressor(
+            max_iter=150,
+            learning_rate=0.1,
+            max_leaf_nodes=15,
+            l2_regularization=1.0,
+            random_state=random_state,
+        ),
+    }
+
+
+def time_blocked_folds(
+    blocks: np.ndarray, n_folds: int, guard: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(train_idx, test_idx) pairs: each block is cut in ``n_folds`` contiguous pieces.
+
+    Fold ``k`` holds out piece ``k`` of every block; its training rows exclude the held-out
+    rows and ``guard`` rows either side of each held-out piece within the same block.
+    Rows of one block must be contiguous and in time order.
+    """
+    blocks = np.asarray(blocks)
+    n = blocks.shape[0]
+    if n_folds < 2:
+        raise UsageError(f"need at least 2 CV folds, got {n_folds}")
+    fold = np.full(n, -1)
+    excl = [np.zeros(n, bool) for _ in range(n_folds)]
+    for b in np.unique(blocks):
+        idx = np.flatnonzero(blocks == b)
+        if np.any(np.diff(idx) != 1):
+            raise UsageError("rows of a CV block must be contiguous")
+        cuts = np.linspace(0, idx.size, n_folds + 1).round().astype(int)
+        for k in range(n_folds):
+            a, e = idx[0] + cuts[k], idx[0] + cuts[k + 1]
+            fold[a:e] = k
+            lo, hi = max(idx[0], a - guard), min(idx[-1] + 1, e + guard)
+            excl[k][lo:hi] = True
+    out = []
+    for k in range(n_folds):
+        test = np.flatnonzero(fold == k)
+        train = np.flatnonzero(~excl[k])
+        if test.size and train.size:
+            out.append((train, test))
+    if len(out) < 2:
+        raise UsageError("too few training rows for time-blocked cross-validation")
+    return out
+
+
+def ensemble_selection(
+    oof: dict[str, np.ndarray], y: np.ndarray, n_rounds: int = 25
+) -> dict[str, float]:
+    """Greedy ensemble selection with replacement; returns name -> weight (sums to 1)."""
+    names = list(oof)
+    P = np.column_stack([oof[n] for n in names])
+    counts = np.zeros(len(names))
+    current = np.zeros_like(y, dtype=float)
+    for r in range(n_rounds):
+        trial = (current[:, None] * r + P) / (r + 1)
+        mse = np.mean((trial - y[:, None]) ** 2, axis=0)
+        j = int(np.argmin(mse))
+        counts[j] += 1
+        current = trial[:, j]
+    w = counts / counts.sum()
+    return {n: float(v) for n, v in zip(names, w, strict=True) if v > 0}
+
+
+class StreamModel(RegressorMixin, BaseEstimator):
+    """Model selection + ensemble for one stream (see the module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        candidates: tuple[str, ...] = ("ridge", "knn", "extra_trees", "hist_gb"),
+        n_folds: int = 5,
+        guard: int = 60,
+        n_rounds: int = 25,
+        random_state: int = 0,
+        n_jobs: int = 2,
+    ) -> None:
+        self.candidates = candidates
+        self.n_folds = n_folds
+        self.guard = guard
+        self.n_rounds = n_rounds
+        self.random_state = random_state
+        self.n_jobs = n_jobs
+
+    def fit(
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        blocks: np.ndarray | None = None,
+        *,
+        on_progress: Callable[[str], None] | None = None,
+    ) -> StreamModel:
+        X = np.asarray(X, float)
+        y = np.asarray(y, float)
+        if X.ndim != 2 or y.shape != (X.shape[0],):
+            raise UsageError(f"X must be (n, d) and y (n,), got {X.shape} and {y.shape}")
+        if not (np.isfinite(X).all() and np.isfinite(y).all()):
+            raise UsageError("training rows must be finite (drop failed frames first)")
+        if blocks is None:
+            blocks = np.zeros(X.shape[0], int)
+        pool = candidate_models(self.random_state, self.n_jobs)
+        unknown = [c for c in self.candidates if c not in pool]
+        if unknown:
+            raise UsageError(f"unknown model families {unknown}; choose from {sorted(pool)}")
+        folds = time_blocked_folds(np.asarray(blocks), self.n_folds, self.guard)
+        covered = np.zeros(X.shape[0], bool)
+        for _, te in folds:
+            covered[te] = True
+        oof: dict[str, np.ndarray] = {}
+        cv_mse: dict[str, float] = {}
+        for name in self.candidates:
+            if on_progress:
+                on_progress(f"cv {name}")
+            pred = np.full(X.shape[0], np.nan)
+            for tr, te in folds:
+                m = clone(pool[name]).fit(X[tr], y[tr])
+                pred[te] = m.predict(X[te])
+            oof[name] = pred[covered]
+            cv_mse[name] = float(np.mean((pred[covered] - y[covered]) ** 2))
+        self.weights_ = ensemble_selection(oof, y[covered], self.n_rounds)
+        self.cv_mse_ = cv_mse
+        ens = sum(w * oof[n] for n, w in self.weights_.items())
+        self.cv_mse_["ensemble"] = float(np.mean((ens - y[covered]) ** 2))
+        self.oof_ = np.full(X.shape[0], np.nan)
+        self.oof_[covered] = ens
+        self.estimators_ = {}
+        for name in self.weights_:
+            if on_progress:
+                on_progress(f"fit {name}")
+            self.estimators_[name] = clone(pool[name]).fit(X, y)
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Predict (n,) from (n, d); rows with a non-finite feature give NaN (failed)."""
+        check_is_fitted(self, "estimators_")
+        X = np.asarray(X, float)
+        out = np.full(X.shape[0], np.nan)
+        ok = np.isfinite(X).all(axis=1)
+        if ok.any():
+            out[ok] = sum(w * self.estimators_[n].predict(X[ok]) for n, w in self.weights_.items())
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """What was chosen and why (for the manifest)."""
+        check_is_fitted(self, "estimators_")
+        return {
+            "candidates": list(self.candidates),
+            "n_folds": self.n_folds,
+            "guard_rows": self.guard,
+            "cv_mse": self.cv_mse_,
+            "ensemble_weights": self.weights_,
+            "chosen": max(self.weights_, key=self.weights_.get),
+        }

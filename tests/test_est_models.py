@@ -1,0 +1,65 @@
+"""Model selection: time-blocked folds with guards, ensemble selection, the stream model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dataset.errors import UsageError
+from estimators.models import StreamModel, ensemble_selection, time_blocked_folds
+
+
+def test_time_blocked_folds_are_contiguous_and_guarded() -> None:
+    blocks = np.repeat([0, 1], [300, 200])
+    folds = time_blocked_folds(blocks, 5, guard=10)
+    assert len(folds) == 5
+    seen = np.concatenate([te for _, te in folds])
+    assert np.array_equal(np.sort(seen), np.arange(500))  # every row held out exactly once
+    for tr, te in folds:
+        assert not np.intersect1d(tr, te).size
+        for b in (0, 1):
+            t_b = te[blocks[te] == b]
+            assert np.all(np.diff(t_b) == 1)  # one contiguous piece per block
+            tr_b = tr[blocks[tr] == b]
+            d = np.abs(tr_b[:, None] - t_b[None, :]).min()
+            assert d > 10  # guard rows removed
+
+
+def test_folds_reject_bad_input() -> None:
+    with pytest.raises(UsageError):
+        time_blocked_folds(np.zeros(10, int), 1, 0)
+    with pytest.raises(UsageError):
+        time_blocked_folds(np.array([0, 1, 0, 1]), 2, 0)
+
+
+def test_ensemble_selection_prefers_the_better_model() -> None:
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=500)
+    w = ensemble_selection({"good": y + rng.normal(0, 0.1, 500),
+                            "bad": y + rng.normal(0, 1.0, 500)}, y)
+    assert w["good"] > 0.8 and abs(sum(w.values()) - 1) < 1e-12
+
+
+def _smooth_series(n: int, rng: np.random.Generator) -> np.ndarray:
+    t = np.arange(n)
+    return 5 + 3 * np.sin(2 * np.pi * t / 300) + 2 * np.sin(2 * np.pi * t / 77 + 1)
+
+
+def test_stream_model_fits_and_reports() -> None:
+    rng = np.random.default_rng(1)
+    n = 1500
+    y = _smooth_series(n, rng)
+    X = np.column_stack([y + rng.normal(0, 0.3, n), y**2 / 10 + rng.normal(0, 0.3, n),
+                         rng.normal(size=(n, 4))])
+    m = StreamModel(candidates=("ridge", "hist_gb"), n_folds=4, guard=20).fit(
+        X[:1000], y[:1000], np.zeros(1000, int))
+    pred = m.predict(X[1000:])
+    r2 = 1 - np.mean((pred - y[1000:]) ** 2) / np.var(y[1000:])
+    assert r2 > 0.9
+    s = m.summary()
+    assert set(s["cv_mse"]) == {"ridge", "hist_gb", "ensemble"}
+    assert s["cv_mse"]["ensemble"] <= min(s["cv_mse"]["ridge"], s["cv_mse"]["hist_gb"]) + 1e-12
+    assert np.isfinite(m.oof_).all()
+    Xn = X[1000:1003].copy()
+    Xn[1, 2] = np.nan
+    assert np.isnan(m.predict(Xn)[1]) and np.isfinite(m.predict(Xn)[[0, 2]]).all()
