@@ -11,6 +11,7 @@ Frame on the wire (multi-byte integers little-endian)::
 
 from __future__ import annotations
 
+import binascii
 import struct
 from collections import deque
 from dataclasses import dataclass, field, fields
@@ -61,25 +62,19 @@ FLAG_OVERFLOW = 0x02
 # CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor.
 
 
-def _make_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
+def crc16_ccitt(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
+    """CRC-16/CCITT-FALSE of ``data`` (check value of ``b"123456789"`` is 0x29B1)."""
+    # binascii.crc_hqx is exactly this CRC (poly 0x1021, MSB first, no final xor), in C
+    return binascii.crc_hqx(data, crc)
+
+
+def crc16_ccitt_reference(data: bytes, crc: int = 0xFFFF) -> int:
+    """Bit-by-bit reference implementation of :func:`crc16_ccitt` (for tests and firmware)."""
+    for byte in data:
+        crc ^= byte << 8
         for _ in range(8):
             crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
             crc &= 0xFFFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC_TABLE = _make_table()
-
-
-def crc16_ccitt(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE of ``data`` (check value of ``b"123456789"`` is 0x29B1)."""
-    table = _CRC_TABLE
-    for b in bytes(data):
-        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ b]
     return crc
 
 
@@ -352,7 +347,7 @@ class Decoder:
                     continue
                 break
             crc = buf[end - 2] | (buf[end - 1] << 8)
-            if crc16_ccitt(memoryview(buf)[2 : end - 2]) != crc:
+            if crc16_ccitt(buf[2 : end - 2]) != crc:
                 st.crc_errors += 1
                 crc_bad += 1
                 junk += 1
@@ -380,7 +375,7 @@ class Decoder:
             end = j + HEADER_LEN + length + CRC_LEN
             if (_MIN_LEN.get(ftype, 0) <= length <= _MAX_LEN.get(ftype, MAX_PAYLOAD)
                     and end <= len(buf)
-                    and crc16_ccitt(memoryview(buf)[j + 2 : end - 2])
+                    and crc16_ccitt(buf[j + 2 : end - 2])
                     == buf[end - 2] | (buf[end - 1] << 8)):
                 return True
             j = buf.find(SYNC, j + 1)

@@ -32,6 +32,12 @@ def test_crc_check_value() -> None:
     assert p.crc16_ccitt(b"") == 0xFFFF
 
 
+@PROPS
+@given(st.binary(max_size=300))
+def test_crc_matches_bitwise_reference(data: bytes) -> None:
+    assert p.crc16_ccitt(data) == p.crc16_ccitt_reference(data)
+
+
 def test_sample_frame_layout() -> None:
     s = p.Sample(seq=0x0102, t_mcu_us=0x03040506, adc0=1023, adc1=7, flags=1)
     b = p.encode_sample(s)

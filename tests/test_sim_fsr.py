@@ -173,3 +173,11 @@ def test_manual_profile() -> None:
     assert force_at(p, 10.0) == (1.5, 2.5)
     with pytest.raises(UsageError):
         p.set(-1, 0)
+
+
+def test_scalar_path_matches_vectorised_curve() -> None:
+    for gain in (0.95, 1.0, 1.05):
+        s = fsr.FSRSensor(QUIET, gain=gain)
+        f = np.concatenate([np.linspace(0, 0.3, 50), np.linspace(0.3, 50, 200)])
+        q = s.counts_series(f, np.zeros(f.size))
+        np.testing.assert_array_equal(q, np.floor(s.ideal_counts(f) + 0.5).astype(np.int64))

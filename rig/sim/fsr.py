@@ -142,6 +142,10 @@ class FSRSensor:
             gain = 1.0 + float(np.clip(rng.normal(0.0, sp / 2.0), -sp, sp)) if sp > 0 else 1.0
         self.gain = float(gain)
         self._noise_rng = np.random.default_rng([self.seed, 0x4E4F49])
+        self._noise = np.zeros(0)
+        self._noise_i = 0
+        p = self.params
+        self._g_break = self.gain * p.g_1N_S * p.break_force_N ** p.exponent
         self.reset()
 
     @classmethod
@@ -188,11 +192,23 @@ class FSRSensor:
     def counts(self, force_N: float, t_s: float) -> int:
         """ADC code for ``force_N`` at time ``t_s`` (seconds, non-decreasing across calls)."""
         p = self.params
-        f_eff, factor = self.effective_force_N(force_N, t_s)
-        g = float(static_conductance_S(f_eff, p, self.gain, factor))
-        c = float(divider_counts(g, p.r_m_ohm, p.vcc_V, p.adc_bits))
+        f, factor = self.effective_force_N(force_N, t_s)
+        # scalar version of static_conductance_S + divider_counts (this runs per sample)
+        if f >= p.break_force_N:
+            g = self.gain * p.g_1N_S * f ** p.exponent
+        else:
+            g = p.g_off_S + (self._g_break - p.g_off_S) * (f / p.break_force_N) ** p.onset_exponent
+        g *= factor
+        s = p.sat_sharpness
+        g = g / (1.0 + (g / p.g_sat_S) ** s) ** (1.0 / s)
+        x = g * p.r_m_ohm
+        c = p.full_scale * x / (1.0 + x)
         if p.noise_counts > 0:
-            c += float(self._noise_rng.normal(0.0, p.noise_counts))
+            if self._noise_i >= self._noise.size:
+                self._noise = self._noise_rng.normal(0.0, p.noise_counts, 4096)
+                self._noise_i = 0
+            c += float(self._noise[self._noise_i])
+            self._noise_i += 1
         return int(min(max(math.floor(c + 0.5), 0), p.full_scale))
 
     def counts_series(self, force_N: Any, t_s: Any) -> np.ndarray:

@@ -49,6 +49,8 @@ class TabulatedProfile:
             raise ValueError("t_s and force_N must be finite")
         self.t_s = t
         self.force_N = f
+        self._left = np.ascontiguousarray(f[:, 0])
+        self._right = np.ascontiguousarray(f[:, 1])
         self.periodic = periodic
         self.duration_s: float | None = float(t[-1])
 
@@ -56,8 +58,10 @@ class TabulatedProfile:
         t = np.asarray(t_s, dtype=np.float64).ravel()
         if self.periodic:
             t = self.t_s[0] + np.mod(t - self.t_s[0], self.t_s[-1] - self.t_s[0])
-        return np.stack([np.interp(t, self.t_s, self.force_N[:, 0]),
-                         np.interp(t, self.t_s, self.force_N[:, 1])], axis=1)
+        out = np.empty((t.size, 2))
+        out[:, 0] = np.interp(t, self.t_s, self._left)
+        out[:, 1] = np.interp(t, self.t_s, self._right)
+        return out
 
 
 def _cosine_ramp(n: int) -> np.ndarray:
