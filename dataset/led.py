@@ -85,16 +85,30 @@ def subframe_on_time(
     ``p_prev``, ``p_k``: lit fractions of frames ``k-1`` and ``k`` (``p_k >= 0.5``).
     ``S = p_prev + p_k``; ``S > 1``: the LED lit during frame ``k-1``'s exposure,
     ``t_on = t_{k-1} + E (2 - S)``; ``S < 1``: during frame ``k``'s, ``t_on = t_k + E (1 - S)``.
-    ``|S - 1| <= noise_p`` with a gap between exposures: middle of the gap.
+    ``|S - 1| <= noise_p`` with a gap between exposures: see :func:`_gap_blend`.
     """
     s = float(np.clip(p_prev, 0.0, 1.0) + np.clip(p_k, 0.0, 1.0))
-    gap_start = t_prev_s + exposure_s
-    gap_s = t_k_s - gap_start
-    if gap_s > 1e-6 and abs(s - 1.0) <= noise_p:
-        return gap_start + gap_s / 2
-    if s >= 1.0:
-        return t_prev_s + exposure_s * (2.0 - s)
-    return t_k_s + exposure_s * (1.0 - s)
+
+    def exact(s: float) -> float:
+        if s >= 1.0:
+            return t_prev_s + exposure_s * (2.0 - s)
+        return t_k_s + exposure_s * (1.0 - s)
+
+    return _gap_blend(s, exact, t_prev_s + exposure_s, t_k_s, noise_p)
+
+
+def _gap_blend(s: float, exact: Callable[[float], float], gap_start: float, gap_end: float,
+               noise_p: float) -> float:
+    """With an unexposed gap between frames and ``S`` within ``noise_p`` of 1 the switch may be
+    anywhere in the gap: blend linearly from the gap's middle (S = 1) to the closed form at
+    ``S = 1 -+ noise_p``, so the estimate is continuous in S."""
+    gap_s = gap_end - gap_start
+    if gap_s <= 1e-6 or abs(s - 1.0) > noise_p or noise_p <= 0:
+        return exact(s)
+    mid = gap_start + gap_s / 2
+    edge_s = 1.0 + np.copysign(noise_p, s - 1.0)
+    w = abs(s - 1.0) / noise_p
+    return (1 - w) * mid + w * exact(float(edge_s))
 
 
 def subframe_off_time(
@@ -106,13 +120,13 @@ def subframe_off_time(
     ``t_off = t_{k-1} + E S``; ``S > 1``: during frame ``k``'s, ``t_off = t_k + E (S - 1)``.
     """
     s = float(np.clip(p_prev, 0.0, 1.0) + np.clip(p_k, 0.0, 1.0))
-    gap_start = t_prev_s + exposure_s
-    gap_s = t_k_s - gap_start
-    if gap_s > 1e-6 and abs(s - 1.0) <= noise_p:
-        return gap_start + gap_s / 2
-    if s <= 1.0:
-        return t_prev_s + exposure_s * s
-    return t_k_s + exposure_s * (s - 1.0)
+
+    def exact(s: float) -> float:
+        if s <= 1.0:
+            return t_prev_s + exposure_s * s
+        return t_k_s + exposure_s * (s - 1.0)
+
+    return _gap_blend(s, exact, t_prev_s + exposure_s, t_k_s, noise_p)
 
 
 @dataclass(frozen=True, kw_only=True)

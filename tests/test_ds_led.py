@@ -1,0 +1,157 @@
+"""LED edge finding: sub-frame maths on synthetic traces, the search on synthetic frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dataset.errors import SyncError, UsageError
+from dataset.led import (
+    FinderConfig,
+    LedFinder,
+    Roi,
+    find_led_edges,
+    subframe_off_time,
+    subframe_on_time,
+)
+
+T = 1001 / 60000
+
+
+def lit_fraction(t0: np.ndarray, e: float, on: float, off: float | None) -> np.ndarray:
+    t1 = t0 + e
+    hi = t1 if off is None else np.minimum(t1, off)
+    return np.clip((hi - np.maximum(t0, on)) / e, 0, 1)
+
+
+def trace(n: int, e: float, on: float, off: float | None, rng, noise: float = 0.5,
+          lo: float = 40.0, hi: float = 200.0) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(n) * T
+    b = lo + (hi - lo) * lit_fraction(t, e, on, off) + rng.normal(0, noise, n)
+    return b, t
+
+
+@pytest.mark.parametrize("exposure", [T, 0.75 * T])
+def test_subframe_edges_within_a_twentieth_of_a_frame(exposure: float) -> None:
+    rng = np.random.default_rng(1)
+    errs = []
+    for _ in range(200):
+        on = rng.uniform(1.0, 2.0)
+        off = on + rng.uniform(3.0, 4.0)
+        b, t = trace(400, exposure, on, off, rng)
+        e = find_led_edges(b, t, exposure)
+        assert e.off is not None
+        errs += [e.on.t_video_s - on, e.off.t_video_s - off]
+    errs = np.abs(errs)
+    gap = T - exposure
+    # Partial frames: noise-limited; switches inside the unexposed gap: at most half the gap.
+    assert errs.max() <= gap / 2 + 0.05 * T + 1e-9
+    if gap == 0:
+        assert np.median(errs) < 0.005 * T
+
+
+def test_subframe_closed_forms() -> None:
+    e = T
+    # On during frame k-1's exposure, 30% lit.
+    assert subframe_on_time(0.0, T, 0.3, 1.0, e, 0.01) == pytest.approx(0.7 * T)
+    # On during frame k's exposure, 60% lit (frame k-1 dark).
+    assert subframe_on_time(0.0, T, 0.0, 0.6, e, 0.01) == pytest.approx(T + 0.4 * T)
+    assert subframe_off_time(0.0, T, 0.25, 0.0, e, 0.01) == pytest.approx(0.25 * T)
+    assert subframe_off_time(0.0, T, 1.0, 0.5, e, 0.01) == pytest.approx(1.5 * T)
+    # Exposure half a frame and S == 1: middle of the gap.
+    assert subframe_on_time(0.0, T, 0.0, 1.0, T / 2, 0.05) == pytest.approx(0.75 * T)
+
+
+def test_no_off_edge_gives_warning() -> None:
+    rng = np.random.default_rng(2)
+    b, t = trace(300, T, 1.234, None, rng)
+    e = find_led_edges(b, t, T)
+    assert e.off is None and e.warnings
+    assert abs(e.on.t_video_s - 1.234) < 0.05 * T
+
+
+def test_flat_trace_is_no_led() -> None:
+    rng = np.random.default_rng(3)
+    b = 50 + rng.normal(0, 1, 300)
+    with pytest.raises(SyncError, match="no LED found.*--led-roi"):
+        find_led_edges(b, np.arange(300) * T, T)
+
+
+def test_several_edges_refused() -> None:
+    rng = np.random.default_rng(4)
+    t = np.arange(600) * T
+    b = 40 + 160 * (lit_fraction(t, T, 1.0, 3.0) + lit_fraction(t, T, 5.0, 8.0))
+    b += rng.normal(0, 0.5, t.size)
+    with pytest.raises(SyncError, match="several candidate LED edges"):
+        find_led_edges(b, t, T)
+
+
+def test_lit_at_start_refused() -> None:
+    t = np.arange(300) * T
+    b = 40 + 160 * lit_fraction(t, T, -1.0, 3.0)
+    with pytest.raises(SyncError, match="already lit"):
+        find_led_edges(b, t, T)
+
+
+def test_roi_parse() -> None:
+    assert Roi.parse("10, 20,30,40").as_tuple() == (10, 20, 30, 40)
+    with pytest.raises(UsageError, match="--led-roi"):
+        Roi.parse("1,2,3")
+    with pytest.raises(UsageError):
+        Roi.parse("1,2,0,4")
+    with pytest.raises(UsageError, match="outside"):
+        Roi(x=100, y=0, w=50, h=5).check_inside(120, 80)
+
+
+def frames_with_led(n: int, on: float, off: float | None, rng, *, hand: bool = True,
+                    led_xy: tuple[int, int] = (150, 20), size=(192, 108)):
+    """Synthetic BGR frames: dark scene, a moving skin-coloured 'hand' (green channel high
+    too), flicker, and a small green LED."""
+    w, h = size
+    t = np.arange(n) * T
+    lit = lit_fraction(t, T, on, off)
+    yy, xx = np.mgrid[0:h, 0:w]
+    blob = (np.hypot(xx - led_xy[0], yy - led_xy[1]) < 3).astype(np.float32)
+    for i in range(n):
+        img = np.full((h, w, 3), 30, np.float32) * (1 + 0.1 * np.sin(t[i]))
+        if hand:
+            cx = int(60 + 25 * np.sin(2 * np.pi * 0.8 * t[i]))
+            img[30:80, cx - 20 : cx + 20] = (120, 170, 220)
+        img[..., 1] += 200 * lit[i] * blob
+        img += rng.normal(0, 2, img.shape).astype(np.float32)
+        yield np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_finder_locks_on_led_not_on_hand() -> None:
+    rng = np.random.default_rng(5)
+    f = LedFinder(192, 108)
+    found_at = None
+    for i, fr in enumerate(frames_with_led(300, 1.5, None, rng)):
+        if f.feed(fr) is not None and found_at is None:
+            found_at = i
+    assert f.roi is not None
+    r = f.roi
+    assert r.x <= 150 < r.x + r.w and r.y <= 20 < r.y + r.h
+    assert r.w * r.h <= 16 * 16
+    # Found soon after the step (post window of 1 s plus a check interval).
+    assert found_at is not None and found_at < 1.5 / T + 80
+    tr = f.past_trace()
+    e = find_led_edges(tr, np.arange(tr.size) * T, T)
+    assert abs(e.on.t_video_s - 1.5) < 0.1 * T
+
+
+def test_finder_reports_where_it_looked() -> None:
+    rng = np.random.default_rng(6)
+    f = LedFinder(192, 108)
+    for fr in frames_with_led(200, 99.0, None, rng):
+        f.feed(fr)
+    assert f.finish() is None
+    assert "searched the whole 192x108 frame" in f.where_text()
+
+
+def test_finder_ignores_global_light_change() -> None:
+    f = LedFinder(64, 48, FinderConfig(block_px=4))
+    for i in range(200):
+        level = 40 if i < 100 else 120
+        f.feed(np.full((48, 64, 3), (level * 0.5, level, level * 0.5), np.uint8))
+    assert f.finish() is None
