@@ -685,13 +685,17 @@ def _f(v: float) -> float | None:
 
 
 def _break_force(model, params, circuit, break_counts, loads, responding) -> dict[str, Any]:
-    """What the data say about the break force: bracket and the model's estimate."""
+    """What the data say about the break force: it lies between ``above_N`` and ``below_N``.
+
+    ``model_at_break_counts_N`` is the curve's value at the no-load threshold; the FSR's steep
+    onset below the break force is not modelled, so it is only an indication.
+    """
     lo = loads[~responding & (loads > 0)]
     est = float(model_force_N(model, params, break_counts, circuit))
     return {
-        "estimate_N": _f(est),
         "above_N": float(lo.max()) if lo.size else 0.0,
         "below_N": float(loads[responding].min()),
+        "model_at_break_counts_N": _f(est),
     }
 
 
