@@ -4,7 +4,8 @@
 // millivolt profile, bridges UART0 to a pseudo-terminal of its own and logs the sync LED.
 //
 //   gf_sim FIRMWARE.elf [--profile FILE] [--mv MV0,MV1] [--step] [--led-log FILE]
-//          [--adc-log FILE] [--duration S] [--speed X] [--no-reset-on-open] [--verbose]
+//          [--adc-log FILE] [--duration S] [--speed X] [--no-reset-on-open]
+//          [--run-unconnected] [--verbose]
 //
 // stdout: first line "PTY /dev/pts/N" (open that with the host); nothing else on stdout.
 // Profile file: text lines "t_s mv0 mv1" (simulated seconds since harness start, millivolts on
@@ -14,12 +15,13 @@
 // LED log (--led-log): one line "t_ns state" per change of PD7 (D7), simulated time in ns.
 // ADC log (--adc-log): one line "t_ns channel mv code" per conversion start, where code is the
 //   10-bit result simavr will hand the firmware: min(1023, mv * 1023 / 5000).
-// Simulated time counts from harness start and keeps running across the resets done when a
-//   host opens the pty (like the UNO's DTR auto-reset; disable with --no-reset-on-open).
+// Simulated time counts from harness start (cycle 0) and keeps running across the resets done
+//   when a host opens the pty (like the UNO's DTR auto-reset; disable with --no-reset-on-open).
 // Pacing: --speed 1 (default) runs in real time, --speed X at X times real time, --speed 0 as
 //   fast as possible; in every mode the simulation waits while more than 4 KiB of UART output
 //   is queued for a connected host that does not read (back-pressure, nothing is dropped).
-//   Output produced while no host has the pty open is discarded, as by a USB-serial bridge.
+//   While no host has the pty open, simulated time stands still (--run-unconnected: it runs on
+//   and the UART output is discarded, as by a USB-serial bridge nobody listens to).
 // Input: bytes from the host are queued and fed to the UART only while simavr's RX FIFO is not
 //   full (XON/XOFF IRQs) and the receiver is enabled.
 // Stops on SIGINT/SIGTERM, after --duration simulated seconds, when the parent process exits,
@@ -35,6 +37,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/inotify.h>
 #include <sys/prctl.h>
 #include <termios.h>
 #include <time.h>
@@ -48,7 +51,6 @@
 
 #define F_CPU_HZ 16000000ULL
 #define VREF_MV 5000
-#define SLICE_CYCLES 16000ULL  // 1 ms of simulated time between I/O services
 #define OUTQ_SIZE (1u << 20)
 #define OUTQ_HIGH 4096u
 #define INQ_SIZE (1u << 16)
@@ -72,7 +74,9 @@ static int g_led_state = -1;
 
 // UART bridge
 static int g_master = -1;
+static int g_inotify = -1;  // IN_OPEN on the slave path: a host opened the pty (never missed)
 static int g_connected = 0;
+static uint64_t g_opens;
 static volatile int g_xoff = 0;
 static uint8_t *g_outq;
 static size_t g_out_head, g_out_tail;  // bytes [tail, head) pending, modulo OUTQ_SIZE
@@ -233,6 +237,23 @@ static void sim_reset(void) {
   g_xoff = 0;
 }
 
+// True if a host opened the slave since the last call (inotify IN_OPEN events). Needed because
+// a close followed by a quick reopen can fall between two polls and leave no POLLHUP to see.
+static int opened_since_last_call(void) {
+  if (g_inotify < 0) return 0;
+  char buf[4096] __attribute__((aligned(__alignof__(struct inotify_event))));
+  int opened = 0;
+  ssize_t n;
+  while ((n = read(g_inotify, buf, sizeof buf)) > 0) {
+    for (char *p = buf; p < buf + n;) {
+      struct inotify_event *e = (struct inotify_event *)p;
+      if (e->mask & IN_OPEN) opened = 1;
+      p += sizeof *e + e->len;
+    }
+  }
+  return opened;
+}
+
 // Services the pty: connection state, host -> queue, queue -> host. wait_ms > 0 blocks up to that
 // long for the pty to become writable (back-pressure).
 static void bridge_service(int reset_on_open, int wait_ms) {
@@ -241,12 +262,17 @@ static void bridge_service(int reset_on_open, int wait_ms) {
   int r = poll(&p, 1, wait_ms);
   if (r < 0) return;
   int connected = !(p.revents & POLLHUP);
+  if (opened_since_last_call()) {
+    // a new host session (like the UNO's DTR reset when the port is opened)
+    g_opens++;
+    queues_clear();
+    if (reset_on_open) sim_reset();
+    g_connected = connected;
+    return;
+  }
   if (connected != g_connected) {
     g_connected = connected;
     queues_clear();
-    if (connected) {
-      if (reset_on_open) sim_reset();
-    }
     return;
   }
   if (!connected) return;
@@ -292,14 +318,14 @@ static void usage(void) {
   fprintf(stderr,
           "usage: gf_sim FIRMWARE.elf [--profile FILE] [--mv MV0,MV1] [--step] "
           "[--led-log FILE] [--adc-log FILE] [--duration S] [--speed X] "
-          "[--no-reset-on-open] [--verbose]\n");
+          "[--no-reset-on-open] [--run-unconnected] [--verbose]\n");
   exit(2);
 }
 
 int main(int argc, char **argv) {
   const char *elf = NULL, *led_path = NULL, *adc_path = NULL;
-  double duration_s = 0, speed = 1.0;
-  int reset_on_open = 1, verbose = 0;
+  double duration_s = 0, speed = 1.0, slice_us = 0;
+  int reset_on_open = 1, verbose = 0, run_unconnected = 0;
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i];
     const char *val = (i + 1 < argc) ? argv[i + 1] : NULL;
@@ -326,6 +352,11 @@ int main(int argc, char **argv) {
       i++;
     } else if (!strcmp(a, "--no-reset-on-open")) {
       reset_on_open = 0;
+    } else if (!strcmp(a, "--slice-us") && val) {
+      slice_us = atof(val);
+      i++;
+    } else if (!strcmp(a, "--run-unconnected")) {
+      run_unconnected = 1;
     } else if (!strcmp(a, "--verbose")) {
       verbose = 1;
     } else if (a[0] != '-' && !elf) {
@@ -335,6 +366,10 @@ int main(int argc, char **argv) {
     }
   }
   if (!elf) usage();
+  // simulated time between two services of the pty (input, output, pacing): short in real time
+  // for low latency, longer when running fast to save system calls
+  if (slice_us <= 0) slice_us = speed > 0 && speed <= 4 ? 1000 : 5000;
+  uint64_t slice_cycles = (uint64_t)(slice_us * (F_CPU_HZ / 1000000ULL));
 
   pid_t parent = getppid();
   prctl(PR_SET_PDEATHSIG, SIGTERM);
@@ -400,6 +435,13 @@ int main(int argc, char **argv) {
   const char *name = ttyname(slave);
   if (!name) die("ttyname failed");
   fcntl(g_master, F_SETFL, fcntl(g_master, F_GETFL) | O_NONBLOCK);
+  g_inotify = inotify_init1(IN_NONBLOCK | IN_CLOEXEC);
+  if (g_inotify >= 0 && inotify_add_watch(g_inotify, name, IN_OPEN) < 0) {
+    close(g_inotify);
+    g_inotify = -1;
+  }
+  if (g_inotify < 0 && reset_on_open)
+    fprintf(stderr, "gf_sim: inotify unavailable; a quick close+reopen may miss its reset\n");
   fprintf(out, "PTY %s\n", name);
   fflush(out);
   close(slave);  // from now on POLLHUP on the master means "no host has the pty open"
@@ -407,13 +449,25 @@ int main(int argc, char **argv) {
   const char *reason = "signal";
   int status = 0;
   double wall_start = now_s();
-  double wall0 = wall_start;
+  double pace_wall0 = wall_start;  // pacing anchor: wall time <-> simulated cycles
   uint64_t cycles0 = sim_cycles();
+  uint64_t pace_cycles0 = cycles0;
   uint64_t duration_cycles = duration_s > 0 ? (uint64_t)(duration_s * F_CPU_HZ) : 0;
   unsigned long slices = 0;
-  double last_flush = wall0;
+  double last_flush = wall_start;
   while (!g_stop_signal) {
-    uint64_t target = sim_cycles() + SLICE_CYCLES;
+    if (!g_connected && !run_unconnected) {
+      // nobody listens: hold simulated time (saves CPU; the host's open resets the MCU anyway)
+      bridge_service(reset_on_open, 20);
+      if (getppid() != parent) {
+        reason = "parent exited";
+        break;
+      }
+      pace_wall0 = now_s();
+      pace_cycles0 = sim_cycles();
+      continue;
+    }
+    uint64_t target = sim_cycles() + slice_cycles;
     feed_input(uart_in);
     int state = cpu_Running;
     while (sim_cycles() < target) {
@@ -433,12 +487,15 @@ int main(int argc, char **argv) {
       break;
     }
     if (speed > 0) {
-      double ahead = (double)(sim_cycles() - cycles0) / F_CPU_HZ / speed - (now_s() - wall0);
+      double ahead = (double)(sim_cycles() - pace_cycles0) / F_CPU_HZ / speed -
+                     (now_s() - pace_wall0);
       if (ahead > 0.002) {
         struct timespec ts = {(time_t)ahead, (long)((ahead - (time_t)ahead) * 1e9)};
         nanosleep(&ts, NULL);
       } else if (ahead < -0.5) {
-        wall0 -= ahead + 0.5;  // fell far behind (host stalled us): do not race to catch up
+        // fell far behind (slow machine or a host that stalled us): do not race to catch up
+        pace_wall0 = now_s();
+        pace_cycles0 = sim_cycles();
       }
     }
     if ((++slices & 63) == 0) {
@@ -458,9 +515,10 @@ int main(int argc, char **argv) {
   if (g_adc_log) fclose(g_adc_log);
   if (g_led_log) fclose(g_led_log);
   fprintf(stderr,
-          "gf_sim: stopped (%s) at %.6f s simulated after %.3f s wall; uart out %llu B, in %llu "
-          "B, discarded %llu B\n",
-          reason, sim_s(), now_s() - wall_start, (unsigned long long)g_bytes_out,
+          "gf_sim: stopped (%s) at %.6f s simulated after %.3f s wall; %llu opens; uart out %llu "
+          "B, in %llu B, discarded %llu B\n",
+          reason, sim_s(), now_s() - wall_start, (unsigned long long)g_opens,
+          (unsigned long long)g_bytes_out,
           (unsigned long long)g_bytes_in, (unsigned long long)g_bytes_discarded);
   close(g_master);
   fclose(out);

@@ -1,0 +1,279 @@
+"""Shared pieces of the firmware-in-the-loop tests (no tests in here).
+
+`SimHarness` builds (if needed) and starts firmware/sim/build/gf_sim with the real firmware ELF
+(firmware/build/gripforce.elf) and exposes the pty path it serves, its LED log and its ADC log.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+FIRMWARE_DIR = REPO / "firmware"
+ELF = FIRMWARE_DIR / "build" / "gripforce.elf"
+SIM = FIRMWARE_DIR / "sim" / "build" / "gf_sim"
+F_CPU_HZ = 16_000_000
+VREF_MV = 5000
+
+_built = False
+
+
+def ensure_built() -> None:
+    """Run `make` for the firmware and the harness once per session (a no-op when up to date)."""
+    global _built
+    if _built:
+        return
+    for target in (FIRMWARE_DIR, FIRMWARE_DIR / "sim"):
+        proc = subprocess.run(["make", "-s", "-C", str(target), "all"], capture_output=True,
+                              text=True, check=False)
+        if proc.returncode != 0:
+            pytest.fail(f"building {target} failed (is `make install` done? it installs gcc-avr, "
+                        f"arduino-core-avr, libsimavr-dev):\n{proc.stdout}\n{proc.stderr}")
+    _built = True
+
+
+def write_profile(path: Path, t_s: np.ndarray, mv0: np.ndarray, mv1: np.ndarray) -> Path:
+    """Write a harness profile file: lines `t_s mv0 mv1` (simulated seconds, millivolts)."""
+    data = np.column_stack([t_s, mv0, mv1])
+    np.savetxt(path, data, fmt=["%.6f", "%.3f", "%.3f"], header="t_s mv0 mv1")
+    return path
+
+
+def expected_code(mv: np.ndarray) -> np.ndarray:
+    """The 10-bit code simavr gives for ``mv`` millivolts at a 5000 mV reference."""
+    return np.minimum(1023, (np.asarray(mv, dtype=np.int64) * 1023) // VREF_MV)
+
+
+@dataclass
+class SimHarness:
+    """One gf_sim process. ``speed`` 0 = as fast as possible, 1 = real time."""
+
+    workdir: Path
+    speed: float = 0.0
+    profile: Path | None = None
+    mv: tuple[int, int] | None = None
+    step: bool = False
+    adc_log: bool = False
+    reset_on_open: bool = True
+    duration_s: float | None = None
+    extra: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.workdir = Path(self.workdir)
+        self.led_log_path = self.workdir / "led.log"
+        self.adc_log_path = self.workdir / "adc.log"
+        self.stderr_path = self.workdir / "gf_sim.stderr"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.port = ""
+
+    def argv(self) -> list[str]:
+        args = [str(SIM), str(ELF), "--speed", repr(float(self.speed)), *self.extra,
+                "--led-log", str(self.led_log_path)]
+        if self.profile is not None:
+            args += ["--profile", str(self.profile)]
+        if self.mv is not None:
+            args += ["--mv", f"{self.mv[0]},{self.mv[1]}"]
+        if self.step:
+            args.append("--step")
+        if self.adc_log:
+            args += ["--adc-log", str(self.adc_log_path)]
+        if not self.reset_on_open:
+            args.append("--no-reset-on-open")
+        if self.duration_s is not None:
+            args += ["--duration", repr(float(self.duration_s))]
+        return args
+
+    def start(self, timeout_s: float = 10.0) -> str:
+        """Start gf_sim and return the pty path it printed."""
+        ensure_built()
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        with open(self.stderr_path, "wb") as err:
+            self.proc = subprocess.Popen(self.argv(), stdout=subprocess.PIPE, stderr=err)
+        assert self.proc.stdout is not None
+        ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        line = self.proc.stdout.readline().decode() if ready else ""
+        if not line.startswith("PTY "):
+            self.stop()
+            pytest.fail(f"gf_sim did not print its pty: {line!r}; stderr: {self.stderr()}")
+        self.port = line.split(None, 1)[1].strip()
+        return self.port
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        """SIGTERM gf_sim and wait; returns its exit status (None if it was not running)."""
+        if self.proc is None:
+            return None
+        proc, self.proc = self.proc, None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            rc = proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            raise AssertionError("gf_sim did not stop within 10 s of SIGTERM") from None
+        if proc.stdout is not None:
+            proc.stdout.close()
+        return rc
+
+    def stderr(self) -> str:
+        try:
+            return self.stderr_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def led_edges(self) -> np.ndarray:
+        """(N, 2) int64: simulated time [ns] and new state of each LED (D7) change."""
+        return _read_ints(self.led_log_path, 2)
+
+    def adc_entries(self) -> np.ndarray:
+        """(N, 4) int64: time [ns], channel, mV, expected code of each conversion start."""
+        return _read_ints(self.adc_log_path, 4)
+
+    def __enter__(self) -> SimHarness:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def _read_ints(path: Path, cols: int) -> np.ndarray:
+    if not path.exists() or path.stat().st_size == 0:
+        return np.zeros((0, cols), dtype=np.int64)
+    return np.loadtxt(path, dtype=np.int64, ndmin=2).reshape(-1, cols)
+
+
+def wait_for(predicate, timeout_s: float = 5.0, poll_s: float = 0.02) -> bool:
+    """Poll ``predicate()`` until true or timeout; returns its last value."""
+    end = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() > end:
+            return False
+        time.sleep(poll_s)
+
+
+def cpu_count() -> int:
+    return os.cpu_count() or 1
+
+
+# ------------------------------------------------------------------------------------------
+# A minimal host client with the subset of rig.device.Rig the firmware tests use (stand-in
+# until rig.device lands; same method names and semantics).
+
+
+class MiniRig:
+    def __init__(self, port: str) -> None:
+        import collections
+
+        import serial
+
+        from rig.protocol import Decoder
+
+        self.url = port
+        self._ser = serial.Serial(port, 115200, timeout=0)
+        self._dec = Decoder()
+        self._samples: collections.deque = collections.deque()
+        self._answers: collections.deque = collections.deque()
+        self._events: list = []
+        self.hello: list[str] = []
+        self.is_streaming = False
+
+    @classmethod
+    def open(cls, url: str, *, boot_timeout_s: float = 3.0) -> MiniRig:
+        rig = cls(url)
+        end = time.monotonic() + boot_timeout_s
+        while not rig.hello and time.monotonic() < end:
+            rig._pump(0.05)
+        if not rig.hello:
+            rig.command("info")
+        return rig
+
+    @property
+    def stats(self):
+        return self._dec.stats
+
+    def _pump(self, timeout_s: float) -> None:
+        from rig.protocol import ErrorCode, ErrorFrame, Hello, Reply, Sample
+
+        fd = self._ser.fileno()
+        ready, _, _ = select.select([fd], [], [], timeout_s)
+        if not ready:
+            return
+        data = os.read(fd, 65536)
+        for frame in self._dec.feed(data):
+            if isinstance(frame, Sample):
+                self._samples.append(frame)
+            elif isinstance(frame, Hello):
+                self.hello.append(frame.text)
+            elif isinstance(frame, ErrorFrame) and frame.code == ErrorCode.OVERFLOW:
+                self._events.append(("overflow", time.monotonic_ns(), frame.message,
+                                     len(self._samples)))
+            elif isinstance(frame, (Reply, ErrorFrame)):
+                self._answers.append(frame)
+
+    def command(self, line: str, timeout_s: float = 2.0) -> str:
+        from rig.errors import DeviceError, RigTimeoutError
+        from rig.protocol import ErrorFrame, encode_command
+
+        self._ser.write(encode_command(line))
+        end = time.monotonic() + timeout_s
+        while not self._answers:
+            if time.monotonic() > end:
+                raise RigTimeoutError(f"no answer to {line!r}")
+            self._pump(0.02)
+        ans = self._answers.popleft()
+        if isinstance(ans, ErrorFrame):
+            raise DeviceError(ans.code, ans.message, line)
+        return ans.text
+
+    def start(self, led_ms: int | None = None) -> None:
+        self.command("start" if led_ms is None else f"start {led_ms}")
+        self.is_streaming = True
+
+    def stop(self) -> dict[str, int]:
+        from rig.protocol import parse_kv
+
+        kv = parse_kv(self.command("stop", timeout_s=5.0))
+        self.is_streaming = False
+        return {"samples": int(kv["samples"]), "overflows": int(kv["overflows"])}
+
+    def set_rate(self, hz: int) -> None:
+        self.command(f"rate {hz}")
+
+    def set_led_ms(self, ms: int) -> None:
+        self.command(f"led {ms}")
+
+    def read(self, timeout_s: float = 0.1, max_samples: int | None = None) -> list:
+        if not self._samples:
+            self._pump(timeout_s)
+        self._pump(0)
+        n = len(self._samples) if max_samples is None else min(max_samples, len(self._samples))
+        return [self._samples.popleft() for _ in range(n)]
+
+    def poll_events(self) -> list:
+        out, self._events = self._events, []
+        return out
+
+    def close(self) -> None:
+        if self.is_streaming:
+            with contextlib.suppress(Exception):
+                self.stop()
+        self._ser.close()
+
+    def __enter__(self) -> MiniRig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
