@@ -1,0 +1,95 @@
+"""Calibration through the real command path: VirtualFirmware (speed 0) + rig.device.Rig.
+
+The prompt callback applies each load on the virtual rig (VirtualFirmware.set_force), the
+session streams and settles through Rig, and the curve is checked on loads that were not
+used in the fit, measured the same way. The hobbyist conversion's error is printed side by
+side (also in benchmarks/bench_calibration.py --rig).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dataset.calibration import SettleCriterion, counts_to_newtons, hobbyist_counts_to_newtons
+from dataset.errors import CalibrationError
+from rig.calibrate import PromptRequest, SessionConfig, calibrate_port, measure, run_session
+from rig.device import Rig
+from rig.sim.firmware import VirtualFirmware
+from rig.sim.fsr import FSRParams, FSRSensor
+
+TEST_LOADS = (0.7, 1.5, 3.0, 7.0, 12.0)
+SETTLE = SettleCriterion(window_s=1.5, max_wait_s=20.0)
+
+
+def _prompt(fw, log=None):
+    def prompt(req: PromptRequest) -> None:
+        if log is not None:
+            log.append(req.message)
+        f = [0.0, 0.0]
+        f[0 if req.sensor == "left" else 1] = req.load_N
+        fw.set_force(*f)
+
+    return prompt
+
+
+def _calibrate_and_test(params, seed):
+    left = FSRSensor(params, seed=seed)
+    right = FSRSensor(params, seed=seed + 100)
+    with VirtualFirmware(speed=0, seed=seed, fsr_left=left, fsr_right=right) as fw, \
+            Rig.open(fw.port) as rig:
+        res = run_session(rig, SessionConfig(settle=SETTLE), prompt=_prompt(fw))
+        counts = []
+        for load in (0.0, *TEST_LOADS):  # from rest, going up
+            fw.set_force(load, 0.0)
+            counts.append(measure(rig, sensor="left", load_N=load, direction="up",
+                                  settle=SETTLE).point.counts_mean)
+    return res.calibration.curve("left"), np.array(counts[1:])
+
+
+def _report(capsys, title, curve, c):
+    loads = np.array(TEST_LOADS)
+    f, flags = counts_to_newtons(c, curve)
+    hob = hobbyist_counts_to_newtons(c)
+    fs = curve.full_scale_N
+    with capsys.disabled():
+        print(f"\n[cal] {title}: model {curve.model}, full scale {fs:g} N")
+        print("[cal]   load N   calibrated N (err %FS)   hobbyist N (err %FS)")
+        for v, a, b in zip(loads, f, hob, strict=True):
+            print(f"[cal]   {v:6.2f}   {a:8.3f} ({100 * (a - v) / fs:+6.2f}%)      "
+                  f"{b:8.3f} ({100 * (b - v) / fs:+6.1f}%)")
+        print(f"[cal]   max |err|: calibrated {100 * np.max(np.abs(f - loads)) / fs:.2f}% FS, "
+              f"hobbyist {100 * np.max(np.abs(hob - loads)) / fs:.1f}% FS")
+    return f - loads, flags, hob - loads
+
+
+def test_virtual_rig_ideal_fsr_within_1pct_full_scale(capsys):
+    params = FSRParams(hysteresis=0.0, creep=0.0)
+    curve, c = _calibrate_and_test(params, seed=1)
+    err, flags, err_hob = _report(capsys, "virtual rig, hysteresis+creep off", curve, c)
+    assert np.max(np.abs(err)) <= 0.01 * curve.full_scale_N
+    assert not flags.any()
+    assert np.max(np.abs(err_hob)) > 5 * np.max(np.abs(err))  # the gain is real
+    assert curve.info["hysteresis"]["max_fraction"] < 0.01
+
+
+def test_virtual_rig_full_fsr_within_hysteresis_band(capsys):
+    params = FSRParams()
+    curve, c = _calibrate_and_test(params, seed=2)
+    err, _, _ = _report(capsys, "virtual rig, full FSR model", curve, c)
+    loads = np.array(TEST_LOADS)
+    assert np.all(np.abs(err) <= params.hysteresis * loads + 0.005 * curve.full_scale_N)
+    h = curve.info["hysteresis"]
+    assert 0.5 * params.hysteresis <= h["max_fraction"] <= 2.0 * params.hysteresis
+    assert all(p["settled"] for p in curve.info["points"])
+
+
+def test_calibrate_port_refuses_a_disconnected_sensor(tmp_path):
+    dead = FSRSensor(FSRParams(g_1N_S=1e-12, g_off_S=1e-12), seed=3)
+    with VirtualFirmware(speed=0, fsr_right=dead, fsr_left=FSRSensor(seed=4)) as fw:
+        log: list[str] = []
+        cfg = SessionConfig(sensors=("right",), loads_N=(0.0, 1.0, 2.0, 5.0, 10.0),
+                            down_pass=False, settle=SettleCriterion(window_s=0.5))
+        with pytest.raises(CalibrationError, match="right sensor never responded"):
+            calibrate_port(fw.port, cfg, prompt=_prompt(fw, log))
+    assert log[1] == "place 1.00 N (102 g) on the right sensor, press Enter when it rests"
