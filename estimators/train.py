@@ -1,0 +1,469 @@
+"""Training: learned limits, filtered features and labels, stream models, Kalman covariances.
+
+The learning code works on in-memory ``EpisodeData`` (fine per-frame statistics + labels +
+frame ranges), so the split discipline can be tested without any file:
+
+- histogram limits are learned from training rows only (``learn_limits``);
+- features and labels are low-pass filtered per contiguous run *inside* a range (a run ends at
+  a failed frame or the range's end), so no filter carries a sample across a range boundary;
+- model selection is time-blocked cross-validation inside the training rows only
+  (estimators.models); the Kalman filter's Q and R are learned by EM on the *out-of-fold*
+  training predictions;
+- test rows are never read by ``fit_force_model``: poisoning them leaves the fitted model
+  bit-identical (tests/test_est_split_discipline.py).
+
+Labels: spatial = the mean of the left and right force (``force_mean_N``); temporal =
+``f[k] - f[k-1]`` of the mean (N per frame), filtered like the features. Frames flagged only
+"below break force" (the FSR cannot resolve below ~0.2 N; the calibration reports 0 N) are
+kept with their label: rest is part of the signal. Frames with any other invalid reason are
+not used for training or scoring (but still pass through the Kalman filter as predictions).
+
+``ForceModel.save(dir)`` writes ``manifest.json`` (schema "gripforce.model" v1: feature
+parameters, filter, limits, the chosen models and CV scores, Kalman Q/R, versions, training
+data hash) and ``estimators.joblib`` (the fitted scikit-learn estimators).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dataset.errors import FormatError, UsageError
+from estimators.features import FeatureParams, RawFeatures
+from estimators.filtering import FILTER_MODES, lowpass
+from estimators.fusion import ADC_FULL_SCALE, KalmanFusion
+from estimators.models import StreamModel
+from estimators.spatial import learn_spatial_limits, spatial_features
+from estimators.temporal import learn_temporal_limits, temporal_features
+
+MODEL_SCHEMA = "gripforce.model"
+MODEL_SCHEMA_VERSION = 1
+
+# invalid_reason bits (dataset.labels) that do not disqualify a frame's label
+_BELOW_BREAK = 4
+_OUT_OF_RANGE = 32
+_NO_DIFF = 16
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Everything that shapes a trained model besides the data."""
+
+    # per-frame feature parameters (preprocessing, spatial, temporal)
+    features: FeatureParams = field(default_factory=FeatureParams)
+    # low-pass filter of features and labels: "zero_phase" (offline) or "causal" (online)
+    filter_mode: str = "zero_phase"
+    cutoff_hz: float = 3.0
+    filter_order: int = 1
+    # model families searched for each stream
+    candidates: tuple[str, ...] = ("ridge", "knn", "extra_trees", "hist_gb")
+    # time-blocked CV folds and guard rows removed around each held-out fold
+    n_folds: int = 5
+    cv_guard_frames: int = 60
+    # EM iterations for the Kalman covariances (0: keep the paper's initial values)
+    kalman_em_iter: int = 20
+    # label range for scaling the paper's covariances (None: the training label range)
+    label_range_N: float | None = None
+    seed: int = 0
+    n_jobs: int = 2
+
+    def __post_init__(self) -> None:
+        if self.filter_mode not in FILTER_MODES:
+            raise UsageError(f"filter_mode must be one of {FILTER_MODES}, got {self.filter_mode!r}")
+        if self.n_folds < 2:
+            raise UsageError(f"n_folds must be >= 2, got {self.n_folds}")
+        if self.kalman_em_iter < 0:
+            raise UsageError(f"kalman_em_iter must be >= 0, got {self.kalman_em_iter}")
+
+
+@dataclass
+class EpisodeData:
+    """One episode as the learning code sees it (F frames).
+
+    ``raw``: fine statistics; ``force_mean_N`` (F,), ``dforce_raw_N`` (F,) = f[k] - f[k-1]
+    (NaN at run starts), ``usable`` (F,) bool (label trustworthy); ``train`` / ``test``: lists
+    of [start, stop) frame ranges; ``content_sha256`` identifies the episode.
+    """
+
+    name: str
+    fps: float
+    raw: RawFeatures
+    force_mean_N: np.ndarray
+    dforce_raw_N: np.ndarray
+    usable: np.ndarray
+    train: list[tuple[int, int]]
+    test: list[tuple[int, int]]
+    content_sha256: str = ""
+    calibration: dict | None = None
+    label_units: str = "N"
+
+
+def usable_mask(
+    valid: np.ndarray, invalid_reason: np.ndarray, force_mean: np.ndarray
+) -> np.ndarray:
+    """Frames whose mean-force label can be trusted (see the module docstring)."""
+    ok_bits = _BELOW_BREAK | _OUT_OF_RANGE | _NO_DIFF
+    return np.asarray(valid, bool) | (
+        ((np.asarray(invalid_reason).astype(np.int64) & ~ok_bits) == 0) & np.isfinite(force_mean)
+    )
+
+
+def runs(mask: np.ndarray, a: int, b: int) -> list[tuple[int, int]]:
+    """Contiguous runs [s, e) of True in ``mask[a:b]`` (absolute indices)."""
+    m = np.asarray(mask[a:b], bool).astype(np.int8)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], m, [0]])))
+    return [(a + int(s), a + int(e)) for s, e in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def _filtered(
+    x: np.ndarray, ok: np.ndarray, ranges: list[tuple[int, int]], fps: float, cfg: TrainConfig
+) -> np.ndarray:
+    """Low-pass ``x`` (F, ...) per run of ``ok`` inside each range; NaN elsewhere."""
+    out = np.full(x.shape, np.nan)
+    for a, b in ranges:
+        for s, e in runs(ok, a, b):
+            out[s:e] = lowpass(
+                x[s:e], fps, cutoff_hz=cfg.cutoff_hz, order=cfg.filter_order, mode=cfg.filter_mode
+            )
+    return out
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Learned histogram limits: spatial (3, 2) integer, temporal (2,) units/frame."""
+
+    spatial: np.ndarray
+    temporal: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"spatial": self.spatial.tolist(), "temporal": self.temporal.tolist()}
+
+
+def learn_limits(episodes: list[EpisodeData], cfg: TrainConfig) -> Limits:
+    """Histogram limits from the training ranges' frames only."""
+    sp, tp = [], []
+    for ep in episodes:
+        for a, b in ep.train:
+            sp.append(ep.raw.spatial_fine[a:b][ep.raw.ok_spatial[a:b]].sum(axis=0))
+            tp.append(ep.raw.temporal_fine[a:b][ep.raw.ok_temporal[a:b]].sum(axis=0))
+    if not sp:
+        raise UsageError("the split has no training frames")
+    return Limits(
+        learn_spatial_limits(np.array(sp, float), cfg.features.spatial),
+        learn_temporal_limits(np.array(tp, float), cfg.features.temporal),
+    )
+
+
+@dataclass
+class StreamRows:
+    """Filtered features and labels of one episode over some ranges (frame-indexed, F rows)."""
+
+    X_s: np.ndarray  # (F, 60), NaN outside the ranges or on failed frames
+    X_t: np.ndarray  # (F, 100)
+    y_s: np.ndarray  # (F,) force, NaN where not usable
+    y_t: np.ndarray  # (F,) filtered force difference, NaN where not usable
+
+
+def stream_rows(
+    ep: EpisodeData,
+    ranges: list[tuple[int, int]],
+    limits: Limits,
+    cfg: TrainConfig,
+    *,
+    labels: bool = True,
+) -> StreamRows:
+    """Features (and labels) of ``ep`` restricted to ``ranges``, filtered per run."""
+    fp = cfg.features
+    n = len(ep.raw)
+    sel = np.zeros(n, bool)
+    for a, b in ranges:
+        sel[a:b] = True
+    Xs = np.full((n, fp.spatial.n_features), np.nan)
+    Xt = np.full((n, fp.temporal.n_features), np.nan)
+    if sel.any():
+        Xs[sel] = spatial_features(ep.raw.spatial_fine[sel], limits.spatial, fp.spatial)
+        Xt[sel] = temporal_features(ep.raw.temporal_fine[sel], limits.temporal, fp.temporal)
+    Xs = _filtered(Xs, sel & ep.raw.ok_spatial & np.isfinite(Xs).all(axis=1), ranges, ep.fps, cfg)
+    Xt = _filtered(Xt, sel & ep.raw.ok_temporal & np.isfinite(Xt).all(axis=1), ranges, ep.fps, cfg)
+    ys = np.full(n, np.nan)
+    yt = np.full(n, np.nan)
+    if labels:
+        use = sel & ep.usable
+        ys[use] = ep.force_mean_N[use]
+        d = np.asarray(ep.dforce_raw_N, float)
+        yt = _filtered(d, sel & np.isfinite(d), ranges, ep.fps, cfg)
+        yt[~use] = np.nan
+    return StreamRows(Xs, Xt, ys, yt)
+
+
+def training_hash(episodes: list[EpisodeData]) -> str:
+    """sha256 over each episode's content hash and training ranges."""
+    h = hashlib.sha256()
+    for ep in episodes:
+        h.update(ep.content_sha256.encode())
+        h.update(json.dumps([list(r) for r in ep.train]).encode())
+    return h.hexdigest()
+
+
+class ForceModel:
+    """A trained two-stream estimator: limits, two StreamModels, the Kalman fusion."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        limits: Limits,
+        spatial: StreamModel,
+        temporal: StreamModel,
+        fusion: KalmanFusion,
+        info: dict[str, Any],
+    ) -> None:
+        self.config = config
+        self.limits = limits
+        self.spatial = spatial
+        self.temporal = temporal
+        self.fusion = fusion
+        self.info = info
+
+    # -- prediction ------------------------------------------------------------------------
+    def predict_episode(
+        self, ep: EpisodeData, ranges: list[tuple[int, int]]
+    ) -> dict[str, np.ndarray]:
+        """Per-frame predictions (F,) over ``ranges`` (NaN elsewhere).
+
+        Keys: ``spatial_N``, ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman filter),
+        ``fused_smooth_N`` (RTS), ``fused_dN``; each range is filtered independently.
+        """
+        rows = stream_rows(ep, ranges, self.limits, self.config, labels=False)
+        n = len(ep.raw)
+        out = {
+            k: np.full(n, np.nan)
+            for k in ("spatial_N", "temporal_dN", "fused_N", "fused_smooth_N", "fused_dN")
+        }
+        out["spatial_N"] = self.spatial.predict(rows.X_s)
+        out["temporal_dN"] = self.temporal.predict(rows.X_t)
+        for a, b in ranges:
+            x = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b])
+            xs = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b], smooth=True)
+            out["fused_N"][a:b] = x[:, 0]
+            out["fused_dN"][a:b] = x[:, 1]
+            out["fused_smooth_N"][a:b] = xs[:, 0]
+        return out
+
+    # -- persistence -----------------------------------------------------------------------
+    def manifest(self) -> dict[str, Any]:
+        import cv2
+        import scipy
+        import sklearn
+
+        return {
+            "schema": MODEL_SCHEMA,
+            "schema_version": MODEL_SCHEMA_VERSION,
+            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+            "feature_params": self.config.features.to_dict(),
+            "feature_key": self.config.features.key(),
+            "filter": {
+                "mode": self.config.filter_mode,
+                "cutoff_hz": self.config.cutoff_hz,
+                "order": self.config.filter_order,
+                "per_run": True,
+            },
+            "train_config": {
+                "candidates": list(self.config.candidates),
+                "n_folds": self.config.n_folds,
+                "cv_guard_frames": self.config.cv_guard_frames,
+                "kalman_em_iter": self.config.kalman_em_iter,
+                "label_range_N": self.config.label_range_N,
+                "seed": self.config.seed,
+            },
+            "limits": self.limits.to_dict(),
+            "models": {"spatial": self.spatial.summary(), "temporal": self.temporal.summary()},
+            "kalman": self.fusion.to_dict(),
+            "versions": {
+                "python": platform.python_version(),
+                "numpy": np.__version__,
+                "scipy": scipy.__version__,
+                "scikit-learn": sklearn.__version__,
+                "opencv": cv2.__version__,
+            },
+            **self.info,
+        }
+
+    def save(self, directory: str | os.PathLike[str]) -> Path:
+        """Write the model directory (refuses a non-empty existing one)."""
+        import joblib
+
+        d = Path(directory)
+        if d.exists() and any(d.iterdir()):
+            raise UsageError(
+                f"model directory {str(d)!r} exists and is not empty; "
+                "choose another -o or remove it"
+            )
+        d.mkdir(parents=True, exist_ok=True)
+        joblib.dump({"spatial": self.spatial, "temporal": self.temporal}, d / "estimators.joblib")
+        (d / "manifest.json").write_text(
+            json.dumps(self.manifest(), indent=2, sort_keys=True, default=_json_default) + "\n"
+        )
+        return d
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike[str]) -> ForceModel:
+        import joblib
+
+        from estimators.features import FeatureParams
+
+        d = Path(directory)
+        mpath = d / "manifest.json"
+        if not mpath.is_file():
+            raise UsageError(
+                f"{str(d)!r} is not a model directory (no manifest.json); train one with rig train"
+            )
+        try:
+            man = json.loads(mpath.read_text())
+        except json.JSONDecodeError as exc:
+            raise FormatError(f"{mpath}: not valid JSON ({exc})") from exc
+        if man.get("schema") != MODEL_SCHEMA:
+            raise FormatError(f"{mpath}: schema {man.get('schema')!r}, expected {MODEL_SCHEMA!r}")
+        if int(man.get("schema_version", 99)) > MODEL_SCHEMA_VERSION:
+            raise FormatError(
+                f"{mpath}: model schema_version {man['schema_version']} is newer "
+                "than this gripforce reads; update gripforce"
+            )
+        est = joblib.load(d / "estimators.joblib")
+        tc = man["train_config"]
+        cfg = TrainConfig(
+            features=FeatureParams.from_dict(man["feature_params"]),
+            filter_mode=man["filter"]["mode"],
+            cutoff_hz=man["filter"]["cutoff_hz"],
+            filter_order=man["filter"]["order"],
+            candidates=tuple(tc["candidates"]),
+            n_folds=tc["n_folds"],
+            cv_guard_frames=tc["cv_guard_frames"],
+            kalman_em_iter=tc["kalman_em_iter"],
+            label_range_N=tc["label_range_N"],
+            seed=tc["seed"],
+        )
+        k = man["kalman"]
+        fusion = KalmanFusion(scale=k["scale"], n_iter=k["n_iter"], use_em=k["use_em"])
+        fusion.Q_, fusion.R_ = np.array(k["Q"]), np.array(k["R"])
+        fusion.Q_init_, fusion.R_init_ = np.array(k["Q_init"]), np.array(k["R_init"])
+        fusion.loglik_ = k["loglik"]
+        lim = Limits(
+            np.array(man["limits"]["spatial"], np.int64), np.array(man["limits"]["temporal"], float)
+        )
+        info = {
+            key: man[key]
+            for key in ("training_data_sha256", "training", "label_units")
+            if key in man
+        }
+        return cls(cfg, lim, est["spatial"], est["temporal"], fusion, info)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def fit_force_model(
+    episodes: list[EpisodeData],
+    cfg: TrainConfig,
+    *,
+    on_progress: Callable[[str], None] | None = None,
+) -> ForceModel:
+    """Fit the whole estimator on the training ranges of ``episodes`` (never their tests)."""
+    say = on_progress or (lambda _m: None)
+    limits = learn_limits(episodes, cfg)
+    Xs, Xt, ys, yt, bs, bt, where_s, where_t = [], [], [], [], [], [], [], []
+    block = 0
+    per_ep_rows = []
+    for ei, ep in enumerate(episodes):
+        rows = stream_rows(ep, ep.train, limits, cfg)
+        per_ep_rows.append(rows)
+        for a, b in ep.train:
+            idx = np.arange(a, b)
+            ms = np.isfinite(rows.y_s[a:b]) & np.isfinite(rows.X_s[a:b]).all(axis=1)
+            mt = np.isfinite(rows.y_t[a:b]) & np.isfinite(rows.X_t[a:b]).all(axis=1)
+            Xs.append(rows.X_s[a:b][ms])
+            ys.append(rows.y_s[a:b][ms])
+            Xt.append(rows.X_t[a:b][mt])
+            yt.append(rows.y_t[a:b][mt])
+            bs.append(np.full(ms.sum(), block))
+            bt.append(np.full(mt.sum(), block))
+            where_s.append((ei, idx[ms]))
+            where_t.append((ei, idx[mt]))
+            block += 1
+    Xs_, ys_, Xt_, yt_ = (np.concatenate(v) for v in (Xs, ys, Xt, yt))
+    if ys_.size < 100 or yt_.size < 100:
+        raise UsageError(
+            f"too few usable training frames ({ys_.size} spatial, {yt_.size} "
+            "temporal); record longer sessions or check the episode's valid mask"
+        )
+    common = {
+        "candidates": cfg.candidates,
+        "n_folds": cfg.n_folds,
+        "guard": cfg.cv_guard_frames,
+        "random_state": cfg.seed,
+        "n_jobs": cfg.n_jobs,
+    }
+    say(f"spatial stream: {ys_.size} frames x {Xs_.shape[1]} features")
+    sp = StreamModel(**common).fit(
+        Xs_, ys_, np.concatenate(bs), on_progress=lambda m: say(f"spatial {m}")
+    )
+    say(f"temporal stream: {yt_.size} frames x {Xt_.shape[1]} features")
+    tm = StreamModel(**common).fit(
+        Xt_, yt_, np.concatenate(bt), on_progress=lambda m: say(f"temporal {m}")
+    )
+    # out-of-fold predictions back on the frame axis, per training range
+    oof_s = [np.full(len(ep.raw), np.nan) for ep in episodes]
+    oof_t = [np.full(len(ep.raw), np.nan) for ep in episodes]
+    pos = 0
+    for ei, idx in where_s:
+        oof_s[ei][idx] = sp.oof_[pos : pos + idx.size]
+        pos += idx.size
+    pos = 0
+    for ei, idx in where_t:
+        oof_t[ei][idx] = tm.oof_[pos : pos + idx.size]
+        pos += idx.size
+    label_range = cfg.label_range_N
+    if label_range is None:
+        label_range = float(np.ptp(ys_)) or 1.0
+    scale = (label_range / ADC_FULL_SCALE) ** 2
+    say("Kalman fusion: EM on out-of-fold training predictions")
+    fusion = KalmanFusion(scale=scale, n_iter=cfg.kalman_em_iter, use_em=cfg.kalman_em_iter > 0)
+    # EM on the longest training range (the filter must not integrate across range gaps)
+    best = max(
+        ((ei, a, b) for ei, ep in enumerate(episodes) for a, b in ep.train),
+        key=lambda r: r[2] - r[1],
+    )
+    ei, a, b = best
+    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b])
+    info = {
+        "training_data_sha256": training_hash(episodes),
+        "training": {
+            "episodes": [
+                {
+                    "name": ep.name,
+                    "content_sha256": ep.content_sha256,
+                    "train": [list(r) for r in ep.train],
+                }
+                for ep in episodes
+            ],
+            "rows_spatial": int(ys_.size),
+            "rows_temporal": int(yt_.size),
+            "label_range_N": label_range,
+            "kalman_em_range": [ei, a, b],
+        },
+        "label_units": episodes[0].label_units,
+    }
+    return ForceModel(cfg, limits, sp, tm, fusion, info)

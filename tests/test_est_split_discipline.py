@@ -1,0 +1,92 @@
+"""Split discipline: nothing of the test frames (features, labels, limits) reaches training."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from estimators.features import FeatureParams, RawFeatures
+from estimators.spatial import N_FINE_TOTAL
+from estimators.temporal import TemporalParams
+from estimators.train import EpisodeData, TrainConfig, fit_force_model
+
+
+def _episode(seed: int, n: int = 1400) -> EpisodeData:
+    rng = np.random.default_rng(seed)
+    tp = TemporalParams()
+    t = np.arange(n) / 59.94
+    force = 4 + 3 * np.sin(2 * np.pi * 0.4 * t) + 1.5 * np.sin(2 * np.pi * 1.1 * t + seed)
+    d = np.diff(force, prepend=np.nan)
+    sf = np.zeros((n, N_FINE_TOTAL))
+    # saturation histogram shifts with force; hue and value are noise
+    for k in range(n):
+        s = np.clip(rng.normal(150 - 8 * force[k], 10, 400).astype(int), 0, 255)
+        sf[k, 180:436] = np.bincount(s, minlength=256)
+        sf[k, :180] = np.bincount(rng.integers(20, 60, 400), minlength=180)
+        sf[k, 436:] = np.bincount(rng.integers(100, 200, 400), minlength=256)
+    n_m = 2 * tp.fine_half_bins + 1
+    tf = np.zeros((n, tp.dir_bins, n_m))
+    centre = tp.fine_half_bins
+    for k in range(n):
+        shift = int(np.clip(d[k] * 400, -40, 40)) if np.isfinite(d[k]) else 0
+        m = np.clip(rng.normal(centre + shift, 8, 300).astype(int), 0, n_m - 1)
+        tf[k] = np.bincount(m, minlength=n_m)[None, :] / tp.dir_bins
+    ok = np.ones(n, bool)
+    ok_t = ok.copy()
+    ok_t[0] = False
+    raw = RawFeatures(sf, tf.reshape(n, -1), ok, ok_t, np.zeros((n, 6)), np.zeros(n, np.uint8))
+    return EpisodeData(
+        name=f"ep{seed}", fps=59.94, raw=raw, force_mean_N=force, dforce_raw_N=d,
+        usable=np.ones(n, bool), train=[(0, 700), (1060, n)], test=[(760, 1000)],
+        content_sha256=f"sha{seed}",
+    )
+
+
+def _poison(ep: EpisodeData, rng: np.random.Generator) -> EpisodeData:
+    (a, b), = ep.test
+    sf = ep.raw.spatial_fine.copy()
+    tf = ep.raw.temporal_fine.copy()
+    sf[a:b] = rng.integers(0, 1000, sf[a:b].shape)
+    tf[a:b] = rng.integers(0, 1000, tf[a:b].shape)
+    raw = RawFeatures(sf, tf, ep.raw.ok_spatial, ep.raw.ok_temporal, ep.raw.geometry,
+                      ep.raw.reason)
+    f = ep.force_mean_N.copy()
+    d = ep.dforce_raw_N.copy()
+    f[a:b] = 1e6
+    d[a:b] = -1e6
+    return EpisodeData(name=ep.name, fps=ep.fps, raw=raw, force_mean_N=f, dforce_raw_N=d,
+                       usable=ep.usable, train=ep.train, test=ep.test,
+                       content_sha256=ep.content_sha256)
+
+
+def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
+    cfg = TrainConfig(features=FeatureParams(), candidates=("ridge", "knn"), n_folds=3,
+                      kalman_em_iter=3)
+    eps = [_episode(1), _episode(2)]
+    rng = np.random.default_rng(9)
+    clean = fit_force_model(eps, cfg)
+    dirty = fit_force_model([_poison(ep, rng) for ep in eps], cfg)
+    assert np.array_equal(clean.limits.spatial, dirty.limits.spatial)
+    assert np.array_equal(clean.limits.temporal, dirty.limits.temporal)
+    assert np.array_equal(clean.spatial.oof_, dirty.spatial.oof_)
+    assert np.array_equal(clean.temporal.oof_, dirty.temporal.oof_)
+    assert np.array_equal(clean.fusion.Q_, dirty.fusion.Q_)
+    assert np.array_equal(clean.fusion.R_, dirty.fusion.R_)
+    assert clean.spatial.weights_ == dirty.spatial.weights_
+    # same predictions on the same (clean) inputs, train and test ranges alike
+    for ep in eps:
+        rngs = ep.train + ep.test
+        pc, pd = clean.predict_episode(ep, rngs), dirty.predict_episode(ep, rngs)
+        for k in pc:
+            assert np.array_equal(pc[k], pd[k], equal_nan=True), k
+    # and the model is not trivial: the spatial stream tracks force on the test block
+    ep = eps[0]
+    (a, b), = ep.test
+    p = clean.predict_episode(ep, ep.test)
+    r2 = 1 - np.mean((p["spatial_N"][a:b] - ep.force_mean_N[a:b]) ** 2) / np.var(
+        ep.force_mean_N[a:b])
+    assert r2 > 0.8
+    # poisoning a *training* frame does change the model (the test above could fail)
+    e2 = _episode(1)
+    e2.force_mean_N[100:200] += 5.0
+    moved = fit_force_model([e2, eps[1]], cfg)
+    assert not np.array_equal(moved.spatial.oof_, clean.spatial.oof_)
