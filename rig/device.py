@@ -345,10 +345,8 @@ class Rig:
         Raises DeviceError on an error frame, RigTimeoutError if nothing answers within
         ``timeout_s`` (default ``reply_timeout_s``), RigConnectionError if the device is gone.
         """
-        data = p.encode_command(line)
-        if len(data) > p.MAX_COMMAND_LEN:
-            raise UsageError(f"command {line!r} is longer than {p.MAX_COMMAND_LEN - 1} chars")
-        return self._command_raw(data, line, timeout_s)
+        # no length check here: the firmware answers LINE_TOO_LONG itself
+        return self._command_raw(p.encode_command(line), line, timeout_s)
 
     def _command_raw(self, data: bytes, line: str, timeout_s: float | None) -> str:
         words = line.split()

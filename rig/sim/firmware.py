@@ -110,6 +110,11 @@ class _TruthBuffer:
     rows: list[tuple] = field(default_factory=list)
 
 
+def period_us_for(rate_hz: int) -> int:
+    """The firmware's sample period for ``rate_hz``: whole Timer1 counts of 4 us."""
+    return 4 * ((250_000 + rate_hz // 2) // rate_hz)
+
+
 class _Disconnect(Exception):
     pass
 
@@ -142,7 +147,7 @@ class VirtualFirmware:
         fsr_right: FSRSensor | None = None,
         faults: FaultConfig | None = None,
         adc_gap_us: float = 110.0,
-        ring_size: int = 64,
+        ring_size: int = 32,
         baud: int = 0,
         led_pin: int = 7,
         keep_truth: bool = True,
@@ -487,14 +492,15 @@ class VirtualFirmware:
             if not data:
                 return
             for byte in data:
+                if byte == 0x0D:
+                    continue  # a carriage return is ignored wherever it is
                 if byte == 0x0A:
                     if self._rx_discard:
                         self._rx_discard = False
                         self._answer_error(p.ErrorCode.LINE_TOO_LONG,
                                            f"line too long (max {p.MAX_COMMAND_LEN} chars)")
                     else:
-                        line = self._rx.decode("ascii", errors="replace")
-                        self._handle(line.rstrip("\r"), now)
+                        self._handle(self._rx.decode("ascii", errors="replace"), now)
                     self._rx.clear()
                 elif not self._rx_discard:
                     self._rx.append(byte)
@@ -511,7 +517,13 @@ class VirtualFirmware:
     def _info_text(self) -> str:
         return (f"gripforce fw={FW_VERSION} proto={p.PROTOCOL_VERSION} rate_hz={self._rate_hz} "
                 f"led_ms={self._led_ms_default} led_pin={self.led_pin} baud={self.baud} "
-                f"adc_bits={self.fsr_left.params.adc_bits} build=virtual sim=1")
+                f"adc_bits={self.fsr_left.params.adc_bits} period_us={self.period_us} "
+                f"ring={self.ring_size} build=virtual sim=1")
+
+    @property
+    def period_us(self) -> int:
+        """Sample period on the MCU clock: Timer1 at 4 us per count, like the UNO firmware."""
+        return period_us_for(self._rate_hz)
 
     @staticmethod
     def _int_arg(word: str, lo: int, hi: int) -> int | None:
@@ -527,6 +539,8 @@ class VirtualFirmware:
         self.stats.commands += 1
         cmd, args = words[0], words[1:]
         E = p.ErrorCode
+        if len(words) > 4:
+            return self._answer_error(E.BAD_ARGUMENT, "bad argument: too many words")
         if cmd == "info":
             if args:
                 return self._answer_error(E.BAD_ARGUMENT, "info takes no argument")
@@ -543,7 +557,8 @@ class VirtualFirmware:
                 led_ms = v
             if self._streaming:
                 return self._answer_error(E.BUSY, "busy: already streaming, send stop first")
-            self._answer(f"ok start rate_hz={self._rate_hz} led_ms={led_ms}")
+            self._answer(f"ok start rate_hz={self._rate_hz} led_ms={led_ms} "
+                         f"period_us={self.period_us}")
             self._begin_stream(now, led_ms)
             return None
         if cmd == "stop":
@@ -566,7 +581,7 @@ class VirtualFirmware:
             if self._streaming:
                 return self._answer_error(E.BUSY, "busy: streaming, send stop first")
             self._rate_hz = v
-            return self._answer(f"ok rate_hz={v}")
+            return self._answer(f"ok rate_hz={v} period_us={self.period_us}")
         if cmd == "led":
             if len(args) != 1:
                 return self._answer_error(E.BAD_ARGUMENT, "usage: led <ms>")
@@ -583,7 +598,7 @@ class VirtualFirmware:
     def _begin_stream(self, now: float, led_ms: int) -> None:
         self._streaming = True
         self._stream_index += 1
-        self._period_us = 1e6 / self._rate_hz
+        self._period_us = float(self.period_us)
         # the timer starts with the command; its first interrupt comes one period later
         self._t0_mcu_us = float(self.mcu_time_us(now)) + self._period_us
         self._led_off_mcu_us = self._t0_mcu_us + led_ms * 1000.0
