@@ -218,6 +218,7 @@ def measure(
     prev_raw: int | None = None
     t0_us: int | None = None
     rig.start()
+    completed = False
     try:
         last_data = time.monotonic()
         settled = False
@@ -252,9 +253,14 @@ def measure(
                     break
             if t_end >= settle.max_wait_s:
                 break
+        completed = True
     finally:
-        rig.stop()
-        _drain(rig)
+        try:
+            rig.stop()
+            _drain(rig)
+        except Exception:
+            if completed:  # otherwise keep the error that got us here (e.g. device lost)
+                raise
     t = np.asarray(t_list)
     c = np.asarray(c_list)
     if not settled:

@@ -93,3 +93,56 @@ def test_calibrate_port_refuses_a_disconnected_sensor(tmp_path):
         with pytest.raises(CalibrationError, match="right sensor never responded"):
             calibrate_port(fw.port, cfg, prompt=_prompt(fw, log))
     assert log[1] == "place 1.00 N (102 g) on the right sensor, press Enter when it rests"
+
+
+def test_device_lost_mid_session_is_reported_not_masked():
+    from rig.errors import RigConnectionError
+
+    with VirtualFirmware(speed=0, seed=5) as fw, Rig.open(fw.port) as rig:
+        def prompt(req: PromptRequest) -> None:
+            fw.set_force(req.load_N, 0.0)
+            if req.index == 3:
+                fw.disconnect()
+
+        with pytest.raises(RigConnectionError):
+            run_session(rig, SessionConfig(settle=SettleCriterion(window_s=0.5)), prompt=prompt)
+
+
+class _SteppingFirmware(VirtualFirmware):
+    """A rig that applies the next load itself at every `start` (what --yes is for)."""
+
+    def __init__(self, loads, **kw):
+        super().__init__(**kw)
+        self._loads = list(loads)
+
+    def _begin_stream(self, now, led_ms):
+        self.set_force(self._loads.pop(0) if self._loads else 0.0, 0.0)
+        super()._begin_stream(now, led_ms)
+
+
+def test_cli_scripted_session_on_the_virtual_rig(tmp_path, capsys):
+    import json
+
+    from dataset.calibration import Calibration
+    from rig.cli import run
+
+    loads = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 15.0)
+    steps = list(loads) + list(reversed(loads[:-1]))
+    params = FSRParams(hysteresis=0.0, creep=0.0)
+    left = FSRSensor(params, seed=8)
+    out = tmp_path / "cal.json"
+    with _SteppingFirmware(steps, speed=0, seed=8, fsr_left=left) as fw:
+        rc = run(["calibrate", "--port", fw.port, "--sensor", "left", "--loads",
+                  ",".join(f"{v:g}" for v in loads), "--yes", "--settle-s", "0.5",
+                  "--sensor-id", "FSR-X", "-o", str(out), "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "[1/13] remove every load from the left sensor" in cap.err
+    assert "[5/13] place 5.00 N (510 g) on the left sensor" in cap.err
+    assert json.loads(cap.out)["sensors"]["left"]["model"] in ("power_law", "pchip_loglog")
+    cal = Calibration.load(out)
+    curve = cal.curve("left", sensor_id="FSR-X")
+    assert cal.source["port"] == fw.port and "fw=" in cal.source["firmware"]
+    test = np.array([0.8, 3.0, 7.0, 12.0])
+    f, _ = counts_to_newtons(left.ideal_counts(test), curve)
+    assert np.max(np.abs(f - test)) <= 0.01 * 15
