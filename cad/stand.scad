@@ -45,10 +45,10 @@ base_w = 30; // [15:1:100]
 base_t = 8; // [3:0.5:30]
 // Post: thickness along x (the M3 screws pass through it)
 post_t = 12; // [5:0.5:40]
-// Buttress behind the post: length along x (0: none) and height
+// Buttresses behind the post, at its two sides: length along x (0: none) and height
 rib_len = 20; // [0:1:100]
 rib_h = 70; // [0:1:300]
-// Rib thickness (y)
+// Thickness (y) of each buttress
 rib_w = 8; // [2:0.5:50]
 // Printer bed (x, y) the stand must fit on, lying flat
 bed_size = [250, 210];
@@ -98,8 +98,11 @@ assert(abs(tool_offset_y) + max(mount_hole_d, led_lead_hole_d + 1) / 2 + min_wal
            base_w / 2 - max(mount_hole_d, led_lead_hole_d + 1) / 2 - min_wall, ", got ", tool_offset_y));
 assert(post_t >= 2 * min_wall + mount_hole_d,
        str("post_t must be >= ", 2 * min_wall + mount_hole_d, ", got ", post_t));
-assert(rib_len == 0 || (rib_h > 0 && rib_h <= post_top && rib_w <= base_w),
-       str("rib_h must be in (0, post height ", post_top, "] and rib_w <= base_w, got ", [rib_h, rib_w]));
+assert(rib_len == 0 || (rib_h > base_t && rib_h <= post_top),
+       str("rib_h must be in (base_t, post height ", post_top, "], got ", rib_h));
+assert(rib_len == 0 || abs(tool_offset_y) + (led_lead_hole_d + 1) / 2 + min_wall <= base_w / 2 - rib_w,
+       str("rib_w must leave the LED wire passage free between the buttresses: rib_w <= ",
+           base_w / 2 - abs(tool_offset_y) - (led_lead_hole_d + 1) / 2 - min_wall, ", got ", rib_w));
 assert(stand_x1 - stand_x0 <= bed_size[0] && base_w <= bed_size[1],
        str("the stand (", stand_x1 - stand_x0, " x ", base_w, " mm) does not fit the bed ",
            bed_size, "; reduce tool_distance or enlarge bed_size"));
@@ -121,17 +124,21 @@ module stand() {
       translate([stand_x0, -base_w / 2, 0]) cube([deck_len, base_w, deck_h]);
       // post: from the base up to the tool's rear end, behind the tool's mount
       translate([post_x, -base_w / 2, 0]) cube([post_t, base_w, post_top]);
-      // buttress behind the post (sloped face looks up: no overhang)
+      // two buttresses behind the post, flush with its sides (sloped faces look up: no
+      // overhang); the wires leave the post between them
       if (rib_len > 0)
-        translate([post_x + post_t - eps, rib_w / 2, 0]) rotate([90, 0, 0])
-          linear_extrude(height = rib_w)
-            polygon([[0, 0], [rib_len + eps, 0], [rib_len + eps, base_t], [0, rib_h]]);
+        for (y = [-base_w / 2 + rib_w, base_w / 2])
+          translate([post_x + post_t - eps, y, 0]) rotate([90, 0, 0])
+            linear_extrude(height = rib_w)
+              polygon([[0, 0], [rib_len + eps, 0], [rib_len + eps, base_t], [0, rib_h]]);
     }
     // 1/4"-20 camera screw: through hole, head recess from below with a conical roof
     translate([0, 0, -1]) cylinder(h = deck_h + 2, d = camera_hole_d, $fn = facets);
-    translate([0, 0, -1]) cylinder(h = head_recess_h - cone_h + 1, d = camera_screw_head_d, $fn = facets);
-    translate([0, 0, head_recess_h - cone_h - eps])
-      cylinder(h = cone_h + eps, d1 = camera_screw_head_d, d2 = camera_hole_d - 0.02, $fn = facets);
+    // head recess: a cylinder with a conical roof that runs on to a point inside the hole
+    rotate_extrude($fn = facets)
+      polygon([[0, -1], [camera_screw_head_d / 2, -1], [camera_screw_head_d / 2, head_recess_h - cone_h],
+               [0.05, head_recess_h - cone_h + 1.1 * (camera_screw_head_d / 2 - 0.05)],
+               [0, head_recess_h - cone_h + 1.1 * (camera_screw_head_d / 2 - 0.05)]]);
     // M3 holes for the tool's mount (tool is tip-down: its x runs down from tool_rear_z)
     for (mx = [mount_hole_x, mount_hole_x2])
       translate([post_x - 1, tool_offset_y, tool_rear_z - mx]) teardrop_y(mount_hole_d, post_t + 2);

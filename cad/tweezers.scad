@@ -170,12 +170,12 @@ module pocket_cutter() {
       cylinder(h = pocket_depth, d1 = pocket_d, d2 = pocket_rim_d, $fn = facets);
     cylinder(h = 1, d1 = pocket_rim_d, d2 = pocket_rim_d + 2 * pocket_chamfer / pocket_depth, $fn = facets);
   }
-  // tail channel: trapezoid in (z, y), extruded along x from the pocket centre to past x = 0
-  k = pocket_chamfer / pocket_depth;  // horizontal run per unit depth of the sloped edges
-  translate([-1, 0, pocket_z]) rotate([90, 0, 90])
+  // tail channel: trapezoid in (y, z), extruded along x from past x = 0 to the pocket centre
+  k = pocket_chamfer / pocket_depth;  // run along z per unit depth of the sloped edges
+  translate([-1, 0, pocket_z]) rotate([90, 0, 90])  // polygon x -> y, polygon y -> z
     linear_extrude(height = pad_x + 1)
-      polygon([[-tail_w / 2, -pocket_depth], [tail_w / 2, -pocket_depth],
-               [tail_w / 2 + k * (pocket_depth + 1), 1], [-tail_w / 2 - k * (pocket_depth + 1), 1]]);
+      polygon([[-pocket_depth, -tail_w / 2], [-pocket_depth, tail_w / 2],
+               [1, tail_w / 2 + k * (pocket_depth + 1)], [1, -tail_w / 2 - k * (pocket_depth + 1)]]);
 }
 
 module hex_prism(af, h) {
