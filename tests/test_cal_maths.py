@@ -11,6 +11,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dataset.calibration import (
     FLAG_BELOW_BREAK,
@@ -358,3 +360,48 @@ def test_circuit_validates():
     with pytest.raises(UsageError, match="r_m_ohm"):
         Circuit(r_m_ohm=-1)
     assert Circuit(adc_bits=12).adc_max == 4095
+
+
+# -- properties -------------------------------------------------------------------------------
+
+REFUSED: list[int] = []
+ACCEPTED: list[int] = []
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    k=st.floats(3e-6, 3e-4),
+    n=st.floats(0.6, 1.6),
+    sat=st.one_of(st.none(), st.floats(5e-4, 2e-2)),
+    noise=st.floats(0.0, 1.5),
+    model=st.sampled_from(["power_law", "pchip_loglog"]),
+    seed=st.integers(0, 1000),
+)
+def test_any_fitted_curve_is_monotone_and_flags_are_consistent(k, n, sat, noise, model, seed):
+    rng = np.random.default_rng(seed)
+    g_lin = k * np.array(LOADS) ** n
+    g = g_lin if sat is None else g_lin / (1 + g_lin / sat)
+    g[0] = 0.0
+    c = conductance_to_counts(g) + rng.normal(0, noise / 10, g.size)
+    c = np.clip(c, 0, 1023)
+    try:
+        curve = fit_sensor(_pts(list(c)), sensor="left", models=(model,))
+    except CalibrationError as exc:  # only legitimate refusals (saturated or flat top)
+        REFUSED.append(1)
+        assert "non-monotone" in str(exc) or "too few" in str(exc) or "never" in str(exc)
+        return
+    ACCEPTED.append(1)
+    grid = np.linspace(0, 1023, 2047)
+    f, flags = counts_to_newtons(grid, curve)
+    assert np.all(np.isfinite(f))
+    assert np.all(np.diff(f) >= -1e-9)
+    inside = (grid >= curve.range_counts[0]) & (grid <= curve.range_counts[1])
+    inside &= grid < curve.saturation_counts
+    assert not flags[inside].any()
+    assert np.all(flags[~inside] != 0)
+    assert np.all(f[flags & FLAG_BELOW_BREAK != 0] == 0.0)
+
+
+def test_the_property_test_mostly_fits():
+    # runs after the property test (file order): most random curves must be accepted
+    assert len(ACCEPTED) >= 3 * len(REFUSED), (len(ACCEPTED), len(REFUSED))
