@@ -39,6 +39,8 @@ class SynthSession:
     t_frames_s: np.ndarray  # (F,)
     force_frames_N: np.ndarray  # (F, 2) true force averaged over each exposure
     led_roi: tuple[int, int, int, int]
+    sample_t_mcu_us: np.ndarray  # (N,) every sample tick (including dropped ones)
+    sample_force_N: np.ndarray  # (N, 2) true force at each tick
 
 
 def force_profile(t_s: np.ndarray, seed: int) -> np.ndarray:
@@ -161,7 +163,7 @@ def make_session(
     # Force.
     force_true = force_profile(t_true, seed)
     counts = force_to_counts(force_true, rng, adc_noise)
-    sub = np.linspace(0, exposure_s, 41)
+    sub = np.linspace(0, exposure_s, 17)
     ff = np.stack([force_profile(tf + s, seed) for s in sub]).mean(axis=0)
     # Recording (through the real writer).
     rec_path = out_dir / "recording.h5"
@@ -182,6 +184,7 @@ def make_session(
     lit = exposure_overlap(tf, exposure_s, on_v, off_v) if with_led else np.zeros(nf)
     base = np.full((H, W, 3), (40, 45, 50), np.float32)
     vid = out_dir / "video.mov"
+    bank = rng.normal(0, 1.5, (16, H, W, 3)).astype(np.float32)  # sensor noise, re-used
     with H264Writer(vid, (W, H)) as vw:
         for i in range(nf):
             img = base * (1 + 0.05 * np.sin(2 * np.pi * 0.1 * tf[i]))
@@ -191,7 +194,7 @@ def make_session(
                 img[H // 2 - half : H // 2 + half, cx - half : cx + half] = (90, 120, 190)
             img[..., 1] += 190 * lit[i] * blob
             img[..., 0] += 40 * lit[i] * blob
-            img += rng.normal(0, 1.5, img.shape).astype(np.float32)
+            img += bank[int(rng.integers(0, len(bank)))]
             vw.write(np.clip(img, 0, 255).astype(np.uint8))
     cal = write_calibration(out_dir / "cal.json")
     roi = (lx - 2 * r, ly - 2 * r, 4 * r, 4 * r)
@@ -200,6 +203,7 @@ def make_session(
         dir=out_dir, video=vid, recording=rec_path, calibration=cal, exposure_s=exposure_s,
         led_on_video_s=on_v, led_off_video_s=off_v if off_v < tf[-1] else None,
         scale=scale, offset_s=offset, t_frames_s=tf, force_frames_N=ff, led_roi=roi,
+        sample_t_mcu_us=t_mcu, sample_force_N=force_true,
     )
 
 
@@ -217,3 +221,41 @@ def test_synth_session_is_consistent(tmp_path: Path) -> None:
     cap = cv2.VideoCapture(str(s.video))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == s.t_frames_s.size
     cap.release()
+
+
+def score(s: SynthSession, result) -> dict[str, float]:
+    """Errors of a build against the session's truth.
+
+    ``label_pipeline_pct``: labels computed from the *true* per-sample force through the
+    fitted sync and the exposure averaging (calibration error excluded), max abs error over
+    valid frames in % of the force range; ``label_full_pct``: the episode's own labels
+    (ADC quantisation and noise through the calibration included).
+    """
+    from dataset.episode import Episode
+    from dataset.labels import frame_labels
+
+    ep = Episode.open(result.out)
+    sync = result.sync
+    f_range = float(np.ptp(s.force_frames_N))
+    lab = frame_labels(
+        frame_t_video_s=ep.t_video_s, exposure_s=ep.exposure_s,
+        sample_t_video_s=sync.mcu_to_video_s(s.sample_t_mcu_us), force=s.sample_force_N,
+        sample_flags=np.zeros(s.sample_force_N.shape, np.uint8),
+        led_on_video_s=sync.led_on_video_s, led_off_video_s=sync.led_off_video_s,
+        fps=ep.fps, max_gap_s=0.015,
+    )
+    v = ep.valid & lab.valid
+    pipe = np.abs(lab.force_N[v] - s.force_frames_N[v]).max() / f_range * 100
+    full = np.abs(ep.force_N[v] - s.force_frames_N[v]).max() / f_range * 100
+    off_err = (
+        float("nan") if sync.led_off_video_s is None or s.led_off_video_s is None
+        else (sync.led_off_video_s - s.led_off_video_s) * 1e3
+    )
+    return {
+        "on_err_ms": (sync.led_on_video_s - s.led_on_video_s) * 1e3,
+        "off_err_ms": off_err,
+        "drift_err_ppm": (sync.scale - s.scale) * 1e6,
+        "label_pipeline_pct": float(pipe),
+        "label_full_pct": float(full),
+        "valid_frames": int(v.sum()),
+    }

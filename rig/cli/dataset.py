@@ -47,19 +47,20 @@ def build(
     from dataset.build import build_episode
     from rig.cli._common import err_console
 
-    with Progress(
-        TextColumn("reading video"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-        TimeRemainingColumn(), console=err_console, transient=True,
-    ) as bar:
-        task = bar.add_task("video", total=None)
+    kw = dict(led_roi=led_roi, raw=raw, exposure_s=exposure_ms * 1e-3)
+    if not err_console.is_terminal:
+        res = build_episode(recording, video, calibration, output, **kw)
+    else:
+        with Progress(
+            TextColumn("reading video"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+            TimeRemainingColumn(), console=err_console, transient=True,
+        ) as bar:
+            task = bar.add_task("video", total=None)
 
-        def progress(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total or None)
+            def progress(done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total or None)
 
-        res = build_episode(
-            recording, video, calibration, output, led_roi=led_roi, raw=raw,
-            progress=progress, exposure_s=exposure_ms * 1e-3,
-        )
+            res = build_episode(recording, video, calibration, output, progress=progress, **kw)
     s = res.sync
     say(
         f"LED {'found' if res.auto_roi else 'given'} at {res.roi.as_text()}; on at "
