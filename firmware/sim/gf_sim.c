@@ -23,7 +23,9 @@
 //   While no host has the pty open, simulated time stands still (--run-unconnected: it runs on
 //   and the UART output is discarded, as by a USB-serial bridge nobody listens to).
 // Input: bytes from the host are queued and fed to the UART only while simavr's RX FIFO is not
-//   full (XON/XOFF IRQs) and the receiver is enabled.
+//   full (XON/XOFF IRQs) and the receiver is enabled. After the reset on open, bytes that arrive
+//   before the firmware's first output byte (its HELLO) are dropped, as the UNO's bootloader
+//   swallows them.
 // Stops on SIGINT/SIGTERM, after --duration simulated seconds, when the parent process exits,
 //   or when the firmware crashes/ends (exit status 0, 0, 0, 1).
 
@@ -77,6 +79,11 @@ static int g_master = -1;
 static int g_inotify = -1;  // IN_OPEN on the slave path: a host opened the pty (never missed)
 static int g_connected = 0;
 static uint64_t g_opens;
+// After a reset, host bytes are dropped until the new boot's first output byte has been written
+// to the pty (as the UNO's bootloader swallows what arrives while it runs): a host cannot have
+// seen the HELLO before then, so nothing it sent in reply to it is lost.
+static int g_boot_discard = 0;
+static uint64_t g_bytes_boot_dropped;
 static volatile int g_xoff = 0;
 static uint8_t *g_outq;
 static size_t g_out_head, g_out_tail;  // bytes [tail, head) pending, modulo OUTQ_SIZE
@@ -235,6 +242,7 @@ static void sim_reset(void) {
   g_avr->state = cpu_Running;
   g_cycle_offset = before - g_avr->cycle;
   g_xoff = 0;
+  g_boot_discard = 1;
 }
 
 // True if a host opened the slave since the last call (inotify IN_OPEN events). Needed because
@@ -282,6 +290,10 @@ static void bridge_service(int reset_on_open, int wait_ms) {
     if (room > sizeof buf) room = sizeof buf;
     if (room) {
       ssize_t n = read(g_master, buf, room);
+      if (g_boot_discard && n > 0) {
+        g_bytes_boot_dropped += (uint64_t)n;
+        n = 0;
+      }
       for (ssize_t i = 0; i < n; i++) {
         g_inq[g_in_head] = buf[i];
         g_in_head = (g_in_head + 1) & (INQ_SIZE - 1);
@@ -292,6 +304,7 @@ static void bridge_service(int reset_on_open, int wait_ms) {
     size_t chunk = g_out_head >= g_out_tail ? g_out_head - g_out_tail : OUTQ_SIZE - g_out_tail;
     ssize_t n = write(g_master, g_outq + g_out_tail, chunk);
     if (n <= 0) break;
+    g_boot_discard = 0;
     g_bytes_out += (uint64_t)n;
     g_out_tail = (g_out_tail + (size_t)n) & (OUTQ_SIZE - 1);
   }
@@ -516,10 +529,11 @@ int main(int argc, char **argv) {
   if (g_led_log) fclose(g_led_log);
   fprintf(stderr,
           "gf_sim: stopped (%s) at %.6f s simulated after %.3f s wall; %llu opens; uart out %llu "
-          "B, in %llu B, discarded %llu B\n",
+          "B, in %llu B, discarded %llu B out and %llu B in during boot\n",
           reason, sim_s(), now_s() - wall_start, (unsigned long long)g_opens,
           (unsigned long long)g_bytes_out,
-          (unsigned long long)g_bytes_in, (unsigned long long)g_bytes_discarded);
+          (unsigned long long)g_bytes_in, (unsigned long long)g_bytes_discarded,
+          (unsigned long long)g_bytes_boot_dropped);
   close(g_master);
   fclose(out);
   return status;

@@ -348,11 +348,11 @@ bool parse_u32(const char* s, uint32_t lo, uint32_t hi, uint32_t* out) {
 }
 
 void cmd_start(uint8_t argc, char** argv) {
-  if (g_streaming) return send_error(kBusy, PSTR("busy: already streaming, send stop first"));
   uint32_t led_ms = g_led_ms;
   if (argc > 2 || (argc == 2 && !parse_u32(argv[1], 1, GF_MAX_LED_MS, &led_ms))) {
     return send_error(kBadArgument, PSTR("bad argument: start [led_ms], led_ms 1..86400000"));
   }
+  if (g_streaming) return send_error(kBusy, PSTR("busy: already streaming, send stop first"));
   g_stream_led_ms = led_ms;
   g_sent = 0;
   g_overflow_reported = false;
@@ -383,11 +383,11 @@ void cmd_stop(uint8_t argc) {
 }
 
 void cmd_rate(uint8_t argc, char** argv) {
-  if (g_streaming) return send_error(kBusy, PSTR("busy: rate only while stopped, send stop first"));
   uint32_t hz;
   if (argc != 2 || !parse_u32(argv[1], GF_MIN_RATE_HZ, GF_MAX_RATE_HZ, &hz)) {
     return send_error(kBadArgument, PSTR("bad argument: rate <hz>, hz 10..1000"));
   }
+  if (g_streaming) return send_error(kBusy, PSTR("busy: rate only while stopped, send stop first"));
   set_rate(static_cast<uint16_t>(hz));
   Text t;
   t.p(PSTR("ok")).kv(PSTR("rate_hz"), g_rate_hz).kv(PSTR("period_us"), static_cast<uint32_t>(g_period_ticks) * 4);
@@ -416,7 +416,7 @@ void execute(char* line) {
     argv[argc++] = p;
     while (*p && *p != ' ' && *p != '\t') p++;
   }
-  if (argc == 0) return send_error(kUnknownCommand, PSTR("unknown command: empty line"));
+  if (argc == 0) return;  // blank lines are ignored (hosts send one to end a partial line)
   const char* c = argv[0];
   if (strcmp_P(c, PSTR("info")) == 0) {
     if (argc != 1) return send_error(kBadArgument, PSTR("bad argument: info takes no argument"));
