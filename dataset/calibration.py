@@ -607,8 +607,7 @@ def fit_sensor(
         return np.asarray(model_force_N(chosen, params, c, circuit), dtype=np.float64)
 
     sat = _saturation_counts(chosen, params, circuit, float(fc[-1]), full_scale)
-    sat = max(sat, float(fc[-1]) + 0.5) if sat <= fc[-1] else sat
-    sat = min(sat, float(circuit.adc_max))
+    sat = min(max(sat, float(fc[-1]) + 0.5), float(circuit.adc_max))
 
     # Residuals (fit) and hysteresis (down - up, in N) at every load above the break.
     f_mid = f_of(fc)

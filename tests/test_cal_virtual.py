@@ -146,3 +146,26 @@ def test_cli_scripted_session_on_the_virtual_rig(tmp_path, capsys):
     test = np.array([0.8, 3.0, 7.0, 12.0])
     f, _ = counts_to_newtons(left.ideal_counts(test), curve)
     assert np.max(np.abs(f - test)) <= 0.01 * 15
+
+
+def test_cli_interactive_waits_for_enter(tmp_path, capsys, monkeypatch):
+    import io
+
+    from rig.cli import run
+
+    loads = (0.0, 1.0, 2.0, 5.0, 10.0)
+    params = FSRParams(hysteresis=0.0, creep=0.0)
+    # one Enter per step (5 up, 4 down), then stdin ends
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n" * 9))
+    with _SteppingFirmware(list(loads) + list(reversed(loads[:-1])), speed=0,
+                           fsr_left=FSRSensor(params, seed=9)) as fw:
+        rc = run(["calibrate", "--port", fw.port, "--loads", "0,1,2,5,10", "--settle-s", "0.5",
+                  "-o", str(tmp_path / "a.json")])
+    assert rc == 0, capsys.readouterr().err
+    # stdin closed before the session ends: a clear refusal, no file
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n" * 3))
+    with _SteppingFirmware(list(loads), speed=0, fsr_left=FSRSensor(params, seed=9)) as fw:
+        rc = run(["calibrate", "--port", fw.port, "--loads", "0,1,2,5,10", "--settle-s", "0.5",
+                  "-o", str(tmp_path / "b.json")])
+    assert rc == 2 and "stdin closed" in capsys.readouterr().err
+    assert not (tmp_path / "b.json").exists()

@@ -222,10 +222,11 @@ def show(
         return
     for name, row in s.items():
         c = cal.sensors[name]
+        h = row["hysteresis_max_fraction"]
         typer.echo(f"{name}: id={c.sensor_id or '-'} date={c.date_utc} model={row['model']} "
                    f"range={row['range_N'][0]:g}..{row['range_N'][1]:g} N "
                    f"fit_rms={row['fit_rms_N']:.3f} N error_band={row['error_band_N']:.3f} N "
-                   f"hysteresis={row['hysteresis_max_fraction']}")
+                   f"hysteresis={'n/a' if h is None else f'{100 * h:.1f}%'}")
 
 
 def register(app: typer.Typer) -> None:
