@@ -246,13 +246,12 @@ class Rig:
         if info.protocol_version != p.PROTOCOL_VERSION:
             self._mismatch(info.text)
         self.info_cache = info
-        # a device still streaming from an earlier session: stop it and drop its samples
+        # the device may still stream for an earlier host that died without `stop` (a pty or
+        # a board without the DTR reset): stop is idempotent, so always send it, then drop
+        # whatever that old stream sent
+        self.stop()
         with self._cond:
-            streaming = bool(self._samples)
-        if streaming:
-            self.stop()
-            with self._cond:
-                self._samples.clear()
+            self._samples.clear()
             self._decoder.reset_sequence()
 
     def _mismatch(self, text: str) -> None:
