@@ -483,6 +483,12 @@ def fit_recording(
     curves = {}
     for sensor in sensors:
         rows = [w for w in windows if w.sensor in (None, sensor)]
+        if not rows:
+            named = sorted({w.sensor for w in windows if w.sensor})
+            raise CalibrationError(
+                f"the loads table {loads_csv} has no rows for the {sensor} sensor (its sensor "
+                f"column names: {', '.join(named)}); pass --sensor {named[0]} or add rows"
+            )
         pts = points_from_windows(t, adc[:, SENSOR_CHANNEL[sensor]], rows, settle)
         sid = (sensor_ids or {}).get(sensor, "")
         curves[sensor] = fit_sensor(pts, sensor=sensor, sensor_id=sid, circuit=circuit,

@@ -117,6 +117,11 @@ def test_fit_refuses_bad_inputs(tmp_path, steps, capsys):
     rc = run(["calibrate", "fit", str(d / "steps.h5"), "--loads", str(bad), "-o",
               str(tmp_path / "c.json")])
     assert rc == 2 and "missing column(s) load_N, t_end_s, t_start_s" in capsys.readouterr().err
+    only_left = tmp_path / "left.csv"
+    only_left.write_text("t_start_s,t_end_s,load_N,sensor\n1.2,4.9,0,left\n")
+    rc = run(["calibrate", "fit", str(d / "steps.h5"), "--loads", str(only_left), "--sensor",
+              "right", "-o", str(tmp_path / "c.json")])
+    assert rc == 2 and "no rows for the right sensor" in capsys.readouterr().err
     rc = run(["calibrate", "fit", str(bad), "--loads", str(d / "loads.csv"), "-o",
               str(tmp_path / "c.json")])
     assert rc == 2 and "not a gripforce recording" in capsys.readouterr().err
