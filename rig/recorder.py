@@ -400,9 +400,12 @@ class _Loop:
             if kind == "gap":  # the writer finds gaps itself, with their MCU time
                 continue
             detail = dict(evs[0].detail or {})
+            if kind == "disconnect":  # the loop writes device_lost when read() raises
+                continue
             if kind == "crc_error":
-                self.crc_errors += len(evs)
-                self.w.add_event(kind, t_host_ns=evs[0].t_host_ns, count=len(evs))
+                n = sum(int((e.detail or {}).get("count", 1)) for e in evs)
+                self.crc_errors += n
+                self.w.add_event(kind, t_host_ns=evs[0].t_host_ns, count=n)
             elif kind == "junk":
                 n = sum(int((e.detail or {}).get("bytes", (e.detail or {}).get("count", 1)))
                         for e in evs)
@@ -416,6 +419,8 @@ class _Loop:
             else:
                 for e in evs:
                     self.w.add_event(kind, t_host_ns=e.t_host_ns, **dict(e.detail or {}))
+                if kind == "hello":
+                    self.messages.append("the device rebooted (HELLO received): stream lost")
 
     def _sync_stats(self) -> None:
         """Take the decoder's counters when they are ahead of the events (events may be capped)."""
@@ -517,7 +522,8 @@ class _Loop:
                             f"({self._mcu_elapsed_s():.1f} s): {exc}. The file {w.path} is closed "
                             "and keeps everything received; check the cable and record again."
                         )
-                        w.add_event("device_lost", message=str(exc), after_samples=w.n_samples)
+                        w.add_event("device_lost", message=str(exc), after_samples=w.n_samples,
+                                    received=self._decoder_stats().get("samples"))
                         break
                     batch, reason = self._limit(batch)
                     self._write(batch)
@@ -561,6 +567,7 @@ class _Loop:
                 overflows=self.overflows,
                 stalls=self.stalls,
                 camera_frames=w.n_camera_frames,
+                decoder_stats=self._decoder_stats(),
             )
         return RecordResult(
             path=w.path,
@@ -578,7 +585,13 @@ class _Loop:
             camera_frames=w.n_camera_frames,
             video_path=None if self.camera is None else self.camera.video_path,
             firmware_version=self.firmware_version,
+            extra={"decoder_stats": self._decoder_stats()},
         )
+
+    def _decoder_stats(self) -> dict[str, int]:
+        st = getattr(self.rig, "stats", None)
+        as_dict = getattr(st, "as_dict", None)
+        return dict(as_dict()) if as_dict is not None else {}
 
     def _stop_stream(self, *, keep: bool) -> dict[str, Any]:
         """Stop the MCU; write the samples that arrived before its reply when ``keep``."""
