@@ -169,3 +169,43 @@ def test_cli_interactive_waits_for_enter(tmp_path, capsys, monkeypatch):
                   "-o", str(tmp_path / "b.json")])
     assert rc == 2 and "stdin closed" in capsys.readouterr().err
     assert not (tmp_path / "b.json").exists()
+
+
+def test_fit_from_a_recording_made_by_the_recorder(tmp_path, capsys):
+    """rig record on the virtual rig (a staircase profile), then rig calibrate fit."""
+    from dataset.calibration import Calibration
+    from rig.cli import run
+    from rig.recorder import RecordConfig, record
+    from rig.sim.profiles import TabulatedProfile
+
+    loads = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 15.0)
+    seq = list(loads) + list(reversed(loads[:-1]))
+    hold_s, move_s, lead_s = 3.0, 0.5, 2.0
+    t_knots, f_knots, windows = [0.0], [0.0], []
+    t = lead_s
+    for v in seq:
+        t_knots += [t + move_s, t + move_s + hold_s]
+        f_knots += [v, v]
+        windows.append((t + move_s + 0.1, t + move_s + hold_s - 0.1, v))
+        t += move_s + hold_s
+    f = np.array(f_knots)
+    profile = TabulatedProfile(np.array(t_knots), np.stack([f, 0.5 * f], axis=1))
+    params = FSRParams(hysteresis=0.0, creep=0.0)
+    left = FSRSensor(params, seed=12)
+    rec = tmp_path / "steps.h5"
+    with VirtualFirmware(profile, speed=0, seed=12, fsr_left=left) as fw:
+        res = record(RecordConfig(port=fw.port, output=rec, duration_s=t + 0.5))
+        t0 = float(fw.truth.t_true_s[0])  # true time of the first recorded sample
+    assert res.ok
+    table = tmp_path / "loads.csv"
+    table.write_text("t_start_s,t_end_s,load_N\n" + "".join(
+        f"{a - t0:.3f},{b - t0:.3f},{v}\n" for a, b, v in windows))
+    out = tmp_path / "cal.json"
+    rc = run(["calibrate", "fit", str(rec), "--loads", str(table), "--settle-s", "1", "-o",
+              str(out)])
+    assert rc == 0, capsys.readouterr().err
+    curve = Calibration.load(out).curve("left")
+    test = np.array([0.8, 3.0, 7.0, 12.0])
+    force, _ = counts_to_newtons(left.ideal_counts(test), curve)
+    assert np.max(np.abs(force - test)) <= 0.01 * 15
+    assert all(p["settled"] for p in curve.info["points"])
