@@ -33,7 +33,13 @@ import numpy as np
 
 from dataset.errors import FormatError, SyncError, UsageError
 
-#: Width of the no-LED-found hint so users know what to pass.
+#: BT.601 luma weights in B, G, R order. The trace is the region's luma: H.264 stores luma at
+#: full resolution and quantises it more finely than chroma, so partially lit frames keep their
+#: level better than in the green channel alone (measured: edge errors about 3x smaller). The
+#: search uses the green channel to tell the LED from other things that brighten.
+LUMA_BGR = np.array([0.114, 0.587, 0.299])
+
+#: Hint for the no-LED-found errors so users know what to pass.
 ROI_HINT = "pass --led-roi x,y,w,h (pixels) around the LED"
 
 
@@ -212,7 +218,7 @@ def find_led_edges(
 ) -> LedEdges:
     """Time the LED's on and (optional) off edge in a per-frame brightness trace.
 
-    ``brightness``: (F,) mean green level of the LED region per frame (any linear units);
+    ``brightness``: (F,) brightness of the LED region per frame (any linear units: its luma);
     ``t_video_s``: (F,) exposure start of each frame (s, video clock); ``exposure_s``: exposure
     time E (s), ``0 < E <= frame period``. Raises :class:`SyncError` when the trace has no clear
     step, starts lit, or steps up or down more than once.
@@ -381,7 +387,7 @@ class LedFinder:
         self._grids.append(np.asarray(grid))
         n = len(self._grids)
         cfg = self.config
-        if self.roi is None and n >= cfg.pre_frames + cfg.post_frames + 3 and n % 8 == 0:
+        if self.roi is None and n >= cfg.pre_frames + cfg.post_frames + 3 and n % 24 == 0:
             self._check()
         return self.roi
 
@@ -402,9 +408,9 @@ class LedFinder:
             return
         first = k_lo - 1 - P
         slab = np.stack(self._grids[first : k_hi + 1 + C]).astype(np.float32)  # (T, gh, gw, 3)
-        zeros = np.zeros((1, *slab.shape[1:]), np.float64)
-        cs = np.concatenate([zeros, np.cumsum(slab, 0, dtype=np.float64)])
-        g = slab[..., 1].astype(np.float64)
+        zeros = np.zeros((1, *slab.shape[1:]), np.float32)
+        cs = np.concatenate([zeros, np.cumsum(slab, 0)])
+        g = slab[..., 1]
         cs2 = np.concatenate([zeros[..., 1], np.cumsum(g * g, 0)])
         ks = np.arange(k_lo, k_hi) - first
         pre_m = (cs[ks - 1] - cs[ks - 1 - P]) / P  # (K, gh, gw, 3)
@@ -445,12 +451,12 @@ class LedFinder:
             return
 
     def past_trace(self) -> np.ndarray:
-        """(n,) mean green level of the ROI in every frame fed so far (after it was found)."""
+        """(n,) mean luma of the ROI in every frame fed so far (after it was found)."""
         if self.roi_blocks is None:
             raise RuntimeError("no ROI yet")
         y0, y1, x0, x1 = self.roi_blocks
-        g = np.stack(self._grids)[:, y0:y1, x0:x1, 1].astype(np.float64)
-        return g.mean(axis=(1, 2))
+        g = np.stack(self._grids)[:, y0:y1, x0:x1].astype(np.float64)
+        return (g @ LUMA_BGR).mean(axis=(1, 2))
 
     def release(self) -> None:
         """Drop the stored grids (after the trace was recovered)."""
@@ -477,7 +483,7 @@ class VideoScan:
 
     #: (F,) exposure start of each frame on the video clock (s), from CAP_PROP_POS_MSEC.
     t_video_s: np.ndarray
-    #: (F,) mean green level of the LED region.
+    #: (F,) mean luma of the LED region (see LUMA_BGR).
     brightness: np.ndarray
     roi: Roi
     #: True when the region was found automatically.
@@ -491,6 +497,16 @@ class VideoScan:
     #: CPU seconds spent on decoding vs on LED work (for the benchmark).
     decode_s: float = 0.0
     led_s: float = 0.0
+    #: CPU seconds of LED work while searching / after the region was found, and frame counts.
+    led_search_s: float = 0.0
+    led_roi_s: float = 0.0
+    search_frames: int = 0
+
+
+def roi_luma(frame_bgr: np.ndarray, roi: Roi) -> float:
+    """Mean BT.601 luma of ``roi`` in a (H, W, 3) uint8 BGR frame."""
+    crop = frame_bgr[roi.y : roi.y + roi.h, roi.x : roi.x + roi.w]
+    return float(crop.reshape(-1, 3).mean(axis=0) @ LUMA_BGR)
 
 
 def open_video(path: str | Path):  # -> cv2.VideoCapture
@@ -513,7 +529,7 @@ def scan_video(
     finder: FinderConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> VideoScan:
-    """Read the whole video once: frame times and the LED region's green brightness.
+    """Read the whole video once: frame times and the LED region's brightness (luma).
 
     Without ``roi`` the LED is searched for (:class:`LedFinder`); raises :class:`SyncError`
     saying where it looked when nothing steps up like an LED.
@@ -533,7 +549,8 @@ def scan_video(
         lf = None if roi is not None else LedFinder(width, height, finder)
         times: list[float] = []
         trace: list[float] = []
-        decode_s = led_s = 0.0
+        decode_s = led_s = search_s = 0.0
+        search_frames = 0
         n = 0
         while True:
             c0 = time.process_time()
@@ -543,8 +560,9 @@ def scan_video(
             if not ok:
                 break
             times.append(cap.get(cv2.CAP_PROP_POS_MSEC) * 1e-3)
+            searching = roi is None
             if roi is not None:
-                trace.append(float(frame[roi.y : roi.y + roi.h, roi.x : roi.x + roi.w, 1].mean()))
+                trace.append(roi_luma(frame, roi))
             else:
                 assert lf is not None
                 lf.feed(frame)
@@ -552,7 +570,11 @@ def scan_video(
                     roi = lf.roi
                     trace = list(lf.past_trace())
                     lf.release()
-            led_s += time.process_time() - c1
+            dt = time.process_time() - c1
+            led_s += dt
+            if searching:
+                search_s += dt
+                search_frames += 1
             n += 1
             if progress is not None and n % 30 == 0:
                 progress(n, total)
@@ -586,4 +608,7 @@ def scan_video(
         found_at_frame=found_at,
         decode_s=decode_s,
         led_s=led_s,
+        led_search_s=search_s,
+        led_roi_s=led_s - search_s,
+        search_frames=search_frames,
     )
