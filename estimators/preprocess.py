@@ -61,8 +61,10 @@ class PreprocessParams:
     marker_min_area_px: int = 4
     # minimum fill ratio of the blob's enclosing circle (1 for a disc)
     marker_min_roundness: float = 0.6
-    # the hand component must come within this many marker-to-frame-width fractions
-    hand_max_gap_frac: float = 0.08
+    # the hand: skin within this many marker radii of marker 1 ("a region around the hand")
+    hand_radius_markers: float = 16.0
+    # seed ring of the adaptive model / fingertip zone, in marker radii from marker 1
+    seed_ring_markers: tuple[float, float] = (1.8, 5.0)
     # minimum skin area of the hand at the work resolution, px
     hand_min_area_px: int = 200
     # minimum |marker 1 - central marker| in full-frame px for a usable transform
@@ -254,20 +256,57 @@ def shrink(frame_bgr: np.ndarray, width_px: int) -> np.ndarray:
     return cv2.resize(frame_bgr, (width_px, height), interpolation=cv2.INTER_AREA)
 
 
+def robust_skin_gaussian(
+    crcb: np.ndarray, split_sigma: float = 3.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (2,) and covariance (2, 2) of the skin among seed pixels (N, 2) in (Cr, Cb).
+
+    The fixed-threshold seed can contain a skin-hued object (wood, cardboard) touching the
+    hand. The seed is split in two clusters (k-means); if they are separated by more than
+    ``split_sigma`` pooled standard deviations along the line joining them, they are two
+    materials and the redder one (higher Cr: perfused skin) is kept. A continuous spread
+    (blanched tips, shading) is not split. Then one 2.5-sigma trimming pass.
+    """
+    x = np.asarray(crcb, np.float64)
+    if x.shape[0] > 4000:
+        x = x[:: x.shape[0] // 4000 + 1]
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.1)
+    cv2.setRNGSeed(0)
+    _, lab, cen = cv2.kmeans(x.astype(np.float32), 2, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+    lab = lab.ravel()
+    if min((lab == 0).sum(), (lab == 1).sum()) >= 10:
+        d = (cen[1] - cen[0]).astype(np.float64)
+        nd = float(np.hypot(*d))
+        if nd > 0:
+            u = d / nd
+            sd = np.sqrt(0.5 * (np.var(x[lab == 0] @ u) + np.var(x[lab == 1] @ u)))
+            if nd > split_sigma * max(sd, 0.5):
+                keep = int(np.argmax(cen[:, 0]))
+                x = x[lab == keep]
+    mu = x.mean(axis=0)
+    cov = np.cov(x, rowvar=False) + np.eye(2)
+    d2 = np.einsum("ni,ij,nj->n", x - mu, np.linalg.inv(cov), x - mu)
+    xt = x[d2 < 2.5**2]
+    if xt.shape[0] >= 10:
+        mu = xt.mean(axis=0)
+        cov = np.cov(xt, rowvar=False) + np.eye(2)
+    return mu, cov
+
+
 class SkinModel:
     """Running Gaussian colour model in the (Cr, Cb) plane with exponential forgetting."""
 
-    def __init__(self, adapt_frames: float) -> None:
+    def __init__(self, adapt_frames: float, split_sigma: float = 3.5) -> None:
         self.alpha = 1.0 / adapt_frames
+        self.split_sigma = split_sigma
         self.mean: np.ndarray | None = None
         self.cov: np.ndarray | None = None
 
     def update(self, crcb: np.ndarray) -> None:
-        """Blend in the statistics of seed pixels (N, 2)."""
+        """Blend in the statistics of seed pixels (N, 2) (Cr, Cb)."""
         if crcb.shape[0] < 20:
             return
-        mu = crcb.mean(axis=0)
-        cov = np.cov(crcb, rowvar=False) + np.eye(2) * 1.0
+        mu, cov = robust_skin_gaussian(crcb, self.split_sigma)
         if self.mean is None:
             self.mean, self.cov = mu, cov
             return
@@ -298,28 +337,25 @@ class Preprocessor:
     def reset(self) -> None:
         self.skin_model = SkinModel(self.params.skin_adapt_frames)
 
-    def _hand_component(
-        self, mask: np.ndarray, m1_w: np.ndarray, width: int
+    def _hand(
+        self, mask: np.ndarray, m1_w: np.ndarray, r_w: float
     ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Union of skin components reaching the fingertip zone, within the hand disc."""
         p = self.params
-        n, lab, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
             return None
-        gap_max = p.hand_max_gap_frac * width
-        best, best_area = None, 0
-        for i in range(1, n):
-            area = stats[i, cv2.CC_STAT_AREA]
-            if area < p.hand_min_area_px or area <= best_area:
-                continue
-            x, y, w, h = stats[i, :4]
-            gx = max(x - m1_w[0], 0, m1_w[0] - (x + w))
-            gy = max(y - m1_w[1], 0, m1_w[1] - (y + h))
-            if np.hypot(gx, gy) > gap_max:
-                continue
-            best, best_area = i, area
-        if best is None:
+        h, w = mask.shape
+        yy, xx = np.ogrid[0:h, 0:w]
+        d2 = (xx - m1_w[0]) ** 2 + (yy - m1_w[1]) ** 2
+        zone = d2 <= (p.seed_ring_markers[1] * r_w) ** 2
+        touching = np.unique(lab[zone & (lab > 0)])
+        keep = [i for i in touching if stats[i, cv2.CC_STAT_AREA] >= p.hand_min_area_px]
+        if not keep:
             return None
-        return (lab == best).astype(np.uint8), cent[best]
+        hand = np.isin(lab, keep).astype(np.uint8)
+        ys, xs = np.nonzero(hand)
+        return hand, np.array([xs.mean(), ys.mean()])
 
     def process(self, frame_bgr: np.ndarray) -> FrameGeometry:
         """Preprocess one frame (H, W, 3) uint8 BGR -> ``FrameGeometry``."""
@@ -333,19 +369,29 @@ class Preprocessor:
         if marker is None:
             return _failed("marker not found", ws)
         m1_w = (marker.center_px + 0.5) * ws - 0.5
+        r_w = max(marker.radius_px * ws, 1.0)
+        hh, ww = work.shape[:2]
+        yy, xx = np.ogrid[0:hh, 0:ww]
+        d2 = (xx - m1_w[0]) ** 2 + (yy - m1_w[1]) ** 2
+        disc = (d2 <= (p.hand_radius_markers * r_w) ** 2).astype(np.uint8)
         ycrcb = cv2.cvtColor(work, cv2.COLOR_BGR2YCrCb)
-        base = skin_threshold(ycrcb, p)
-        hand = self._hand_component(base, m1_w, work.shape[1])
+        base = skin_threshold(ycrcb, p) & disc
         if p.adaptive_skin:
-            if hand is not None:
-                seed = cv2.erode(hand[0], _kernel(3))
-                self.skin_model.update(ycrcb[seed > 0][:, 1:3].astype(np.float64))
-            if self.skin_model.mean is not None:
-                m = self.skin_model.mask(ycrcb, p.skin_maha)
-                k = _kernel(p.morph_kernel_px)
+            ring = (d2 >= (p.seed_ring_markers[0] * r_w) ** 2) & (
+                d2 <= (p.seed_ring_markers[1] * r_w) ** 2
+            )
+            seed = cv2.erode(base, _kernel(3)).astype(bool) & ring
+            self.skin_model.update(ycrcb[seed][:, 1:3].astype(np.float64))
+        if p.adaptive_skin and self.skin_model.mean is not None:
+            m = self.skin_model.mask(ycrcb, p.skin_maha) & disc
+            k = _kernel(p.morph_kernel_px)
+            if p.morph_open_iter:
                 m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k, iterations=p.morph_open_iter)
+            if p.morph_close_iter:
                 m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=p.morph_close_iter)
-                hand = self._hand_component(m, m1_w, work.shape[1]) or hand
+        else:
+            m = base
+        hand = self._hand(m, m1_w, r_w)
         if hand is None:
             return _failed("no hand skin near the marker", ws)
         skin, c2_w = hand

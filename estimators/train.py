@@ -467,3 +467,77 @@ def fit_force_model(
         "label_units": episodes[0].label_units,
     }
     return ForceModel(cfg, limits, sp, tm, fusion, info)
+
+
+# ------------------------------------------------------------------------------------------
+# files: episodes and splits -> EpisodeData
+# ------------------------------------------------------------------------------------------
+
+ProgressFactory = Callable[[str, int], Callable[[int, int | None], None]]
+
+
+def episode_data(episode: Any, raw: RawFeatures, train: list, test: list) -> EpisodeData:
+    """Build ``EpisodeData`` from a ``dataset.episode.Episode`` and its fine features."""
+    f = np.asarray(episode.force_mean_N, float)
+    d = np.asarray(episode.dforce_raw_N, float)
+    if not np.isfinite(d).any():
+        d = np.diff(f, prepend=np.nan)
+    return EpisodeData(
+        name=Path(episode.path).stem,
+        fps=float(episode.fps),
+        raw=raw,
+        force_mean_N=f,
+        dforce_raw_N=d,
+        usable=usable_mask(episode.valid, episode.invalid_reason, f),
+        train=[tuple(map(int, r)) for r in train],
+        test=[tuple(map(int, r)) for r in test],
+        content_sha256=str(episode.content_sha256),
+        calibration=episode.calibration,
+        label_units=str(episode.label_units),
+    )
+
+
+def load_split_episodes(
+    split_path: str | os.PathLike[str],
+    params: FeatureParams,
+    *,
+    progress: ProgressFactory | None = None,
+    cache: bool = True,
+) -> list[EpisodeData]:
+    """Open every episode of a split (verified), extract or load cached features."""
+    from dataset.episode import Episode
+    from dataset.split import Split
+    from estimators.features import extract_episode
+
+    split = Split.load(split_path, verify=True)
+    out = []
+    for es in split.episodes:
+        ep = Episode.open(es.path)
+        if len(ep) != es.n_frames:
+            raise FormatError(f"{es.path}: {len(ep)} frames, the split says {es.n_frames}")
+        cb = progress(Path(es.path).name, len(ep)) if progress else None
+        raw = extract_episode(ep, params, cache=cache, progress=cb)
+        out.append(episode_data(ep, raw, es.train, es.test))
+    return out
+
+
+def train_from_split(
+    split_path: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    cfg: TrainConfig | None = None,
+    *,
+    progress: ProgressFactory | None = None,
+    on_message: Callable[[str], None] | None = None,
+    cache: bool = True,
+) -> tuple[ForceModel, Path]:
+    """``rig train``: features for every episode of the split, fit, save the model dir."""
+    cfg = cfg or TrainConfig()
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        raise UsageError(
+            f"model directory {str(out)!r} exists and is not empty; choose another -o or remove it"
+        )
+    eps = load_split_episodes(split_path, cfg.features, progress=progress, cache=cache)
+    model = fit_force_model(eps, cfg, on_progress=on_message)
+    model.info["split"] = str(Path(split_path).resolve())
+    return model, model.save(out)

@@ -84,7 +84,7 @@ def draw_scene(
                 )
     if marker:
         cv2.circle(
-            img, _pt(m1v), int(round(0.1 * scale_px * S)), (30, 215, 230), -1, cv2.LINE_AA, SHIFT
+            img, _pt(m1v), int(round(0.2 * scale_px * S)), (30, 215, 230), -1, cv2.LINE_AA, SHIFT
         )
     return img
 

@@ -1,9 +1,149 @@
-"""`rig` subcommands: models (filled in by its issue)."""
+"""`rig train`, `rig evaluate`, `rig predict`: the two-stream video force estimators."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
 import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from rig.cli import _common
+
+
+@contextmanager
+def _progress() -> Iterator[Callable[[str, int], Callable[[int, int | None], None]]]:
+    """A rich progress bar factory on stderr: one task per video."""
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} frames"),
+        TimeRemainingColumn(),
+        console=_common.err_console,
+        transient=False,
+    ) as prog:
+
+        def factory(name: str, total: int) -> Callable[[int, int | None], None]:
+            task = prog.add_task(f"features {name}", total=total or None)
+
+            def update(done: int, tot: int | None) -> None:
+                prog.update(task, completed=done, total=tot or total or None)
+
+            return update
+
+        yield factory
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the `rig` app."""
+
+    @app.command("train")
+    def train_cmd(
+        split: Path = typer.Argument(..., help="Split JSON (rig dataset split)."),
+        output: Path = typer.Option(..., "-o", "--output", help="New model directory."),
+        filter_mode: str = typer.Option(
+            "zero_phase", "--filter", help="Low-pass of features/labels: zero_phase or causal."
+        ),
+        flow: str = typer.Option("dis", "--flow", help="Optical flow: dis or farneback."),
+        em_iter: int = typer.Option(20, "--em-iter", help="EM iterations for Kalman Q and R."),
+        no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
+        json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
+    ) -> None:
+        """Train the spatial and temporal models and the Kalman fusion on a split's train ranges.
+
+        Example: rig train split.json -o model/
+        """
+        from dataset.errors import UsageError
+        from estimators.features import FeatureParams
+        from estimators.temporal import TemporalParams
+        from estimators.train import TrainConfig, train_from_split
+
+        try:
+            cfg = TrainConfig(
+                features=FeatureParams(temporal=TemporalParams(method=flow)),
+                filter_mode=filter_mode,
+                kalman_em_iter=em_iter,
+            )
+        except UsageError as exc:
+            raise UsageError(f"bad option: {exc}") from exc
+        with _progress() as factory:
+            model, path = train_from_split(
+                split,
+                output,
+                cfg,
+                progress=factory,
+                on_message=_common.err,
+                cache=not no_cache,
+            )
+        man = model.manifest()
+        for s in ("spatial", "temporal"):
+            m = man["models"][s]
+            _common.say(
+                f"{s}: chose {m['chosen']} (weights {m['ensemble_weights']}), "
+                f"CV MSE {m['cv_mse']['ensemble']:.4g}"
+            )
+        _common.say(f"model written to {path}")
+        if json_out:
+            _common.print_json(man)
+
+    @app.command("evaluate")
+    def evaluate_cmd(
+        model_dir: Path = typer.Argument(..., help="Model directory (rig train)."),
+        split: Path = typer.Argument(..., help="Split JSON whose test ranges are scored."),
+        output: Path = typer.Option(..., "-o", "--output", help="Report directory."),
+        no_plots: bool = typer.Option(False, "--no-plots", help="Skip the PNG plots."),
+        no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
+        json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
+    ) -> None:
+        """Score a model on the test ranges: report.md, metrics.csv, plots.
+
+        Example: rig evaluate model/ split.json -o report/
+        """
+        from estimators.evaluate import evaluate_episode, write_report
+        from estimators.train import ForceModel, load_split_episodes
+
+        model = ForceModel.load(model_dir)
+        with _progress() as factory:
+            eps = load_split_episodes(
+                split, model.config.features, progress=factory, cache=not no_cache
+            )
+        results = [evaluate_episode(model, ep) for ep in eps]
+        summary = write_report(results, model, output, plots=not no_plots)
+        for r in results:
+            m = r.metrics
+            _common.say(
+                f"{r.name}: r2 spatial {m['spatial']['r2']:.3f}, temporal cumsum "
+                f"{m['temporal_cumsum']['r2']:.3f}, fused {m['fused']['r2']:.3f} "
+                f"(smoothed {m['fused_smooth']['r2']:.3f}); fused RMSE "
+                f"{m['fused']['rmse_N']:.3f} N"
+            )
+        _common.say(f"report written to {output}")
+        if json_out:
+            _common.print_json(summary)
+
+    @app.command("predict")
+    def predict_cmd(
+        model_dir: Path = typer.Argument(..., help="Model directory (rig train)."),
+        video: Path = typer.Option(..., "--video", help="Video file to estimate force from."),
+        output: Path = typer.Option(..., "-o", "--output", help="CSV file to write."),
+    ) -> None:
+        """Estimate grip force from a video alone; one CSV row per frame.
+
+        Example: rig predict model/ --video MVI_0001.MOV -o forces.csv
+        """
+        from dataset.errors import UsageError
+        from estimators.predict import predict_video, write_forces_csv
+        from estimators.train import ForceModel
+
+        if output.exists():
+            raise UsageError(f"{str(output)!r} exists; choose another -o or remove it")
+        model = ForceModel.load(model_dir)
+        with _progress() as factory:
+            res = predict_video(model, video, progress=factory(video.name, 0))
+        write_forces_csv(res, output)
+        ok = float(res["ok_spatial"].mean()) if res["frame"].size else 0.0
+        _common.say(
+            f"{res['frame'].size} frames ({100 * ok:.1f}% with a spatial estimate) "
+            f"written to {output}"
+        )

@@ -1,0 +1,263 @@
+"""Evaluation on the test ranges: the paper's table per episode, metrics.csv, report.md, plots.
+
+Rows per episode (scored on the test frames whose label is usable):
+
+- ``spatial``: the spatial stream's force;
+- ``temporal_cumsum``: the temporal stream alone, integrated: the cumulative sum of its
+  predicted force differences over the test block, started from the *true* force at the
+  block's first frame (as the paper's temporal-stream curve; this one reference value is the
+  only label it sees, and only for this row);
+- ``fused``: the causal Kalman filter (what an online estimator would output);
+- ``fused_smooth``: the RTS smoother (offline).
+
+Metrics: MSE (N^2) and r2 (the paper's table), RMSE in N and in % of the episode's force range
+(max - min of its usable labels), and MSE in ADC counts^2 to compare with the paper's figures:
+truth and estimate are mapped through the inverse of the episode's calibration curves (the
+mean of the left and right curves' counts at that force), so the unit is what the paper's
+raw-count labels would have been. Without a calibration (raw builds) the labels already are
+counts and the ADC column equals the MSE column.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimators.train import EpisodeData, ForceModel
+
+STREAMS = ("spatial", "temporal_cumsum", "fused", "fused_smooth")
+STREAM_TITLES = {
+    "spatial": "Spatial stream",
+    "temporal_cumsum": "Temporal stream (cumulative sum)",
+    "fused": "Fused (Kalman filter, causal)",
+    "fused_smooth": "Fused (RTS smoother, offline)",
+}
+
+
+def r2_score(y: np.ndarray, p: np.ndarray) -> float:
+    """Coefficient of determination (1 - SSE / SST); NaN for fewer than 2 rows."""
+    if y.size < 2:
+        return float("nan")
+    sst = float(np.sum((y - y.mean()) ** 2))
+    return 1.0 - float(np.sum((y - p) ** 2)) / sst if sst > 0 else float("nan")
+
+
+def newtons_to_counts_fn(calibration: dict | None):
+    """A function N -> ADC counts (mean of both sensors' inverse curves), or None."""
+    if not calibration:
+        return None
+    try:
+        from dataset.calibration import Calibration, SensorCurve  # noqa: F401
+
+        sensors = calibration.get("sensors", {})
+        counts = np.arange(0, 1024, dtype=float)
+        tables = []
+        for name in ("left", "right"):
+            if name not in sensors:
+                return None
+            curve = SensorCurve.from_dict(sensors[name], where=name)
+            f = np.asarray(curve.force_N(counts), float)
+            f = np.maximum.accumulate(np.nan_to_num(f, nan=0.0))
+            tables.append(f)
+    except Exception:  # a calibration this code cannot invert: no ADC column
+        return None
+
+    def conv(force_N: np.ndarray) -> np.ndarray:
+        return np.mean([np.interp(force_N, t, counts) for t in tables], axis=0)
+
+    return conv
+
+
+@dataclass
+class EpisodeResult:
+    """Per-frame truth and estimates over one episode's test ranges."""
+
+    name: str
+    t_s: np.ndarray
+    truth_N: np.ndarray
+    usable: np.ndarray
+    estimates: dict[str, np.ndarray]
+    metrics: dict[str, dict[str, float]]
+
+
+def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
+    """Predict the episode's test ranges and score every stream."""
+    pred = model.predict_episode(ep, ep.test)
+    n = len(ep.raw)
+    cums = np.full(n, np.nan)
+    for a, b in ep.test:
+        d = np.nan_to_num(pred["temporal_dN"][a:b], nan=0.0)
+        start = ep.force_mean_N[a] if np.isfinite(ep.force_mean_N[a]) else 0.0
+        c = start + np.cumsum(d) - d[0]
+        cums[a:b] = c
+    est = {
+        "spatial": pred["spatial_N"],
+        "temporal_cumsum": cums,
+        "fused": pred["fused_N"],
+        "fused_smooth": pred["fused_smooth_N"],
+    }
+    sel = np.zeros(n, bool)
+    for a, b in ep.test:
+        sel[a:b] = True
+    use = sel & ep.usable & np.isfinite(ep.force_mean_N)
+    y = ep.force_mean_N
+    rng_N = float(np.ptp(y[ep.usable & np.isfinite(y)])) if np.any(ep.usable) else float("nan")
+    to_counts = newtons_to_counts_fn(ep.calibration) if ep.label_units == "N" else None
+    metrics: dict[str, dict[str, float]] = {}
+    for k, p in est.items():
+        m = use & np.isfinite(p)
+        yt, pt = y[m], p[m]
+        mse = float(np.mean((yt - pt) ** 2)) if m.any() else float("nan")
+        rmse = float(np.sqrt(mse))
+        if ep.label_units != "N":
+            mse_adc = mse
+        elif to_counts is not None and m.any():
+            mse_adc = float(np.mean((to_counts(yt) - to_counts(pt)) ** 2))
+        else:
+            mse_adc = float("nan")
+        metrics[k] = {
+            "n_frames": int(m.sum()),
+            "coverage": float(m.sum() / max(use.sum(), 1)),
+            "mse_N2": mse,
+            "r2": r2_score(yt, pt),
+            "rmse_N": rmse,
+            "rmse_pct_range": 100 * rmse / rng_N if rng_N > 0 else float("nan"),
+            "mse_adc": mse_adc,
+        }
+    t = np.arange(n) / ep.fps
+    return EpisodeResult(ep.name, t, y, use, est, metrics)
+
+
+def write_report(
+    results: list[EpisodeResult],
+    model: ForceModel,
+    out_dir: str | os.PathLike[str],
+    *,
+    plots: bool = True,
+) -> dict[str, Any]:
+    """metrics.csv, report.md, metrics.json and PNG plots into ``out_dir``; returns the JSON."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for r in results:
+        for k in STREAMS:
+            rows.append({"episode": r.name, "stream": k, **r.metrics[k]})
+    with open(out / "metrics.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    summary = {
+        "episodes": {r.name: r.metrics for r in results},
+        "fused_beats_both": {
+            r.name: bool(
+                r.metrics["fused"]["mse_N2"]
+                < min(r.metrics["spatial"]["mse_N2"], r.metrics["temporal_cumsum"]["mse_N2"])
+            )
+            for r in results
+        },
+        "models": {"spatial": model.spatial.summary(), "temporal": model.temporal.summary()},
+        "kalman": model.fusion.to_dict(),
+    }
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    (out / "report.md").write_text(_markdown(results, model))
+    if plots:
+        _plots(results, out)
+    return summary
+
+
+def _fmt(v: float, nd: int = 3) -> str:
+    return "n/a" if not np.isfinite(v) else f"{v:.{nd}f}"
+
+
+def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
+    lines = ["# Force estimation report", ""]
+    names = [r.name for r in results]
+    lines += ["Test frames only (one contiguous block per episode, never seen in training).", ""]
+    lines += ["## The paper's table (MSE in N^2, r2)", ""]
+    head = "| |" + "|".join(f" {n} MSE | {n} r2 " for n in names) + "|"
+    lines += [head, "|---|" + "---|---|" * len(names)]
+    for k in STREAMS:
+        cells = "|".join(
+            f" {_fmt(r.metrics[k]['mse_N2'], 4)} | {_fmt(r.metrics[k]['r2'])} " for r in results
+        )
+        lines.append(f"| {STREAM_TITLES[k]} |{cells}|")
+    lines += ["", "## RMSE and the paper's units", ""]
+    lines += [
+        "| episode | stream | frames | RMSE (N) | RMSE (% of range) | MSE (ADC counts^2) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        for k in STREAMS:
+            m = r.metrics[k]
+            lines.append(
+                f"| {r.name} | {k} | {m['n_frames']} | {_fmt(m['rmse_N'])} | "
+                f"{_fmt(m['rmse_pct_range'], 1)} | {_fmt(m['mse_adc'], 1)} |"
+            )
+    lines += [
+        "",
+        "Paper (raw ADC units): spatial 7350 / 17598, temporal 8332 / 567814, fused "
+        "5795 / 15885 (MSE, videos 1 / 2); r2 0.905 / 0.878, 0.892 / -2.931, 0.925 / 0.890.",
+        "",
+    ]
+    lines += ["## Models", ""]
+    for s, m in (("spatial", model.spatial), ("temporal", model.temporal)):
+        sm = m.summary()
+        cv = ", ".join(f"{k} {v:.4g}" for k, v in sorted(sm["cv_mse"].items()))
+        wt = ", ".join(f"{k} {v:.2f}" for k, v in sm["ensemble_weights"].items())
+        lines.append(f"- {s}: ensemble weights {wt}; time-blocked CV MSE: {cv}")
+    k = model.fusion.to_dict()
+    lines += [
+        f"- Kalman: Q = {np.round(np.array(k['Q']), 6).tolist()}, "
+        f"R = {np.round(np.array(k['R']), 6).tolist()} (EM on out-of-fold predictions)",
+        "",
+        "Plots: `time_<episode>.png` (truth vs each stream vs fused), `scatter_<episode>.png`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _plots(results: list[EpisodeResult], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for r in results:
+        sel = np.isfinite(r.estimates["fused"])
+        if not sel.any():
+            continue
+        idx = np.flatnonzero(sel)
+        t = r.t_s[idx]
+        fig, ax = plt.subplots(figsize=(11, 4.5))
+        ax.plot(t, r.truth_N[idx], "k", lw=1.5, label="truth")
+        ax.plot(t, r.estimates["spatial"][idx], lw=0.7, alpha=0.7, label="spatial")
+        ax.plot(
+            t, r.estimates["temporal_cumsum"][idx], lw=0.7, alpha=0.7, label="temporal (cumsum)"
+        )
+        ax.plot(t, r.estimates["fused"][idx], lw=1.2, label="fused (causal)")
+        ax.plot(t, r.estimates["fused_smooth"][idx], lw=1.0, ls="--", label="fused (RTS)")
+        ax.set_xlabel("video time (s)")
+        ax.set_ylabel("mean force (N)")
+        ax.set_title(f"{r.name}: test block")
+        ax.legend(loc="upper right", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / f"time_{r.name}.png", dpi=110)
+        plt.close(fig)
+        fig, axes = plt.subplots(1, 3, figsize=(12, 4), sharex=True, sharey=True)
+        for ax, k in zip(axes, ("spatial", "temporal_cumsum", "fused"), strict=True):
+            m = r.usable & np.isfinite(r.estimates[k])
+            ax.plot(r.truth_N[m], r.estimates[k][m], ".", ms=2, alpha=0.4)
+            lo, hi = np.nanmin(r.truth_N[m], initial=0), np.nanmax(r.truth_N[m], initial=1)
+            ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+            ax.set_title(f"{k}: r2 {_fmt(r.metrics[k]['r2'])}")
+            ax.set_xlabel("truth (N)")
+        axes[0].set_ylabel("estimate (N)")
+        fig.tight_layout()
+        fig.savefig(out / f"scatter_{r.name}.png", dpi=110)
+        plt.close(fig)
