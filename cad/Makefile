@@ -15,7 +15,12 @@ IMG_SIZE       ?= 900,650
 SCAD           := $(OPENSCAD) --hardwarnings $(OPENSCAD_FLAGS)
 
 STLS := $(BUILD)/tweezers.stl $(BUILD)/stand.stl
-PNGS := $(BUILD)/tweezers.png $(BUILD)/tweezers-bottom.png $(BUILD)/stand.png $(BUILD)/assembly.png
+PNGS := $(BUILD)/tweezers.png $(BUILD)/tweezers-bottom.png $(BUILD)/stand.png $(BUILD)/assembly.png \
+        $(BUILD)/camera-view.png
+# What the camera sees: eye at the camera screw on the optical axis, looking at the marker
+# (eye x,y,z, centre x,y,z for the default pose: axis at deck_h + lens_axis_height = 54 mm,
+# marker at tool_distance = 150 mm; adjust when you change the pose)
+CAMERA_VIEW ?= 0,0,54,150,0,54
 
 .PHONY: all stl png docs-img clean
 
@@ -46,7 +51,10 @@ $(BUILD)/.previews: tweezers.scad stand.scad | $(BUILD)
 	  $(SCAD) -q --imgsize=$(IMG_SIZE) --colorscheme=Tomorrow --projection=p --autocenter --viewall \
 	    --camera=0,0,0,60,0,215,0 -o $(BUILD)/stand.png stand.scad; \
 	  $(SCAD) -q --imgsize=$(IMG_SIZE) --colorscheme=Tomorrow --projection=p --autocenter --viewall \
-	    -D show_tool=true --camera=0,0,0,65,0,235,0 -o $(BUILD)/assembly.png stand.scad'
+	    -D show_tool=true -D show_hardware=true --camera=0,0,0,70,0,215,0 -o $(BUILD)/assembly.png stand.scad; \
+	  $(SCAD) -q --imgsize=$(IMG_SIZE) --colorscheme=Tomorrow --projection=p \
+	    -D show_tool=true -D show_hardware=true -D show_camera=false \
+	    --camera=$(CAMERA_VIEW) -o $(BUILD)/camera-view.png stand.scad'
 	@for f in $(PNGS); do \
 	  if [ ! -s $$f ]; then echo "error: $$f is missing or empty (no X display? is xvfb installed?)" >&2; exit 1; fi; \
 	done

@@ -54,8 +54,11 @@ rib_w = 8; // [2:0.5:50]
 bed_size = [250, 210];
 
 /* [Preview] */
-// Show the tweezers (with sensors, marker, LED) and a camera outline in the preview
+// Show the tweezers at their pose and a camera outline (preview; an STL export then holds
+// the stand and tool as one body, with show_hardware = true also the sensors, marker, LED)
 show_tool = false;
+// With show_tool: also show a camera outline (120 x 70 x 90 mm body, 65 mm lens)
+show_camera = true;
 
 /* [Hidden] */
 camera_hole_d = camera_screw_d + camera_screw_clearance;
@@ -156,8 +159,10 @@ module tool_at_pose() {
 
 color("silver") stand();
 if (show_tool) {
-  tool_at_pose() { color("lightsteelblue") tweezers(); tweezers_hardware(); }
+  tool_at_pose() { color("lightsteelblue") tweezers(); if (show_hardware) tweezers_hardware(); }
   // camera outline: a body of 120 x 70 x 90 mm on the deck, lens along +x
-  %translate([-35, -60, deck_h]) cube([70, 120, 90]);
-  %translate([35, 0, axis_z]) rotate([0, 90, 0]) cylinder(h = 70, d = 65, $fn = 48);
+  if (show_camera) {
+    %translate([-35, -60, deck_h]) cube([70, 120, 90]);
+    %translate([35, 0, axis_z]) rotate([0, 90, 0]) cylinder(h = 70, d = 65, $fn = 48);
+  }
 }

@@ -158,6 +158,8 @@ JOBS = {
     "tweezers_wide": ("tweezers.scad", {}, "wide"),
     "stand": ("stand.scad", {}, None),
     "stand_variant": ("stand.scad", STAND_VARIANT, None),
+    # the stand with the tool mounted at its pose (one body: the tool rests on the post)
+    "assembly": ("stand.scad", {"show_tool": True, "tool_offset_y": -2.5, "facets": 32}, None),
 }
 
 
@@ -177,16 +179,28 @@ def parts(tmp_path_factory) -> dict[str, Part]:
 
 def ray_distances(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray,
                   chunk: int = 256) -> list[np.ndarray]:
-    """All hit distances (sorted) of rays with the mesh; origins, directions (R, 3) in mm."""
-    tri = mesh.triangles  # (T, 3, 3)
-    v0 = tri[:, 0]
-    e1 = tri[:, 1] - v0
-    e2 = tri[:, 2] - v0
-    out: list[np.ndarray] = []
+    """All hit distances (sorted) of rays with the mesh; origins, directions (R, 3) in mm.
+
+    Rays are processed in chunks; for axes along which no ray of a chunk moves, only
+    triangles spanning the chunk's origin range on that axis are tested (scans are cheap)."""
+    tri_all = mesh.triangles  # (T, 3, 3)
+    tmin, tmax = tri_all.min(axis=1), tri_all.max(axis=1)
     directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    out: list[np.ndarray] = []
     for start in range(0, len(origins), chunk):
-        o = origins[start:start + chunk, None, :]  # (r, 1, 3)
-        d = directions[start:start + chunk, None, :]
+        o2 = origins[start:start + chunk]
+        d2 = directions[start:start + chunk]
+        keep = np.ones(len(tri_all), dtype=bool)
+        for axis in range(3):
+            if np.all(np.abs(d2[:, axis]) < 1e-12):
+                lo, hi = o2[:, axis].min() - 1e-6, o2[:, axis].max() + 1e-6
+                keep &= (tmax[:, axis] >= lo) & (tmin[:, axis] <= hi)
+        tri = tri_all[keep]
+        v0 = tri[:, 0]
+        e1 = tri[:, 1] - v0
+        e2 = tri[:, 2] - v0
+        o = o2[:, None, :]  # (r, 1, 3)
+        d = d2[:, None, :]
         p = np.cross(d, e2[None])  # (r, T, 3)
         det = np.einsum("rtk,tk->rt", p, e1)
         ok = np.abs(det) > 1e-12
@@ -239,9 +253,14 @@ def polygon_area(r: float, n: int) -> float:
 
 def wall_thickness(mesh: trimesh.Trimesh) -> np.ndarray:
     """Per face: distance from its centroid into the material to the next surface (mm)."""
-    keep = mesh.area_faces > 1e-4
-    origins = mesh.triangles_center[keep] - mesh.face_normals[keep] * 1e-5
-    return first_hit(mesh, origins, -mesh.face_normals[keep])
+    keep = np.flatnonzero(mesh.area_faces > 1e-4)
+    normals = mesh.face_normals[keep]
+    # group rays of equal direction so that the chunks of axis-aligned rays are cheap
+    order = np.lexsort(np.round(normals, 6).T)
+    origins = mesh.triangles_center[keep][order] - normals[order] * 1e-5
+    thickness = np.empty(len(keep))
+    thickness[order] = first_hit(mesh, origins, -normals[order])
+    return thickness
 
 
 def overhang_area(mesh: trimesh.Trimesh, max_deg: float = MAX_OVERHANG_DEG) -> float:
@@ -442,10 +461,11 @@ def test_mount_holes_and_nut_traps(parts, key):
 def test_window_between_arms(parts, key):
     p = parts[key]
     mid = (p["window_start"] + p["window_end"]) / 2
-    pos, z = down_scan(p, mid, 0.0, 0, 0.5, p["body_length"] - 0.5)
+    pos, z = down_scan(p, mid, 0.0, 0, p["window_start"] - 2, p["window_end"] + 2)
     a, b = extent(pos, np.isnan(z), mid)
     assert (a, b) == (pytest.approx(p["window_start"], abs=0.03),
                       pytest.approx(p["window_end"], abs=0.03))
+    assert not np.isnan(z[[0, -1]]).any()  # solid before and after the window
     pos, z = down_scan(p, mid, 0.0, 1, -p["grip_width"] / 2 + 0.1, p["grip_width"] / 2 - 0.1)
     a, b = extent(pos, np.isnan(z), 0.0)
     assert b - a == pytest.approx(p["grip_width"] - 2 * p["arm_t"], abs=0.05)
@@ -459,7 +479,7 @@ def test_minimum_wall_thickness(parts, key):
     assert t.min() >= p["min_wall"] - 1e-3, f"thinnest wall {t.min():.3f} mm"
 
 
-@pytest.mark.parametrize("key", list(JOBS))
+@pytest.mark.parametrize("key", [k for k in JOBS if k != "assembly"])
 def test_no_overhang_in_print_orientation(parts, key):
     mesh = parts[key].mesh
     assert mesh.bounds[0][2] == pytest.approx(0.0, abs=1e-9)  # lies on the bed
@@ -562,6 +582,44 @@ def test_stand_volume_matches_parameters(parts):
         for d in (p["mount_hole_d"], p["mount_hole_d"], p["led_lead_hole_d"] + 1):
             vol -= (0.75 * polygon_area(d / 2, n) + (d / 2) ** 2) * p["post_t"]
         assert p.mesh.volume == pytest.approx(vol, rel=5e-4, abs=5.0), key
+
+
+def test_assembly_puts_marker_and_led_in_view(parts):
+    p = parts["assembly"]
+    pose = stand_pose(p)
+    off, y0, x0 = 1.3e-3, p["tool_offset_y"], p["tool_distance"] - 50
+    # the optical axis meets the marker recess floor at tool_distance + marker_depth
+    t = first_hit(p.mesh, [[x0, y0 + off, pose["axis_z"] + off]], (1, 0, 0))[0]
+    assert x0 + t == pytest.approx(p["tool_distance"] + p["marker_depth"], abs=1e-6)
+    # beside the marker: the tool's camera-side face at tool_distance
+    t = first_hit(p.mesh, [[x0, y0 + p["marker_d"] / 2 + 0.5, pose["axis_z"]]], (1, 0, 0))[0]
+    assert x0 + t == pytest.approx(p["tool_distance"], abs=1e-6)
+    # LED seat: its ledge faces the camera; the leads' way is open through tool and post
+    z_led = pose["rear_z"] - p["led_x"]
+    r_ledge = (p["led_lead_hole_d"] / 2 + (p["led_flange_d"] + p["led_clearance"]) / 2) / 2
+    t = first_hit(p.mesh, [[x0, y0 + r_ledge, z_led + off]], (1, 0, 0))[0]
+    assert x0 + t == pytest.approx(p["tool_distance"] + p["led_seat_depth"], abs=1e-6)
+    hits = ray_distances(p.mesh, np.array([[x0, y0 + off, z_led + off]]), np.array([[1.0, 0, 0]]))
+    assert len(hits[0]) == 0, "LED lead passage blocked"
+    # line of sight from the lens (on the axis, 100 mm behind the tool) to the LED seat
+    eye = np.array([p["tool_distance"] - 100, 0.0, pose["axis_z"]])
+    target = np.array([p["tool_distance"] + 0.5, y0 + r_ledge, z_led])
+    ray = (target - eye) / np.linalg.norm(target - eye)
+    hit = eye + first_hit(p.mesh, [eye], ray)[0] * ray
+    assert hit[0] > p["tool_distance"] + 0.4  # nothing in front of the tool's face: seen
+    assert np.hypot(hit[1] - y0, hit[2] - z_led) < (p["led_flange_d"] + p["led_clearance"]) / 2
+    # the M3 screws pass straight through post and tool
+    for mx in (p["mount_hole_x"], p["mount_hole_x"] + p["mount_hole_spacing"]):
+        hits = ray_distances(p.mesh, np.array([[x0, y0 + off, pose["rear_z"] - mx + off]]),
+                             np.array([[1.0, 0, 0]]))
+        assert len(hits[0]) == 0, f"mount hole at x={mx} not aligned with the post"
+    # the tool's tip clears the base, the tool's bottom face rests on the post
+    lo, hi = p.mesh.bounds
+    assert hi[2] == pytest.approx(pose["rear_z"], abs=1e-6)
+    tip_z = pose["rear_z"] - p["body_length"]
+    t = first_hit(p.mesh, [[p["tool_distance"] + 1, y0, tip_z - 0.1]], (0, 0, -1))[0]
+    assert tip_z - 0.1 - t == pytest.approx(p["base_t"], abs=1e-6)
+    assert tip_z - p["base_t"] >= p["tip_clearance"]
 
 
 # ---------------------------------------------------------------- invalid parameters
