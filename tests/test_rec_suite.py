@@ -14,7 +14,7 @@ and override the fixture::
         @pytest.fixture
         def rec_target(self, tmp_path):
             def make(*, rate_hz=100, speed=0.0, corrupt_rate=0.0, disconnect_at_s=None,
-                     led_ms=100_000, seed=0):
+                     stall_at_s=None, stall_s=0.0, led_ms=100_000, seed=0):
                 ...  # start simavr + pty bridge; return RecTarget(url=..., disconnect=..., ...)
             yield make
             ...  # stop everything started
@@ -128,6 +128,28 @@ class RecorderSuite:
             assert np.array_equal(s, seq_true[lim][valid])
             assert np.array_equal(rec.adc, truth.counts[st][lim][valid])
             assert res.samples_missing == int((~valid).sum())
+
+    def test_stall_reported_live_and_in_the_file(self, rec_target, tmp_path):
+        # speed 0: the stall lasts 1.5 s of wall time, then the stream goes on with no loss
+        t = rec_target(rate_hz=100, speed=0.0, stall_at_s=20.0, stall_s=1.5)
+        out = tmp_path / "stall.h5"
+        statuses = []
+        res = record(RecordConfig(port=t.url, output=out, duration_s=40.0),
+                     on_status=statuses.append)
+        assert res.ok and res.stalls == 1, res
+        msgs = [m for st in statuses for m in st.messages]
+        assert any(m.startswith("stall: no sample for 1.0 s") for m in msgs), msgs
+        assert any(m.startswith("samples again after") for m in msgs), msgs
+        assert any(st.stalled for st in statuses)
+        rec = Recording.open(out)
+        assert [e.kind for e in rec.events if e.kind.startswith("stall")] == ["stall",
+                                                                               "stall_end"]
+        stall = rec.events_of("stall")[0]
+        # stamped with the last sample before it, about 20 s in
+        assert stall.t_mcu_us == rec.t_mcu_us[stall.detail["after_samples"] - 1]
+        assert 15e6 < stall.t_mcu_us - rec.t_mcu_us[0] < 21e6
+        assert rec.events_of("stall_end")[0].detail["duration_s"] >= 1.2
+        assert rec.n_samples == 4000 and rec.gaps().shape == (0, 2)
 
     def test_kill_9_leaves_a_readable_file(self, rec_target, tmp_path):
         t = rec_target(rate_hz=100, speed=1.0)
@@ -250,10 +272,11 @@ class TestRecorderVirtual(RecorderSuite):
         started: list[VirtualFirmware] = []
 
         def make(*, rate_hz=100, speed=0.0, corrupt_rate=0.0, disconnect_at_s=None,
-                 led_ms=100_000, seed=0) -> RecTarget:
+                 stall_at_s=None, stall_s=0.0, led_ms=100_000, seed=0) -> RecTarget:
             fw = VirtualFirmware(
                 seed=seed, rate_hz=rate_hz, led_ms=led_ms, speed=speed,
-                faults=FaultConfig(corrupt_rate=corrupt_rate, disconnect_at_s=disconnect_at_s),
+                faults=FaultConfig(corrupt_rate=corrupt_rate, disconnect_at_s=disconnect_at_s,
+                                   stall_at_s=stall_at_s, stall_s=stall_s),
             )
             url = fw.start()
             started.append(fw)

@@ -60,11 +60,11 @@ def render_status(status: Any, output: str) -> Group:
     else:
         head.append("   LED ○ off")
     health = Text(
-        f"samples {status.n_samples}   rate {status.rate_hz:7.1f} Hz   "
-        f"gaps {status.gaps} ({status.samples_missing} missing)   "
+        f"samples {status.n_samples}   rate {status.rate_hz:7.1f} Hz"
+        + (f"   camera {status.camera_frames} frames" if status.camera_frames else "")
+        + f"\ngaps {status.gaps} ({status.samples_missing} missing)   "
         f"CRC errors {status.crc_errors}   junk {status.junk_bytes} B   "
         f"overflows {status.overflows}   stalls {status.stalls}"
-        + (f"   camera {status.camera_frames} frames" if status.camera_frames else "")
     )
     table = Table.grid(padding=(0, 2))
     for _ in range(4):
@@ -86,6 +86,22 @@ def render_status(status: Any, output: str) -> Group:
     if status.stalled:
         parts.append(Text(f"STALLED: no sample for {status.stall_s:.1f} s", style="bold yellow"))
     return Group(*parts)
+
+
+def status_line(status: Any) -> str:
+    """One line of status for logs (no terminal)."""
+    led = "-" if status.led is None else ("on" if status.led else "off")
+    chans = "-"
+    if status.last_adc is not None:
+        if status.force_N is not None:
+            chans = f"left={status.force_N[0]:.2f} N right={status.force_N[1]:.2f} N"
+        else:
+            chans = f"left={status.last_adc[0]} right={status.last_adc[1]}"
+    return (
+        f"t={status.elapsed_s:.1f} s samples={status.n_samples} rate={status.rate_hz:.1f} Hz "
+        f"LED={led} gaps={status.gaps} missing={status.samples_missing} "
+        f"crc={status.crc_errors} stalls={status.stalls} {chans}"
+    )
 
 
 def _parse_camera(value: str) -> int | None:
@@ -155,14 +171,27 @@ def record_cmd(
     if in_main:
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
-    live = Live(console=err_console, refresh_per_second=4, transient=False, auto_refresh=False)
-    def on_status(status: Any) -> None:
-        for m in status.messages:
-            live.console.print(m, markup=False, highlight=False)
-        live.update(render_status(status, output.name), refresh=True)
-
     try:
-        with live:
+        if err_console.is_terminal:
+            live = Live(console=err_console, transient=False, auto_refresh=False)
+
+            def on_status(status: Any) -> None:
+                for m in status.messages:
+                    live.console.print(m, markup=False, highlight=False)
+                live.update(render_status(status, output.name), refresh=True)
+
+            with live:
+                result = record(config, stop=stop, on_status=on_status)
+        else:  # a log file or a pipe: messages at once, a status line every 10 s
+            last = {"t": 0.0}
+
+            def on_status(status: Any) -> None:
+                for m in status.messages:
+                    err(m)
+                if status.elapsed_s - last["t"] >= 10.0:
+                    last["t"] = status.elapsed_s
+                    err(status_line(status))
+
             result = record(config, stop=stop, on_status=on_status)
     finally:
         for sig, handler in old.items():
