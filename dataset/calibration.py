@@ -827,10 +827,11 @@ def align_reference(
     b = np.interp(gr, tr, fr)
     a = (a - a.mean()) / (a.std() or 1.0)
     b = (b - b.mean()) / (b.std() or 1.0)
-    from scipy.signal import correlate, correlation_lags
-
-    xc = correlate(b, a, mode="full", method="fft")
-    lags = correlation_lags(b.size, a.size, mode="full")
+    # Full cross-correlation xc[l] = sum_n b[n + l] a[n] by FFT, lags -(len(a)-1)..len(b)-1.
+    nfft = 1 << int(math.ceil(math.log2(a.size + b.size - 1)))
+    cc = np.fft.irfft(np.fft.rfft(b, nfft) * np.conj(np.fft.rfft(a, nfft)), nfft)
+    xc = np.concatenate([cc[nfft - (a.size - 1):], cc[: b.size]])
+    lags = np.arange(-(a.size - 1), b.size)
     # Unnormalised correlation of mean-free signals: largest where the shapes match over the
     # longest overlap (a short overlap that happens to match cannot win).
     overlap = np.minimum(b.size, a.size + lags) - np.maximum(0, lags)

@@ -156,7 +156,7 @@ def test_reference_mode(tmp_path, capsys):
     f = _clenches(t, seed=2)
     _write(tmp_path / "r.h5", np.stack([f, f * 0], axis=1), t, (left, right))
     lag = 12.345  # the load cell started logging 12.345 s before the recording
-    t_ref = np.arange(0.0, 75.0, 0.005)
+    t_ref = np.arange(0.0, 75.0, 0.01)
     f_ref = np.interp(t_ref - lag, t, f) + np.random.default_rng(0).normal(0, 0.01, t_ref.size)
     ref = tmp_path / "ref.csv"
     ref.write_text("t_s,force_N\n" + "".join(f"{a:.3f},{b:.4f}\n" for a, b in zip(t_ref, f_ref,

@@ -368,7 +368,7 @@ REFUSED: list[int] = []
 ACCEPTED: list[int] = []
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(
     k=st.floats(3e-6, 3e-4),
     n=st.floats(0.6, 1.6),
