@@ -182,17 +182,13 @@ def _load_calibration(path: str | os.PathLike[str] | None) -> Callable[[np.ndarr
             "--calibration needs dataset/calibration.py, which is not available in this build"
         ) from exc
     cal = calmod.Calibration.load(path)
-    sensors = cal.sensors
-    missing = [k for k in ("left", "right") if k not in sensors]
+    missing = [k for k in ("left", "right") if k not in cal.sensors]
     if missing:
         raise UsageError(f"calibration {path} has no curve for sensor(s) {', '.join(missing)}")
 
     def convert(counts: np.ndarray) -> tuple[float, float]:
-        out = []
-        for i, name in enumerate(("left", "right")):
-            force, _flags = calmod.counts_to_newtons(np.asarray([counts[i]]), sensors[name])
-            out.append(float(np.asarray(force).reshape(-1)[0]))
-        return out[0], out[1]
+        force, _flags = cal.apply(np.asarray(counts, dtype=np.int64).reshape(1, 2))
+        return float(force[0, 0]), float(force[0, 1])
 
     return convert
 

@@ -344,6 +344,12 @@ def test_cli_inspect_and_record_errors(tmp_path, capsys):
     assert "refusing to overwrite" in capsys.readouterr().err
     assert run(["record", "--port", "x", "-o", str(tmp_path / "n.h5"), "--camera", "a"]) == 2
     assert "--camera" in capsys.readouterr().err
+    # no such camera: a one-line error, exit 2, nothing created, the port never opened
+    assert run(["record", "--port", "/dev/nonexistent", "-o", str(tmp_path / "n.h5"),
+                "--camera", "99"]) == 2
+    err = capsys.readouterr().err
+    assert "error: cannot open camera 99" in err and "Traceback" not in err
+    assert not (tmp_path / "n.h5").exists() and not (tmp_path / "n.camera.mp4").exists()
     with pytest.raises(FormatError):
         Recording.open(bad)
 
@@ -367,3 +373,26 @@ def test_live_view_renders():
     for part in ("01:15.3", "LED ● on", "gaps 1 (2 missing)", "CRC errors 3", "5.50 N",
                  "STALLED: no sample for 1.5 s", "100.0 Hz"):
         assert part in text, (part, text)
+
+
+def test_calibration_gives_newtons_in_the_status(tmp_path):
+    from dataset.calibration import Calibration, LoadPoint, fit_sensor
+
+    loads = [0, 0.5, 1, 2, 5, 10, 15]
+    counts = [0, 200, 330, 480, 650, 770, 830]
+    cal = Calibration(sensors={
+        s: fit_sensor([LoadPoint(load_N=f, counts_mean=c, counts_std=1.0, n_samples=50)
+                       for f, c in zip(loads, counts, strict=True)], sensor=s)
+        for s in ("left", "right")
+    })
+    path = cal.save(tmp_path / "cal.json")
+    res, statuses = _run(tmp_path, FakeRig(per_read=480), max_samples=481, calibration=path,
+                         status_interval_s=0.0)
+    st = statuses[-1]
+    assert st.last_adc == (480, 416)  # sample 480: adc0 = 480, adc1 = 3*480 % 1024
+    assert st.force_N[0] == pytest.approx(2.0, abs=1e-6)
+    assert 0.5 < st.force_N[1] < 2.0
+    assert Recording.open(res.path).attrs["calibration_file"] == str(path)
+    with pytest.raises(UsageError, match="no such file"):
+        _run(tmp_path, FakeRig(), max_samples=1, calibration=tmp_path / "missing.json",
+             output=tmp_path / "x.h5")
