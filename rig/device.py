@@ -293,7 +293,8 @@ class Rig:
                 if isinstance(f, p.Sample):
                     while (len(self._samples) >= self.queue_size and not self._unbounded
                            and not self._closing):
-                        # back-pressure: wait for the consumer (never drop a sample)
+                        # back-pressure: wake the consumer, wait for room (never drop a sample)
+                        self._cond.notify_all()
                         self._cond.wait(0.1)
                     self._samples.append(TimedSample(f.seq, f.t_mcu_us, f.adc0, f.adc1,
                                                      f.flags, t_ns))

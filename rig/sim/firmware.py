@@ -10,7 +10,9 @@ Timing modes (``speed``):
 - ``speed > 0``: true time runs at ``speed`` x wall time (1 = real time);
 - ``speed == 0``: as fast as the host reads. While streaming, true time jumps from tick to tick
   as soon as there is room in the output (back-pressure: samples are never dropped); while
-  stopped it runs with the wall clock. MCU timestamps always come from the simulated clock.
+  stopped it stands still, so a run is reproducible whatever the host's timing (a new stream
+  starts one period after the last tick of the previous one). MCU timestamps always come from
+  the simulated clock. Timed faults (``stall_at_s``, ``disconnect_at_s``) fire during streams.
 
 The truth log (:attr:`VirtualFirmware.truth`) records every sample put on the wire: its true
 time, MCU time, the true forces at both conversions and the counts.
@@ -217,7 +219,6 @@ class VirtualFirmware:
         # clock
         self._wall0 = 0.0
         self._sim_now = 0.0
-        self._last_mono = 0.0
         self._stall_done = False
         self._stall_until_wall = 0.0
         self._pending_stall_s: float | None = None
@@ -234,7 +235,7 @@ class VirtualFirmware:
         fcntl.fcntl(master, fcntl.F_SETFL, fl | os.O_NONBLOCK)
         self._master, self._slave = master, slave
         self.port = os.ttyname(slave)
-        self._wall0 = self._last_mono = time.monotonic()
+        self._wall0 = time.monotonic()
         self._queue(p.encode_hello(self._info_text()), sample=False)
         self._thread = threading.Thread(target=self._serve, name="virtual-firmware", daemon=True)
         self._thread.start()
@@ -260,8 +261,8 @@ class VirtualFirmware:
         self._halt.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
-        self._close_fds()
         self._disconnected.set()
+        self._close_fds()
 
     @property
     def disconnected(self) -> bool:
@@ -355,21 +356,14 @@ class VirtualFirmware:
         return 1.0 + self.clock_ppm * 1e-6
 
     def _clock_peek(self) -> float:
-        mono = time.monotonic()
         if self.speed > 0:
-            return (mono - self._wall0) * self.speed
-        if self._streaming:
-            return self._sim_now
-        return self._sim_now + (mono - self._last_mono)
+            return (time.monotonic() - self._wall0) * self.speed
+        return self._sim_now
 
     def _clock(self) -> float:
-        mono = time.monotonic()
-        if self.speed > 0:
-            return (mono - self._wall0) * self.speed
-        if not self._streaming and mono > self._stall_until_wall:
-            self._sim_now += mono - self._last_mono
-        self._last_mono = mono
-        return self._sim_now
+        # speed 0: true time only moves with the ticks of a stream (frozen while stopped), so a
+        # run is reproducible whatever the host's timing
+        return self._clock_peek()
 
     def _true_of_mcu(self, t_mcu_us: float) -> float:
         return (t_mcu_us - self.t_mcu0_us) / (1e6 * self._clock_scale)
@@ -387,12 +381,12 @@ class VirtualFirmware:
                 self._flush()
                 self._wait(now)
         except _Disconnect:
-            self._close_fds()
             self._disconnected.set()
+            self._close_fds()
         except BaseException as e:  # pragma: no cover - surfaced via .error
             self._error = e
-            self._close_fds()
             self._disconnected.set()
+            self._close_fds()
 
     def _check_faults(self, now: float) -> None:
         f = self.faults
@@ -567,8 +561,6 @@ class VirtualFirmware:
             sent, dropped = (self._stream_sent, self._stream_dropped) if self._streaming \
                 else (0, 0)
             self._streaming = False
-            if self.speed == 0:
-                self._last_mono = time.monotonic()
             return self._answer(f"ok stop samples={sent} overflows={dropped}")
         if cmd == "rate":
             if len(args) != 1:
