@@ -1,1 +1,1 @@
-"""The virtual rig: FSR model, a Python firmware on a pseudo-terminal, the camera scene, sessions."""
+"""The virtual rig: FSR model, a Python firmware on a pty, the camera scene, whole sessions."""
