@@ -124,6 +124,11 @@ class SimHarness:
             proc.stdout.close()
         return rc
 
+    def unplug(self) -> None:
+        """Pull the cable: the harness closes its pty at once and exits."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGUSR1)
+
     def stderr(self) -> str:
         try:
             return self.stderr_path.read_text(errors="replace")

@@ -5,7 +5,8 @@
 //
 //   gf_sim FIRMWARE.elf [--profile FILE] [--mv MV0,MV1] [--step] [--led-log FILE]
 //          [--adc-log FILE] [--duration S] [--speed X] [--no-reset-on-open]
-//          [--run-unconnected] [--verbose]
+//          [--run-unconnected] [--slice-us US] [--corrupt-rate R] [--seed N]
+//          [--disconnect-at S] [--stall-at S --stall-s W] [--verbose]
 //
 // stdout: first line "PTY /dev/pts/N" (open that with the host); nothing else on stdout.
 // Profile file: text lines "t_s mv0 mv1" (simulated seconds since harness start, millivolts on
@@ -26,8 +27,12 @@
 //   full (XON/XOFF IRQs) and the receiver is enabled. After the reset on open, bytes that arrive
 //   before the firmware's first output byte (its HELLO) are dropped, as the UNO's bootloader
 //   swallows them.
+// Faults: --corrupt-rate R flips one random bit in each host-bound byte with probability R
+//   (--seed N); --disconnect-at S (simulated seconds) or SIGUSR1 pulls the cable: the pty is
+//   closed at once, without flushing, and the harness exits; --stall-at S --stall-s W freezes
+//   the whole simulation for W wall seconds when simulated time reaches S (nothing is lost).
 // Stops on SIGINT/SIGTERM, after --duration simulated seconds, when the parent process exits,
-//   or when the firmware crashes/ends (exit status 0, 0, 0, 1).
+//   on a disconnect, or when the firmware crashes/ends (exit status 0 except 1 for a crash).
 
 #define _GNU_SOURCE
 #include <errno.h>
@@ -60,6 +65,19 @@
 #define RXEN0_BIT 4
 
 static volatile sig_atomic_t g_stop_signal = 0;
+static volatile sig_atomic_t g_unplug_signal = 0;
+
+// fault injection: corrupt host-bound bytes (one random bit flipped) with this probability
+static double g_corrupt_rate = 0;
+static uint64_t g_rng = 0x9E3779B97F4A7C15ULL;
+static uint64_t g_bytes_corrupted;
+
+static uint64_t rng_next(void) {  // xorshift64*
+  g_rng ^= g_rng >> 12;
+  g_rng ^= g_rng << 25;
+  g_rng ^= g_rng >> 27;
+  return g_rng * 2685821657736338717ULL;
+}
 
 static avr_t *g_avr;
 static uint64_t g_cycle_offset;  // keeps simulated time monotonic across avr_reset
@@ -96,8 +114,10 @@ static uint64_t sim_ns(void) { return sim_cycles() * 1000ULL / (F_CPU_HZ / 10000
 static double sim_s(void) { return (double)sim_cycles() / (double)F_CPU_HZ; }
 
 static void on_signal(int sig) {
-  (void)sig;
-  g_stop_signal = 1;
+  if (sig == SIGUSR1)
+    g_unplug_signal = 1;
+  else
+    g_stop_signal = 1;
 }
 
 static void die(const char *msg) {
@@ -205,7 +225,12 @@ static void on_uart_out(struct avr_irq_t *irq, uint32_t value, void *param) {
     g_bytes_discarded++;
     return;
   }
-  g_outq[g_out_head] = (uint8_t)value;
+  uint8_t byte = (uint8_t)value;
+  if (g_corrupt_rate > 0 && (double)(rng_next() >> 11) * 0x1.0p-53 < g_corrupt_rate) {
+    byte ^= (uint8_t)(1u << (rng_next() >> 61));
+    g_bytes_corrupted++;
+  }
+  g_outq[g_out_head] = byte;
   g_out_head = next;
 }
 
@@ -331,13 +356,15 @@ static void usage(void) {
   fprintf(stderr,
           "usage: gf_sim FIRMWARE.elf [--profile FILE] [--mv MV0,MV1] [--step] "
           "[--led-log FILE] [--adc-log FILE] [--duration S] [--speed X] "
-          "[--no-reset-on-open] [--run-unconnected] [--verbose]\n");
+          "[--no-reset-on-open] [--run-unconnected] [--slice-us US] [--corrupt-rate R] "
+          "[--seed N] [--disconnect-at S] [--stall-at S --stall-s W] [--verbose]\n");
   exit(2);
 }
 
 int main(int argc, char **argv) {
   const char *elf = NULL, *led_path = NULL, *adc_path = NULL;
-  double duration_s = 0, speed = 1.0, slice_us = 0;
+  double duration_s = 0, speed = 1.0, slice_us = 0, disconnect_at_s = 0;
+  double stall_at_s = -1, stall_s = 0;
   int reset_on_open = 1, verbose = 0, run_unconnected = 0;
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i];
@@ -365,6 +392,22 @@ int main(int argc, char **argv) {
       i++;
     } else if (!strcmp(a, "--no-reset-on-open")) {
       reset_on_open = 0;
+    } else if (!strcmp(a, "--corrupt-rate") && val) {
+      g_corrupt_rate = atof(val);
+      i++;
+    } else if (!strcmp(a, "--seed") && val) {
+      g_rng ^= strtoull(val, NULL, 10) * 0xD1B54A32D192ED03ULL;
+      if (!g_rng) g_rng = 1;
+      i++;
+    } else if (!strcmp(a, "--stall-at") && val) {
+      stall_at_s = atof(val);
+      i++;
+    } else if (!strcmp(a, "--stall-s") && val) {
+      stall_s = atof(val);
+      i++;
+    } else if (!strcmp(a, "--disconnect-at") && val) {
+      disconnect_at_s = atof(val);
+      i++;
     } else if (!strcmp(a, "--slice-us") && val) {
       slice_us = atof(val);
       i++;
@@ -393,6 +436,7 @@ int main(int argc, char **argv) {
   sigaction(SIGINT, &sa, NULL);
   sigaction(SIGTERM, &sa, NULL);
   sigaction(SIGHUP, &sa, NULL);
+  sigaction(SIGUSR1, &sa, NULL);
   signal(SIGPIPE, SIG_IGN);
 
   // libsimavr prints chatter on stdout; keep stdout for the PTY line only.
@@ -466,12 +510,19 @@ int main(int argc, char **argv) {
   uint64_t cycles0 = sim_cycles();
   uint64_t pace_cycles0 = cycles0;
   uint64_t duration_cycles = duration_s > 0 ? (uint64_t)(duration_s * F_CPU_HZ) : 0;
+  uint64_t unplug_cycles = disconnect_at_s > 0 ? (uint64_t)(disconnect_at_s * F_CPU_HZ) : 0;
+  int unplugged = 0;
   unsigned long slices = 0;
   double last_flush = wall_start;
   while (!g_stop_signal) {
     if (!g_connected && !run_unconnected) {
       // nobody listens: hold simulated time (saves CPU; the host's open resets the MCU anyway)
       bridge_service(reset_on_open, 20);
+      if (g_unplug_signal) {
+        reason = "disconnected";
+        unplugged = 1;
+        break;
+      }
       if (getppid() != parent) {
         reason = "parent exited";
         break;
@@ -499,6 +550,22 @@ int main(int argc, char **argv) {
       reason = "duration";
       break;
     }
+    if (stall_at_s >= 0 && stall_s > 0 && sim_s() >= stall_at_s) {
+      // the whole board hangs for stall_s of wall time, then runs on (nothing is lost)
+      stall_at_s = -1;
+      double end = now_s() + stall_s;
+      while (!g_stop_signal && !g_unplug_signal && now_s() < end) {
+        struct timespec ts = {0, 10 * 1000 * 1000};
+        nanosleep(&ts, NULL);
+      }
+      pace_wall0 = now_s();
+      pace_cycles0 = sim_cycles();
+    }
+    if (g_unplug_signal || (unplug_cycles && sim_cycles() - cycles0 >= unplug_cycles)) {
+      reason = "disconnected";  // the cable is pulled: the pty goes away at once
+      unplugged = 1;
+      break;
+    }
     if (speed > 0) {
       double ahead = (double)(sim_cycles() - pace_cycles0) / F_CPU_HZ / speed -
                      (now_s() - pace_wall0);
@@ -523,15 +590,15 @@ int main(int argc, char **argv) {
       }
     }
   }
-  // flush what the host has not taken yet (best effort, bounded)
-  for (int i = 0; i < 10 && g_connected && outq_len(); i++) bridge_service(0, 10);
+  // flush what the host has not taken yet (best effort, bounded), unless unplugged
+  for (int i = 0; i < 10 && !unplugged && g_connected && outq_len(); i++) bridge_service(0, 10);
   if (g_adc_log) fclose(g_adc_log);
   if (g_led_log) fclose(g_led_log);
   fprintf(stderr,
           "gf_sim: stopped (%s) at %.6f s simulated after %.3f s wall; %llu opens; uart out %llu "
-          "B, in %llu B, discarded %llu B out and %llu B in during boot\n",
+          "B (%llu corrupted), in %llu B, discarded %llu B out and %llu B in during boot\n",
           reason, sim_s(), now_s() - wall_start, (unsigned long long)g_opens,
-          (unsigned long long)g_bytes_out,
+          (unsigned long long)g_bytes_out, (unsigned long long)g_bytes_corrupted,
           (unsigned long long)g_bytes_in, (unsigned long long)g_bytes_discarded,
           (unsigned long long)g_bytes_boot_dropped);
   close(g_master);
