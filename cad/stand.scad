@@ -34,7 +34,7 @@ lens_axis_height = 38; // [10:0.5:150]
 /* [Tool pose] */
 // Distance along the optical axis from the camera screw to the marker (camera-side face)
 tool_distance = 150; // [40:1:600]
-// Sideways offset of the marker from the optical axis (+y = right in the image... see docs)
+// Sideways offset of the marker from the optical axis (+y appears to the left in the image)
 tool_offset_y = 0; // [-50:0.5:50]
 // Free space between the tool tip and the base
 tip_clearance = 5; // [1:0.5:50]
