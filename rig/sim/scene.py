@@ -111,7 +111,9 @@ class SceneParams:
 
     def __post_init__(self) -> None:
         bad = [f.name for f in fields(self)
-               if isinstance(getattr(self, f.name), float) and getattr(self, f.name) < 0]
+               if not isinstance(getattr(self, f.name), bool)
+               and isinstance(getattr(self, f.name), int | float)
+               and not getattr(self, f.name) >= 0]
         if bad:
             raise UsageError(f"scene parameters must be >= 0: {', '.join(bad)}")
         for name in ("blanch_core_force_N", "blanch_halo_force_N", "compression_force_N"):
@@ -933,7 +935,7 @@ class Scene:
             mf = m[y0:y1, x0:x1].astype(np.float32) / 255.0
             tip = np.asarray(cp[0])
             mcp = np.asarray(cp[3])
-            y_face = self.px(0, sgn * -face)[1] + mv
+            y_face = self.px(0, sgn * face)[1] + mv
             # distance from the contact face, towards the dorsal side (px)
             dist_face = (y_face - yy) * (-sgn) if sgn < 0 else (yy - y_face)
             dist_face = np.maximum(dist_face, 0)
@@ -951,7 +953,10 @@ class Scene:
                 (self.px(TOOL_TIP_MM + 2, 0)[0] - xx) / (3 * mm), 0, 1)
             squash = np.clip(dist_face / (3.5 * mm), 0, 1)
             wc = wa * (near * squash + (1 - near))
-            support = _blur(cv2.dilate(mf, np.ones((5, 5), np.uint8)), 1.5 * mm)
+            # the field reaches a little beyond the silhouette so the outline itself moves
+            kd = max(3, int(round(3.0 * mm)) | 1)
+            support = _blur(cv2.dilate(mf, cv2.getStructuringElement(
+                cv2.MORPH_ELLIPSE, (kd, kd))), 1.0 * mm)
             fld = (wc * np.clip(support * 1.5, 0, 1) * self.s).astype(np.float32)
             # displacement towards the middle line: index (+y), thumb (-y)
             self._fields[name] = fld * (-sgn)
