@@ -190,19 +190,29 @@ def unwrap_seq(
     return out if previous is None else out[1:]
 
 
-def find_gaps(seq_unwrapped: np.ndarray) -> np.ndarray:
+def find_gaps(seq_unwrapped: np.ndarray, *, first_seq: int | None = None) -> np.ndarray:
     """Sequence gaps in unwrapped sample numbers.
+
+    Args:
+        seq_unwrapped: (N,) increasing sample numbers.
+        first_seq: the number the stream started with (0 after ``start``); samples lost before
+            the first one received then count as a gap at index 0. None: unknown.
 
     Returns:
         (G, 2) int64 rows ``(index, missing)``: the sample at ``index`` follows ``missing`` lost
         samples.
     """
     s = np.asarray(seq_unwrapped, dtype=np.int64)
+    rows = np.zeros((0, 2), dtype=np.int64)
+    if s.size == 0:
+        return rows
+    if first_seq is not None and s[0] > first_seq:
+        rows = np.array([[0, s[0] - first_seq]], dtype=np.int64)
     if s.size < 2:
-        return np.zeros((0, 2), dtype=np.int64)
+        return rows
     d = np.diff(s) - 1
     idx = np.flatnonzero(d > 0) + 1
-    return np.stack([idx, d[idx - 1]], axis=1).astype(np.int64)
+    return np.concatenate([rows, np.stack([idx, d[idx - 1]], axis=1).astype(np.int64)])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -297,6 +307,7 @@ class RecordingWriter:
         f.attrs["schema"] = SCHEMA
         f.attrs["schema_version"] = SCHEMA_VERSION
         f.attrs["complete"] = False
+        f.attrs["first_seq"] = -1 if first_seq is None else int(first_seq)
         f.attrs["created_utc"] = datetime.now(UTC).isoformat(timespec="milliseconds")
         for key, value in (attrs or {}).items():
             f.attrs[key] = _attr_value(value)
@@ -800,8 +811,13 @@ class Recording:
         return unwrap_seq(self.seq, self.t_mcu_us, self.rate_hz)
 
     def gaps(self) -> np.ndarray:
-        """(G, 2) int64 ``(index, missing)`` sequence gaps (see :func:`find_gaps`)."""
-        return find_gaps(self.seq_unwrapped())
+        """(G, 2) int64 ``(index, missing)`` sequence gaps (see :func:`find_gaps`), including
+        samples lost before the first one received (the stream starts at attr ``first_seq``)."""
+        try:
+            first = int(self.attrs.get("first_seq", 0))
+        except (TypeError, ValueError):
+            first = 0
+        return find_gaps(self.seq_unwrapped(), first_seq=None if first < 0 else first)
 
     def duration_s(self) -> float:
         """MCU time from the first to the last sample plus one sample period, in seconds."""

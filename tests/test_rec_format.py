@@ -115,6 +115,9 @@ def test_find_gaps():
     g = find_gaps(np.array([0, 1, 2, 5, 6, 10]))
     assert g.tolist() == [[3, 2], [5, 3]]
     assert find_gaps(np.array([7])).shape == (0, 2)
+    assert find_gaps(np.array([7]), first_seq=0).tolist() == [[0, 7]]
+    assert find_gaps(np.array([2, 3, 5]), first_seq=0).tolist() == [[0, 2], [2, 1]]
+    assert find_gaps(np.array([0, 1]), first_seq=0).shape == (0, 2)
 
 
 # -- writer and reader round trip --------------------------------------------------------------
@@ -162,8 +165,10 @@ def test_gaps_become_events_with_their_size(tmp_path):
     assert [e.detail["got_seq"] for e in gaps] == [2, 103, 501]
     assert [e.t_mcu_us for e in gaps] == [s["t_true"][i] for i in (2, 103, 501)]
     assert rec.attrs["gaps"] == 3 and rec.attrs["samples_missing"] == 6
-    # the reader's own gap finder agrees (the leading loss is not visible from seq alone)
-    assert rec.gaps()[:, 1].tolist() == [3, 1]
+    # the reader's own gap finder agrees, including the samples lost before the first one
+    assert rec.gaps().tolist() == [[0, 2], [98, 3], [495, 1]]
+    assert [e.detail["index"] for e in gaps] == [0, 98, 495]
+    assert rec.summary()["samples_missing"] == 6 and rec.summary()["gaps"] == 3
 
 
 def test_led_still_on_at_stop(tmp_path):
