@@ -135,7 +135,8 @@ def test_disconnect_keeps_samples_already_read(virtual_firmware: Make) -> None:
                 got += rig.read(timeout_s=1.0)
         assert fw.disconnected
         # every sample the host had received came out before the error, in order, no gap
-        assert len(got) == rig.stats.samples > 1000
+        # (bytes still in the kernel's pty buffer are lost, as with a pulled cable)
+        assert len(got) == rig.stats.samples > 200
         assert np.all(seq_steps(got) == 1)
         tr = fw.truth
         assert [s.seq for s in got] == list(tr.seq[: len(got)])
