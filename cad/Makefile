@@ -2,6 +2,7 @@
 #   make -C cad            # = all: build/tweezers.stl build/stand.stl + previews
 #   make -C cad stl        # only the STL files
 #   make -C cad docs-img   # refresh the committed previews in docs/img/
+#   make -C cad PRESET=wide                         # a parameter set of tweezers.json
 #   make -C cad OPENSCAD_FLAGS='-D grip_width=24'   # any parameter, for both parts
 # A PNG export without an X display "succeeds" with a 0-byte file: every PNG is
 # checked and the build fails if one is empty.
@@ -9,10 +10,14 @@
 OPENSCAD       ?= openscad
 XVFB_RUN       ?= xvfb-run -a -s "-screen 0 1280x1024x24"
 OPENSCAD_FLAGS ?=
-BUILD          := build
+# PRESET=<name>: a parameter set of tweezers.json for both parts, built into build/<name>/
+PRESET         ?=
+BUILD          := build$(if $(PRESET),/$(PRESET))
 IMG_SIZE       ?= 900,650
-# --hardwarnings: any OpenSCAD warning (e.g. an undefined variable) fails the build
-SCAD           := $(OPENSCAD) --hardwarnings $(OPENSCAD_FLAGS)
+PRESET_FLAGS   := $(if $(PRESET),-p tweezers.json -P $(PRESET))
+# --hardwarnings: any OpenSCAD warning (e.g. an undefined variable) fails the build.
+# (A misspelled -D name is NOT a warning: OpenSCAD ignores it. Check the result.)
+SCAD           := $(OPENSCAD) --hardwarnings $(PRESET_FLAGS) $(OPENSCAD_FLAGS)
 
 STLS := $(BUILD)/tweezers.stl $(BUILD)/stand.stl
 PNGS := $(BUILD)/tweezers.png $(BUILD)/tweezers-bottom.png $(BUILD)/stand.png $(BUILD)/assembly.png \
@@ -22,7 +27,7 @@ PNGS := $(BUILD)/tweezers.png $(BUILD)/tweezers-bottom.png $(BUILD)/stand.png $(
 # marker at tool_distance = 150 mm; adjust when you change the pose)
 CAMERA_VIEW ?= 0,0,54,150,0,54
 
-.PHONY: all stl png docs-img clean
+.PHONY: all stl png docs-img clean check-preset
 
 all: stl png
 
@@ -30,18 +35,23 @@ stl: $(STLS)
 
 png: $(BUILD)/.previews
 
-$(BUILD):
+$(BUILD): | check-preset
 	mkdir -p $@
 
-$(BUILD)/tweezers.stl: tweezers.scad | $(BUILD)
+# OpenSCAD renders the defaults when -P names no set: refuse unknown names
+check-preset:
+	@if [ -n "$(PRESET)" ] && ! grep -q '"$(PRESET)"[[:space:]]*:' tweezers.json; then \
+	  echo "error: no parameter set '$(PRESET)' in tweezers.json" >&2; exit 1; fi
+
+$(BUILD)/tweezers.stl: tweezers.scad tweezers.json | $(BUILD)
 	$(SCAD) -q -o $@ tweezers.scad
 
-$(BUILD)/stand.stl: stand.scad tweezers.scad | $(BUILD)
+$(BUILD)/stand.stl: stand.scad tweezers.scad tweezers.json | $(BUILD)
 	$(SCAD) -q -o $@ stand.scad
 
 # All previews in one X server (parallel xvfb-run -a can race for a display number).
 # camera = translate x,y,z, rotate x,y,z, distance
-$(BUILD)/.previews: tweezers.scad stand.scad | $(BUILD)
+$(BUILD)/.previews: tweezers.scad stand.scad tweezers.json | $(BUILD)
 	rm -f $(PNGS)
 	$(XVFB_RUN) sh -ec '\
 	  $(SCAD) -q --imgsize=$(IMG_SIZE) --colorscheme=Tomorrow --projection=p --autocenter --viewall \
@@ -70,4 +80,4 @@ docs-img: png
 	done
 
 clean:
-	rm -rf $(BUILD)
+	rm -rf build

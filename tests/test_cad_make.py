@@ -38,16 +38,26 @@ def make(cad: Path, *args: str, env: dict[str, str] | None = None):
 @pytest.fixture(scope="module")
 def built(tmp_path_factory) -> Path:
     cad = copy_cad(tmp_path_factory.mktemp("make") / "cad")
-    proc = make(cad, "all", "OPENSCAD_FLAGS=-D facets=32", "IMG_SIZE=640,480")
+    proc = make(cad, "all", "PRESET=wide", "IMG_SIZE=640,480")
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    return cad / "build"
+    return cad / "build" / "wide"
 
 
 def test_make_all_builds_watertight_stls(built):
-    for name, width in (("tweezers.stl", 20.0), ("stand.stl", 30.0)):
+    # the "wide" set of tweezers.json: body 80 x 26 x 26 mm, pad_x 58; the stand follows it
+    for name, extents in (("tweezers.stl", (80, 26, 26)),
+                          ("stand.stl", (25 + 150 + 26 + 12 + 20, 30, 16 + 38 + 58))):
         mesh = trimesh.load(built / name, force="mesh")
         assert mesh.is_watertight and mesh.body_count == 1
-        assert mesh.extents[1] == pytest.approx(width)
+        np.testing.assert_allclose(mesh.extents, extents, atol=1e-6)
+
+
+def test_unknown_preset_refused(tmp_path):
+    cad = copy_cad(tmp_path / "cad")
+    proc = make(cad, "stl", "PRESET=wdie")
+    assert proc.returncode != 0
+    assert "no parameter set 'wdie'" in proc.stderr
+    assert not (cad / "build").exists()
 
 
 def hsv_fraction(img: np.ndarray, lo, hi) -> float:
