@@ -157,7 +157,7 @@ def harness(tmp_path_factory):
 
 
 def test_max_rate_without_overflow(harness):
-    """630 Hz is the measured limit in simavr (its UART takes 93 us per byte); 600 Hz is safe."""
+    """About 625 Hz is the limit in simavr (its UART takes ~94 us per byte); 600 Hz is safe."""
     with Rig.open(harness.port) as rig:
         rig.set_rate(600)
         rig.start()
