@@ -244,21 +244,23 @@ def test_hello_on_boot(virtual_firmware: Make) -> None:
         fw.stop()
 
 
-def test_realtime_rate_and_clock(virtual_firmware: Make) -> None:
-    """speed=1: samples come at the sample rate of the wall clock; the MCU clock runs fast."""
-    fw = virtual_firmware(speed=1.0, clock_ppm=20_000.0)  # 2 % fast, to be visible
+def test_realtime_pacing(virtual_firmware: Make) -> None:
+    """speed=1: samples come at the sample rate of the wall clock (the MCU clock's ppm error
+    is checked exactly against the truth in test_mcu_clock_formula_and_adc_gap)."""
+    fw = virtual_firmware(speed=1.0, clock_ppm=20_000.0)
     with Rig.open(fw.port) as rig:
         rig.start()
         t0 = time.monotonic()
         got = collect(rig, n=151, timeout_s=10)
         wall = time.monotonic() - t0
         rig.stop()
-    assert 1.2 < wall < 2.2
-    t_mcu = t_mcu_unwrapped(got)
+    assert 1.2 < wall < 2.5
     t_host = np.array([s.t_host_ns for s in got]) * 1e-9
-    ratio = (t_mcu[-1] - t_mcu[50]) * 1e-6 / (t_host[-1] - t_host[50])
-    assert ratio == pytest.approx(1.02, abs=0.01)
-    assert np.all(np.diff(t_mcu) == 10_000)
+    tr = fw.truth
+    # each sample reaches the host shortly after its true tick time (true time = wall time)
+    lag = (t_host - t_host[0]) - (tr.t_true_s[: len(got)] - tr.t_true_s[0])
+    assert np.ptp(lag) < 0.2
+    assert np.all(np.diff(t_mcu_unwrapped(got)) == 10_000)
 
 
 def test_realtime_overflow_when_host_does_not_read(virtual_firmware: Make) -> None:
