@@ -563,8 +563,7 @@ class RecordingWriter:
         led = (flags & 1).astype(bool)
         prev_led = np.concatenate([[self._last_led], led[:-1]])
         for i in np.flatnonzero(led != prev_led):
-            prev_t = int(t[i - 1]) if i > 0 else self._last_t_mcu
-            uncertainty = None if prev_t is None else int(t[i]) - prev_t
+            uncertainty = self._edge_uncertainty_us(i, s, t)
             if led[i] and not self._led_on_seen:
                 self._led_on_seen = True
                 self.led_on_mcu_us = int(t[i])
@@ -597,6 +596,25 @@ class RecordingWriter:
         self._buf["t_host_ns"].append(host)
         self._buf_rows += n
         self.n_samples += n
+
+    def _edge_uncertainty_us(self, i: int, s: np.ndarray, t: np.ndarray) -> int | None:
+        """How far before ``t[i]`` the LED may have switched: the span of the samples lost just
+        before sample ``i`` (0 when none was lost: the LED switches at a tick). None if unknown."""
+        if i > 0:
+            s_prev, t_prev = int(s[i - 1]), int(t[i - 1])
+        elif self._last_seq is not None and self._last_t_mcu is not None:
+            s_prev, t_prev = self._last_seq, self._last_t_mcu
+        elif self._first_seq is not None:  # the first sample received: the stream began earlier
+            lost = int(s[i]) - self._first_seq
+            if lost <= 0:
+                return 0
+            return round(lost * 1e6 / self._rate_hz) if self._rate_hz else None
+        else:
+            return None
+        lost = int(s[i]) - s_prev - 1
+        if lost <= 0:
+            return 0
+        return round(lost * (int(t[i]) - t_prev) / (int(s[i]) - s_prev))
 
     def _write_buffers(self) -> None:
         n = self._buf_rows

@@ -171,6 +171,19 @@ def test_gaps_become_events_with_their_size(tmp_path):
     assert rec.summary()["samples_missing"] == 6 and rec.summary()["gaps"] == 3
 
 
+def test_led_edge_uncertainty(tmp_path):
+    s = _stream(1000, led_n=500)
+    keep = np.ones(1000, bool)
+    keep[[0, 1, 2]] = False  # the LED-on tick itself was lost
+    keep[497:500] = False  # and the three samples before the LED-off tick
+    rec = _write(tmp_path / "u.h5", {k: v[keep] for k, v in s.items()}, block=100)
+    on, off = rec.events_of("led_on")[0], rec.events_of("led_off")[0]
+    assert on.t_mcu_us == s["t_true"][3] and on.detail["uncertainty_us"] == 30_000
+    assert off.t_mcu_us == s["t_true"][500] and off.detail["uncertainty_us"] == 30_000
+    clean = _write(tmp_path / "c.h5", _stream(1000, led_n=500), block=100)
+    assert [e.detail["uncertainty_us"] for e in clean.events if e.kind.startswith("led")] == [0, 0]
+
+
 def test_led_still_on_at_stop(tmp_path):
     rec = _write(tmp_path / "l.h5", _stream(300))
     on, off = rec.led_edges_mcu_us()
