@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import os
 import select
 import signal
 import subprocess
@@ -168,6 +167,9 @@ def wait_for(predicate, timeout_s: float = 5.0, poll_s: float = 0.02) -> bool:
         time.sleep(poll_s)
 
 
-def cpu_count() -> int:
-    return os.cpu_count() or 1
+def open_rig(port: str):
+    """rig.device.Rig.open with the patience a loaded 2-core CI machine needs."""
+    from rig.device import Rig
+
+    return Rig.open(port, boot_timeout_s=6.0, reply_timeout_s=3.0)
 

@@ -14,9 +14,8 @@ import time
 
 import numpy as np
 import pytest
-from test_fw_common import SimHarness, expected_code, wait_for, write_profile
+from test_fw_common import SimHarness, expected_code, open_rig, wait_for, write_profile
 
-from rig.device import Rig
 from rig.errors import DeviceError
 from rig.protocol import ErrorCode, parse_kv
 
@@ -65,7 +64,7 @@ def long_stream(tmp_path_factory):
     harness = SimHarness(work, speed=0, profile=profile, adc_log=True)
     harness.start()
     try:
-        with Rig.open(harness.port) as rig:
+        with open_rig(harness.port) as rig:
             rig.start()
             samples = _read_n(rig, N_LONG)
             stop = rig.stop()
@@ -158,7 +157,7 @@ def harness(tmp_path_factory):
 
 def test_max_rate_without_overflow(harness):
     """About 625 Hz is the limit in simavr (its UART takes ~94 us per byte); 600 Hz is safe."""
-    with Rig.open(harness.port) as rig:
+    with open_rig(harness.port) as rig:
         rig.set_rate(600)
         rig.start()
         samples = _read_n(rig, 1800, timeout_s=60)
@@ -173,7 +172,7 @@ def test_max_rate_without_overflow(harness):
 
 def test_1000_hz_overflow_is_reported(harness):
     """115200 baud cannot carry 1000 Hz of 17-byte frames: the firmware must say so."""
-    with Rig.open(harness.port) as rig:
+    with open_rig(harness.port) as rig:
         rig.set_rate(1000)
         rig.start()
         samples = _read_n(rig, 3000, timeout_s=60)
@@ -201,7 +200,7 @@ def test_1000_hz_overflow_is_reported(harness):
 
 
 def test_command_burst_each_answered(harness):
-    with Rig.open(harness.port) as rig:
+    with open_rig(harness.port) as rig:
         for i in range(60):
             assert rig.command(f"led {1000 + i}") == f"ok led_ms={1000 + i}"
             assert parse_kv(rig.command("info"))["led_ms"] == str(1000 + i)
@@ -229,7 +228,7 @@ def test_command_burst_each_answered(harness):
 
 
 def test_line_too_long_and_bad_arguments(harness):
-    with Rig.open(harness.port) as rig:
+    with open_rig(harness.port) as rig:
         # Rig.command refuses lines over 40 characters itself; send one past that guard
         with pytest.raises(DeviceError) as exc:
             rig._command_raw(b"x" * 40 + b"\n", "x" * 40, None)
@@ -250,7 +249,7 @@ def test_line_too_long_and_bad_arguments(harness):
 
 def test_reopen_after_close(harness):
     for _ in range(3):
-        rig = Rig.open(harness.port)
+        rig = open_rig(harness.port)
         try:
             assert rig.hello, "the harness resets the MCU on open, like the UNO's DTR"
             kv = parse_kv(rig.hello.text)
@@ -267,7 +266,7 @@ def test_harness_stops_on_duration_signal_and_parent_exit(tmp_path):
     h = SimHarness(tmp_path / "a", speed=0, duration_s=0.5)
     h.start()
     # no host connected: simulated time stands still, so it waits; connect one
-    with Rig.open(h.port):
+    with open_rig(h.port):
         assert wait_for(lambda: h.proc.poll() is not None, timeout_s=10)
     assert h.proc.returncode == 0
     assert "stopped (duration)" in h.stderr()
