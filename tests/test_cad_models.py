@@ -80,7 +80,6 @@ STAND_VARIANT: dict[str, float] = {
     "camera_screw_clearance": 0.4,
     "camera_screw_head_d": 15,
     "camera_plate_t": 6,
-    "tip_clearance": 4,
     # a tweezers parameter: the stand follows the tool
     "body_height": 26,
     "facets": 48,
@@ -347,6 +346,25 @@ def test_tweezers_volume_matches_parameters(parts, key):
     p = parts[key]
     expected = tweezers_volume(p)
     assert p.mesh.volume == pytest.approx(expected, rel=5e-4, abs=5.0)
+
+
+def ring_vertices(mesh: trimesh.Trimesh, centre, r: float) -> int:
+    """Number of mesh vertices on the horizontal circle of radius r about centre (x, y, z)."""
+    v = mesh.vertices - np.asarray(centre, dtype=float)
+    on = (np.abs(v[:, 2]) < 1e-4) & (np.abs(np.hypot(v[:, 0], v[:, 1]) - r) < 1e-3)
+    return int(np.unique(np.round(np.arctan2(v[on, 1], v[on, 0]), 4)).size)
+
+
+@pytest.mark.parametrize("key", ["tweezers", "tweezers_variant", "stand", "stand_variant",
+                                 "assembly"])
+def test_facets_took_effect(parts, key):
+    p = parts[key]
+    if key.startswith("tweezers"):  # rim of the marker recess on the camera side
+        n = ring_vertices(p.mesh, (p["pad_x"], 0, p["body_height"]), p["marker_d"] / 2)
+    else:  # top rim of the 1/4" hole in the camera deck
+        hole_r = (p["camera_screw_d"] + p["camera_screw_clearance"]) / 2
+        n = ring_vertices(p.mesh, (0, 0, p["deck_h"]), hole_r)
+    assert n == int(p["facets"])
 
 
 # ---------------------------------------------------------------- tweezers features
@@ -642,6 +660,8 @@ INVALID = [
     ("stand.scad", {"camera_screw_clearance": -0.1}, "camera_screw_clearance must be"),
     ("stand.scad", {"tool_offset_y": 20}, "tool_offset_y must"),
     ("stand.scad", {"deck_h": 8}, "deck_h must"),
+    ("stand.scad", {"tip_clearance": 30}, "tool tip must clear the base"),
+    ("stand.scad", {"bed_size": "[200, 200]"}, "does not fit the bed"),
     ("stand.scad", {"pocket_depth": 0.5}, "pocket_depth must be"),  # tool rules apply too
 ]
 
