@@ -305,3 +305,26 @@ def test_harness_stops_on_duration_signal_and_parent_exit(tmp_path):
     if not ok:
         os.kill(pid, signal.SIGKILL)
     assert ok, "gf_sim survived its parent"
+
+
+def test_real_time_pacing_and_step_profile(tmp_path):
+    """--speed 1 runs the MCU clock at wall-clock pace; --step holds each profile point."""
+    t = np.array([0.0, 0.5, 1.0, 1.5])
+    profile = write_profile(tmp_path / "steps.txt", t, np.array([1000, 2000, 3000, 4000]),
+                            np.array([4000, 3000, 2000, 1000]))
+    with SimHarness(tmp_path / "rt", speed=1, profile=profile, step=True) as h, \
+            open_rig(h.port) as rig:
+        rig.start()
+        t0 = time.monotonic()
+        samples = _read_n(rig, 150, timeout_s=30)
+        wall_s = time.monotonic() - t0
+        rig.stop()
+    mcu_s = (_t_us(samples)[-1] - _t_us(samples)[0]) * 1e-6
+    assert 0.8 < wall_s / mcu_s < 1.3, (wall_s, mcu_s)
+    host_s = (samples[-1].t_host_ns - samples[0].t_host_ns) * 1e-9
+    assert abs(host_s - mcu_s) < 0.3
+    codes0 = {int(c) for c in expected_code(np.array([1000, 2000, 3000, 4000]))}
+    codes1 = {int(c) for c in expected_code(np.array([4000, 3000, 2000, 1000]))}
+    assert {s.adc0 for s in samples} <= codes0 and len({s.adc0 for s in samples}) >= 2
+    assert {s.adc1 for s in samples} <= codes1
+    assert all(expected_code(4000) - s.adc1 == s.adc0 - expected_code(1000) for s in samples)
