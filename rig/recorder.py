@@ -43,7 +43,8 @@ SUPPORTED_FIRMWARE_MAJOR = (1,)
 #: Samples of history kept for the live view's sparkline.
 HISTORY_LEN = 400
 
-END_REASONS = ("duration", "max_samples", "stopped", "interrupted", "device_lost", "disk_full")
+END_REASONS = ("duration", "max_samples", "stopped", "interrupted", "device_lost",
+               "device_reset", "disk_full")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -347,6 +348,8 @@ class _Loop:
         self.last_sample_host = self.t0
         self.last_status = 0.0
         self.firmware_version = ""
+        self.t_start_ns = time.monotonic_ns()
+        self.device_reset = False
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -412,11 +415,14 @@ class _Loop:
                 for e in evs:
                     self.w.add_event(kind, t_host_ns=e.t_host_ns, **dict(e.detail or {}))
                 self.messages.append(f"firmware overflow: {detail.get('message', detail)}")
+            elif kind == "hello":  # the boot banner of Rig.open is older than the start
+                for e in evs:
+                    if e.t_host_ns >= self.t_start_ns:
+                        self.w.add_event(kind, t_host_ns=e.t_host_ns, **dict(e.detail or {}))
+                        self.device_reset = True
             else:
                 for e in evs:
                     self.w.add_event(kind, t_host_ns=e.t_host_ns, **dict(e.detail or {}))
-                if kind == "hello":
-                    self.messages.append("the device rebooted (HELLO received): stream lost")
 
     def _sync_stats(self) -> None:
         """Take the decoder's counters when they are ahead of the events (events may be capped)."""
@@ -496,6 +502,7 @@ class _Loop:
         start_utc = datetime.now(UTC).isoformat(timespec="milliseconds")
         t_host_start_ns = time.monotonic_ns()
         w.set_attrs(start_utc=start_utc, t_host_start_ns=t_host_start_ns)
+        self.t_start_ns = t_host_start_ns
         rig.start(c.led_ms)
         w.add_event("start", t_host_ns=t_host_start_ns, rate_hz=c.rate_hz, led_ms=c.led_ms,
                     start_utc=start_utc)
@@ -525,6 +532,15 @@ class _Loop:
                     self._write(batch)
                     now = time.monotonic()
                     self._poll_events()
+                    if self.device_reset and reason is None:
+                        reason = "device_reset"
+                        message = (
+                            f"the rig on {c.port} rebooted during the recording (a new HELLO "
+                            f"after {w.n_samples} samples): its stream stopped. The file "
+                            f"{w.path} keeps everything before; check the power and USB cable."
+                        )
+                        self.messages.append("the device rebooted: recording stopped")
+                        break
                     self._stall_check(now, len(batch))
                     if self.camera is not None:
                         stamps = self.camera.take_timestamps()

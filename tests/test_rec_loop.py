@@ -206,6 +206,18 @@ def test_gaps_and_device_events_are_written(tmp_path):
     assert any("overflow" in m for st in statuses for m in st.messages)
 
 
+def test_device_reset_mid_recording_ends_it(tmp_path):
+    boot = _Ev("hello", 0, {"text": "gripforce fw=1.0.0"})  # from Rig.open: before the start
+    rig = FakeRig(per_read=50)
+    rig.pending_events.append(boot)
+    rig.events_at = {500: [_Ev("hello", 2**62, {"text": "gripforce fw=1.0.0"})]}
+    res, _ = _run(tmp_path, rig)
+    assert not res.ok and res.end_reason == "device_reset" and "rebooted" in res.message
+    rec = Recording.open(res.path)
+    assert rec.complete and rec.n_samples == 550 and len(rec.events_of("hello")) == 1
+    assert rec.attrs["end_reason"] == "device_reset"
+
+
 def test_stall_is_reported_live_and_in_the_file(tmp_path):
     rig = _StallingRig(per_read=20)
     res, statuses = _run(tmp_path, rig, max_samples=200, stall_s=0.3, status_interval_s=0.0)
