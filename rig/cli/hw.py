@@ -1,9 +1,170 @@
-"""`rig` subcommands: hw (filled in by its issue)."""
+"""`rig ports`, `rig info` and `rig simulate`: serial ports, the device, the virtual rig.
+
+Library code: rig/device.py (Rig), rig/sim/firmware.py (VirtualFirmware).
+"""
 
 from __future__ import annotations
 
+import math
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
 import typer
+
+from dataset.errors import UsageError
+from rig.cli._common import err, print_json, say
+
+#: USB vendor ids of boards and bridges an UNO shows up with.
+_ARDUINO_VIDS = {0x2341: "Arduino", 0x2A03: "Arduino", 0x1A86: "CH340", 0x0403: "FTDI",
+                 0x10C4: "CP210x"}
+
+simulate_app = typer.Typer(
+    name="simulate",
+    help="The virtual rig: a Python firmware speaking the gripforce protocol on a "
+    "pseudo-terminal (and, as subcommands, whole synthetic sessions).",
+    invoke_without_command=True,
+    no_args_is_help=False,
+)
+
+
+def list_ports() -> list[dict[str, Any]]:
+    """Serial ports on this machine (``serial.tools.list_ports``), one dict each:
+    device, description, hwid, vid, pid, serial_number, likely_rig (an UNO-like USB id)."""
+    from serial.tools import list_ports as lp
+
+    out = []
+    for info in sorted(lp.comports(), key=lambda i: i.device):
+        out.append({
+            "device": info.device,
+            "description": info.description or "",
+            "hwid": info.hwid or "",
+            "vid": info.vid,
+            "pid": info.pid,
+            "serial_number": info.serial_number,
+            "likely_rig": info.vid in _ARDUINO_VIDS,
+        })
+    return out
+
+
+def ports(
+    as_json: bool = typer.Option(False, "--json", help="Print the list as JSON."),
+) -> None:
+    """List serial ports (device, USB id, description); an UNO-like board is marked with *.
+
+    Example: rig ports
+    """
+    found = list_ports()
+    if as_json:
+        print_json(found)
+    else:
+        for p in found:
+            mark = "*" if p["likely_rig"] else " "
+            typer.echo(f"{mark} {p['device']}\t{p['hwid']}\t{p['description']}")
+    err(f"{len(found)} port{'s' if len(found) != 1 else ''} found"
+        + (" (* = looks like an Arduino UNO)" if any(p["likely_rig"] for p in found) else ""))
+    if not found:
+        err("no serial ports: is the UNO plugged in? Try another USB cable, or use the virtual "
+            "rig: rig simulate")
+
+
+def info(
+    port: str = typer.Option(..., "--port", "-p", help="Serial port or URL, e.g. /dev/ttyACM0."),
+    baud: int = typer.Option(115200, "--baud", help="Baud rate of a real port."),
+    timeout_s: float = typer.Option(3.0, "--timeout", help="Seconds to wait for the boot."),
+    as_json: bool = typer.Option(False, "--json", help="Print the device info as JSON."),
+) -> None:
+    """Open the port, wait for the firmware and print what it says about itself.
+
+    Example: rig info --port /dev/ttyACM0 --json
+    """
+    from rig.device import Rig
+
+    if not timeout_s > 0:
+        raise UsageError(f"--timeout must be > 0 s, got {timeout_s}")
+    with Rig.open(port, baud=baud, boot_timeout_s=timeout_s) as rig:
+        dev = rig.info()
+    if as_json:
+        d = asdict(dev)
+        d["port"] = port
+        print_json(d)
+        return
+    rows = [("port", port), ("firmware", dev.firmware_version),
+            ("protocol", str(dev.protocol_version)), ("rate_hz", str(dev.rate_hz)),
+            ("led_ms", str(dev.led_ms)), ("led_pin", str(dev.led_pin)),
+            ("baud", "none (pseudo-terminal)" if dev.baud == 0 else str(dev.baud)),
+            ("build", dev.build)]
+    known = {"fw", "proto", "rate_hz", "led_ms", "led_pin", "baud", "build"}
+    rows += [(k, v) for k, v in dev.fields.items() if k not in known]
+    for k, v in rows:
+        typer.echo(f"{k:<10} {v}")
+
+
+@simulate_app.callback()
+def simulate(
+    ctx: typer.Context,
+    profile: Path | None = typer.Option(
+        None, "--profile", help="Force profile CSV (t_s,left_N,right_N); default: built-in."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the profile, sensors and faults."),
+    ppm: float = typer.Option(250.0, "--ppm", help="MCU clock error in ppm."),
+    speed: float = typer.Option(
+        1.0, "--speed", help="1 = real time, 0 = as fast as the host reads."),
+    corrupt_rate: float = typer.Option(
+        0.0, "--corrupt-rate", help="Probability that a sample byte is corrupted (0..1)."),
+    rate_hz: int = typer.Option(100, "--rate", help="Initial sample rate, 10..1000 Hz."),
+    duration_s: float | None = typer.Option(
+        None, "--duration", help="Serve this many wall seconds, then exit (default: Ctrl-C)."),
+) -> None:
+    """Serve the virtual firmware on a pseudo-terminal: prints the port path on stdout, then
+    runs until Ctrl-C. Open it like a real port (rig info --port <path>, rig record ...).
+
+    Example: rig simulate --seed 3 --ppm 300
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    from rig.sim.firmware import FaultConfig, VirtualFirmware
+    from rig.sim.profiles import CsvProfile, builtin_profile
+
+    problems = []
+    if not (speed >= 0 and math.isfinite(speed)):
+        problems.append(f"--speed must be >= 0, got {speed}")
+    if not 0.0 <= corrupt_rate <= 1.0:
+        problems.append(f"--corrupt-rate must be 0..1, got {corrupt_rate}")
+    if not 10 <= rate_hz <= 1000:
+        problems.append(f"--rate must be 10..1000 Hz, got {rate_hz}")
+    if not abs(ppm) < 1e5:
+        problems.append(f"--ppm must be within +/-100000, got {ppm}")
+    if duration_s is not None and not duration_s > 0:
+        problems.append(f"--duration must be > 0 s, got {duration_s}")
+    if problems:
+        raise UsageError("; ".join(problems))
+    prof = CsvProfile(profile, periodic=True) if profile is not None else builtin_profile(seed)
+    fw = VirtualFirmware(prof, seed=seed, clock_ppm=ppm, speed=speed, rate_hz=rate_hz,
+                         faults=FaultConfig(corrupt_rate=corrupt_rate), keep_truth=False)
+    port = fw.start()
+    try:
+        typer.echo(port)
+        say(f"virtual rig on [bold]{port}[/] (speed {speed:g}, clock {ppm:+g} ppm, seed {seed}"
+            f"{', corrupting bytes' if corrupt_rate else ''}); "
+            + ("Ctrl-C to stop" if duration_s is None else f"for {duration_s:g} s"))
+        end = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while end is None or time.monotonic() < end:
+                time.sleep(0.05 if end is None else min(0.05, max(end - time.monotonic(), 0)))
+                if fw.error is not None:
+                    raise fw.error
+        except KeyboardInterrupt:
+            pass
+    finally:
+        fw.stop()
+    st = fw.stats
+    err(f"served {st.commands} commands, {st.samples_sent} samples"
+        + (f", {st.samples_dropped} dropped (host too slow)" if st.samples_dropped else ""))
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the `rig` app."""
+    app.command("ports")(ports)
+    app.command("info")(info)
+    app.add_typer(simulate_app, name="simulate")
