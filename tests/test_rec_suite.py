@@ -208,6 +208,28 @@ class RecorderSuite:
         assert rec.n_samples >= 100 and rec.events[-1].kind == "stop"
         assert rec.events[-1].detail.get("mcu_samples", rec.n_samples) >= rec.n_samples
 
+    def test_sigterm_ends_cleanly_in_process(self, rec_target, tmp_path, capsys):
+        import os
+        import threading
+
+        from rig.cli import run
+
+        t = rec_target(rate_hz=100, speed=1.0)
+        out = tmp_path / "sigterm.h5"
+        timer = threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGTERM))
+        timer.start()
+        try:
+            code = run(["record", "--port", t.url, "-o", str(out)])
+        finally:
+            timer.cancel()
+        err = capsys.readouterr().err
+        assert code == 0, err
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handler restored
+        rec = Recording.open(out)
+        assert rec.complete and rec.attrs["end_reason"] == "stopped"
+        check_consistent(rec, 100)
+        assert 50 <= rec.n_samples <= 200
+
     def test_unplug_ends_cleanly_with_exit_1(self, rec_target, tmp_path, capsys):
         from rig.cli import run
 
