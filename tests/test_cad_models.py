@@ -690,6 +690,17 @@ def test_misspelled_parameter_refused(tmp_path):
         run_openscad("tweezers.scad", tmp_path / "x.stl", {"grip_widht": 30})
 
 
+def test_presets_name_real_parameters_and_default_matches_file():
+    params = scad_parameters(CAD_DIR / "tweezers.scad")
+    sets = json.loads((CAD_DIR / "tweezers.json").read_text())["parameterSets"]
+    assert {"default", "wide", "tight_fit", "draft"} <= set(sets)
+    for name, values in sets.items():
+        unknown = sorted(set(values) - set(params))
+        assert not unknown, f"preset {name} sets unknown parameters {unknown}"
+    for key, value in sets["default"].items():
+        assert float(value) == params[key], f"default preset {key}={value}, file {params[key]}"
+
+
 def test_every_variant_value_differs_from_default():
     for scad, variant in (("tweezers.scad", TWEEZERS_VARIANT), ("stand.scad", STAND_VARIANT)):
         defaults = scad_parameters(CAD_DIR / scad)
