@@ -885,6 +885,15 @@ class Recording:
         for e in self.events:
             n = int(e.detail.get("count", 1)) if isinstance(e.detail, dict) else 1
             counts[e.kind] = counts.get(e.kind, 0) + n
+        # totals written at close win over the events (a decoder may cap its event list)
+        for kind, attr in (("crc_error", "crc_errors"), ("junk", "junk_bytes"),
+                           ("overflow", "overflows"), ("stall", "stalls")):
+            try:
+                total = int(self.attrs.get(attr, 0))
+            except (TypeError, ValueError):
+                total = 0
+            if total > counts.get(kind, 0):
+                counts[kind] = total
         gaps = self.gaps()
         try:
             on_us, off_us = self.led_edges_mcu_us()
