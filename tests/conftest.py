@@ -1,7 +1,7 @@
 """Shared pytest options and fixtures.
 
 ``--port URL`` points the hardware tests (marker ``hardware``) at a real UNO, e.g.
-``pytest --port /dev/ttyACM0 -m hardware``; without it they are skipped and everything else
+``pytest --port /dev/ttyACM0 -m hardware``; without it they are deselected and everything else
 runs against the Python virtual firmware (``rig.sim.firmware.VirtualFirmware``) on a pty.
 """
 
@@ -20,12 +20,13 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Without --port the hardware tests are deselected (not run, not counted as skipped)."""
     if config.getoption("--port"):
         return
-    skip = pytest.mark.skip(reason="needs a real rig: run with --port URL -m hardware")
-    for item in items:
-        if "hardware" in item.keywords:
-            item.add_marker(skip)
+    hardware = [item for item in items if "hardware" in item.keywords]
+    if hardware:
+        config.hook.pytest_deselected(items=hardware)
+        items[:] = [item for item in items if "hardware" not in item.keywords]
 
 
 @pytest.fixture
