@@ -265,15 +265,28 @@ class Rig:
 
     def _read_loop(self) -> None:
         ser = self._ser
+        timeout_s = ser.timeout if isinstance(ser.timeout, (int, float)) else 0.05
+        fast_empty = 0
         try:
             while not self._closing:
                 try:
                     n = ser.in_waiting
                 except (OSError, serial.SerialException, AttributeError, TypeError):
                     n = 0
+                t_read = time.monotonic()
                 data = ser.read(min(max(n, 1), 65536))
                 if not data:
+                    # A vanished device may read as "ready, but no data" without an exception
+                    # (pyserial raises for that on POSIX; other backends return b"" at once):
+                    # many empty reads much faster than the read timeout mean end of file.
+                    if time.monotonic() - t_read < 0.2 * timeout_s:
+                        fast_empty += 1
+                        if fast_empty >= 50:
+                            raise RigConnectionError("the port keeps returning no data (EOF)")
+                    else:
+                        fast_empty = 0
                     continue
+                fast_empty = 0
                 t_ns = time.monotonic_ns()
                 frames = self._decoder.feed(data)
                 self._dispatch(frames, t_ns)

@@ -207,3 +207,40 @@ def test_set_rate_and_led_update_info_cache(virtual_firmware: Make) -> None:
         assert rig.info_cache.rate_hz == 500 and rig.info_cache.led_ms == 2500
         assert rig.info_cache.fields["rate_hz"] == "500"
         assert rig.info() == rig.info_cache
+
+
+class _EofSerial:
+    """A port whose device vanished but which returns b"" instead of raising."""
+
+    timeout = 0.05
+    in_waiting = 0
+
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def read(self, n: int) -> bytes:
+        out, self._data = self._data, b""
+        return out
+
+    def write(self, data: bytes) -> int:
+        return len(data)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def test_empty_reads_count_as_disconnect() -> None:
+    wire = b"".join(p.encode_sample(p.Sample(i, 1000 * i, 1, 2, 1)) for i in range(5))
+    rig = Rig(_EofSerial(wire), "fake://eof")  # type: ignore[arg-type]
+    try:
+        time.sleep(0.3)  # the reader has read the samples, then seen 50 instant empty reads
+        assert not rig.is_connected
+        got = rig.read(timeout_s=1.0)
+        assert [s.seq for s in got] == [0, 1, 2, 3, 4]  # received samples first
+        with pytest.raises(RigConnectionError, match="no data"):
+            rig.read(timeout_s=1.0)
+    finally:
+        rig.close()
