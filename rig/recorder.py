@@ -449,7 +449,9 @@ class _Loop:
                 since_s=round(now - self.last_sample_host, 3),
                 after_samples=self.w.n_samples,
             )
-            self.messages.append(f"stall: no sample for {now - self.last_sample_host:.1f} s")
+            self.messages.append(
+                f"stall: no sample for {self.c.stall_s:g} s (after {self.w.n_samples} samples)"
+            )
 
     def _status(self, now: float, *, force: bool = False) -> None:
         if self.on_status is None:

@@ -138,7 +138,7 @@ class RecorderSuite:
                      on_status=statuses.append)
         assert res.ok and res.stalls == 1, res
         msgs = [m for st in statuses for m in st.messages]
-        assert any(m.startswith("stall: no sample for 1.0 s") for m in msgs), msgs
+        assert any(m.startswith("stall: no sample for 1 s") for m in msgs), msgs
         assert any(m.startswith("samples again after") for m in msgs), msgs
         assert any(st.stalled for st in statuses)
         rec = Recording.open(out)
