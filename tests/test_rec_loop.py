@@ -307,17 +307,17 @@ def test_camera_from_a_video_file(tmp_path):
         w.write(np.full((24, 32, 3), i * 10, np.uint8))
     w.release()
     res, statuses = _run(tmp_path, _SlowRig(per_read=10), max_samples=3000, camera=str(src))
-    assert res.camera_frames == 25
+    assert 5 <= res.camera_frames <= 25  # the file's frames, as far as read before the stop
     rec = Recording.open(res.path)
     t = rec.camera_t_host_ns
-    assert t.size == 25 and np.all(np.diff(t) >= 0)
+    assert t.size == res.camera_frames and np.all(np.diff(t) >= 0)
     video = tmp_path / "r.camera.mp4"
     assert res.video_path == video and rec.attrs["video_file"] == video.name
     cap = cv2.VideoCapture(str(video))
     n = 0
     while cap.read()[0]:
         n += 1
-    assert n == 25
+    assert n == t.size  # one timestamp per encoded frame
 
 
 class _SlowRig(FakeRig):

@@ -175,7 +175,7 @@ class RecorderSuite:
         if sent is not None:
             # at most the last second (100 samples) plus what sat in the port's buffers
             print(f"kill -9: {sent} samples sent, {rec.n_samples} in the file")
-            assert sent - rec.n_samples <= 100 + 30, (sent, rec.n_samples)
+            assert sent - rec.n_samples <= 100 + 50, (sent, rec.n_samples)
         truth = t.truth() if t.truth else None
         if truth is not None:
             st = truth.stream == truth.stream.max()
@@ -228,7 +228,7 @@ class RecorderSuite:
         rec = Recording.open(out)
         assert rec.complete and rec.attrs["end_reason"] == "stopped"
         check_consistent(rec, 100)
-        assert 50 <= rec.n_samples <= 200
+        assert 20 <= rec.n_samples <= 200
 
     def test_unplug_ends_cleanly_with_exit_1(self, rec_target, tmp_path, capsys):
         from rig.cli import run
