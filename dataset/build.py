@@ -221,8 +221,10 @@ def build_episode(
         "on_level": edges.on_level,
         "noise": edges.noise,
         "exposure_s": exposure_s,
+        "blocks_used": scan.blocks_used,
+        "block_px": scan.block_px,
     }
-    warnings = tuple(edges.warnings) + tuple(sync.warnings)
+    warnings = tuple(scan.warnings) + tuple(edges.warnings) + tuple(sync.warnings)
     if not rec.complete:
         warnings += (f"recording was not closed cleanly: {rec.recovered_note}",)
     raw_arrays = {

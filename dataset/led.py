@@ -501,6 +501,10 @@ class VideoScan:
     led_search_s: float = 0.0
     led_roi_s: float = 0.0
     search_frames: int = 0
+    #: Blocks of ``block_px`` averaged into the trace (the unsaturated LED blocks).
+    blocks_used: int = 0
+    block_px: int = 0
+    warnings: tuple[str, ...] = ()
 
 
 def roi_luma(frame_bgr: np.ndarray, roi: Roi) -> float:
@@ -522,6 +526,75 @@ def open_video(path: str | Path):  # -> cv2.VideoCapture
     return cap
 
 
+@dataclass(frozen=True, kw_only=True)
+class _Box:
+    """The region read from every frame once the LED is known: a pixel rectangle cut into
+    ``block`` px blocks (aligned with the search grid in auto mode)."""
+
+    x: int
+    y: int
+    bw: int  # blocks across
+    bh: int  # blocks down
+    block: int
+
+    def grid(self, frame_bgr: np.ndarray) -> np.ndarray:
+        """(bh, bw, 3) float32 block means of the box in one frame."""
+        import cv2
+
+        b = self.block
+        crop = frame_bgr[self.y : self.y + self.bh * b, self.x : self.x + self.bw * b]
+        return cv2.resize(crop.astype(np.float32), (self.bw, self.bh),
+                          interpolation=cv2.INTER_AREA)
+
+    def roi_of(self, mask: np.ndarray) -> Roi:
+        ys, xs = np.nonzero(mask)
+        b = self.block
+        return Roi(x=self.x + int(xs.min()) * b, y=self.y + int(ys.min()) * b,
+                   w=(int(xs.max()) - int(xs.min()) + 1) * b,
+                   h=(int(ys.max()) - int(ys.min()) + 1) * b)
+
+
+#: A block whose lit level reaches this in any channel is treated as saturated (clipped pixels
+#: make a partially lit frame look brighter than its lit fraction).
+SATURATION_LEVEL = 235.0
+
+
+def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Choose the LED blocks whose brightness is linear in the lit fraction.
+
+    ``grids``: (F, bh, bw, 3) block means; ``mask0``: (bh, bw) provisional LED blocks. Lit and
+    dark frames come from the provisional trace; blocks are kept when their lit level stays
+    below :data:`SATURATION_LEVEL` in every channel and their luma step is at least a fifth of
+    the strongest such step (and >= 8 levels). Returns (mask, warnings); falls back to
+    ``mask0`` when the provisional trace has no clear single step or nothing qualifies.
+    """
+    y = grids @ LUMA_BGR  # (F, bh, bw)
+    prov = y[:, mask0].mean(axis=1)
+    lo, hi = _two_levels(prov)
+    if hi - lo < 4:
+        return mask0, []
+    rises, falls, initially_on = _transitions(prov, lo, hi)
+    if initially_on or len(rises) != 1 or len(falls) > 1:
+        return mask0, []
+    k_on = rises[0]
+    k_off = falls[0] if falls else prov.size
+    lit = np.arange(k_on + 2, max(k_on + 3, k_off - 2))
+    dark = np.concatenate([np.arange(0, max(0, k_on - 2)), np.arange(k_off + 2, prov.size)])
+    if lit.size < 3 or dark.size < 3:
+        return mask0, []
+    step_every = max(1, lit.size // 400)
+    lit_lvl = np.median(grids[lit[::step_every]], axis=0)  # (bh, bw, 3)
+    dark_lvl = np.median(grids[dark[:: max(1, dark.size // 400)]], axis=0)
+    step = (lit_lvl - dark_lvl) @ LUMA_BGR
+    unsat = lit_lvl.max(axis=-1) < SATURATION_LEVEL
+    good = unsat & (step >= 8.0)
+    if not good.any():
+        return mask0, ["the LED saturates the camera in every block of its region: sub-frame "
+                       "timing may be biased (lower the LED brightness or the exposure)"]
+    mask = good & (step >= 0.2 * step[good].max())
+    return mask, []
+
+
 def scan_video(
     path: str | Path,
     *,
@@ -532,7 +605,9 @@ def scan_video(
     """Read the whole video once: frame times and the LED region's brightness (luma).
 
     Without ``roi`` the LED is searched for (:class:`LedFinder`); raises :class:`SyncError`
-    saying where it looked when nothing steps up like an LED.
+    saying where it looked when nothing steps up like an LED. Once the region is known, only a
+    box around it is read from each frame, as block means; at the end the blocks that stay
+    below saturation when lit are averaged into the trace (:func:`select_blocks`).
     """
     import time
 
@@ -544,11 +619,16 @@ def scan_video(
         total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        box: _Box | None = None
+        mask0: np.ndarray | None = None
         if roi is not None:
             roi.check_inside(width, height)
+            b = max(1, min(4, roi.w // 2, roi.h // 2))
+            box = _Box(x=roi.x, y=roi.y, bw=roi.w // b, bh=roi.h // b, block=b)
+            mask0 = np.ones((box.bh, box.bw), bool)
         lf = None if roi is not None else LedFinder(width, height, finder)
         times: list[float] = []
-        trace: list[float] = []
+        grids: list[np.ndarray] = []
         decode_s = led_s = search_s = 0.0
         search_frames = 0
         n = 0
@@ -560,16 +640,14 @@ def scan_video(
             if not ok:
                 break
             times.append(cap.get(cv2.CAP_PROP_POS_MSEC) * 1e-3)
-            searching = roi is None
-            if roi is not None:
-                trace.append(roi_luma(frame, roi))
+            searching = box is None
+            if box is not None:
+                grids.append(box.grid(frame))
             else:
                 assert lf is not None
                 lf.feed(frame)
                 if lf.roi is not None:
-                    roi = lf.roi
-                    trace = list(lf.past_trace())
-                    lf.release()
+                    box, mask0, grids = _box_from_finder(lf)
             dt = time.process_time() - c1
             led_s += dt
             if searching:
@@ -586,20 +664,22 @@ def scan_video(
         raise FormatError(f"video {str(path)!r} has no decodable frames")
     found_at = None
     if lf is not None:
-        if roi is None and lf.finish() is not None:
-            roi = lf.roi
-            trace = list(lf.past_trace())
-        if roi is None:
+        if box is None and lf.finish() is not None:
+            box, mask0, grids = _box_from_finder(lf)
+        if box is None:
             raise SyncError(f"no LED found in {str(path)!r}: {lf.where_text()}; {ROI_HINT}")
         found_at = lf.step_frame
     t = np.asarray(times)
     if np.any(np.diff(t) <= 0):
         raise FormatError(f"video {str(path)!r} has non-increasing frame times")
-    assert roi is not None
+    assert box is not None and mask0 is not None
+    g = np.stack(grids).astype(np.float32)
+    mask, warnings = select_blocks(g, mask0)
+    trace = (g[:, mask] @ LUMA_BGR).mean(axis=1)
     return VideoScan(
         t_video_s=t,
-        brightness=np.asarray(trace, dtype=np.float64),
-        roi=roi,
+        brightness=trace.astype(np.float64),
+        roi=roi if roi is not None else box.roi_of(mask),
         auto_roi=lf is not None,
         fps=fps,
         width=width,
@@ -611,4 +691,23 @@ def scan_video(
         led_search_s=search_s,
         led_roi_s=led_s - search_s,
         search_frames=search_frames,
+        blocks_used=int(mask.sum()),
+        block_px=box.block,
+        warnings=tuple(warnings),
     )
+
+
+def _box_from_finder(lf: LedFinder) -> tuple[_Box, np.ndarray, list[np.ndarray]]:
+    """The box (found region + 2 blocks margin) and its past block grids; frees the finder."""
+    assert lf.roi_blocks is not None
+    y0, y1, x0, x1 = lf.roi_blocks
+    m = 2
+    by0, by1 = max(0, y0 - m), min(lf.gh, y1 + m)
+    bx0, bx1 = max(0, x0 - m), min(lf.gw, x1 + m)
+    b = lf.block
+    box = _Box(x=bx0 * b, y=by0 * b, bw=bx1 - bx0, bh=by1 - by0, block=b)
+    mask0 = np.zeros((box.bh, box.bw), bool)
+    mask0[y0 - by0 : y1 - by0, x0 - bx0 : x1 - bx0] = True
+    past = [gr[by0:by1, bx0:bx1].astype(np.float32) for gr in lf._grids]
+    lf.release()
+    return box, mask0, past
