@@ -166,7 +166,7 @@ def replace_scene_no_compression(sc: Scene) -> Scene:
 def test_fingertip_displacement_monotone_in_force() -> None:
     """Fingertips move towards the middle line (index down, thumb up), saturating in force."""
     params = replace(STILL, blanch_strength=0.0)
-    sc = Scene(params, QUIET, seed=2, size=(960, 540))
+    sc = Scene(params, QUIET, seed=2, size=(640, 360))
     frames = _frames_at_forces(sc, FORCES)
     gray = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY).astype(np.float32) for f in frames]
     g = sc.hand_geometry

@@ -824,7 +824,7 @@ class Scene:
             _circle(red, cp[0], radii[0] * mm * 1.2, 1.0)
         for kp in g["knuckles"]:
             _circle(red, C(kp[0] + 2, kp[1] + 3), 5 * mm, 0.6)
-        red = _blur(red, 3 * mm) * 1.5 + 0.25 * blot
+        red = _blur(red, 3 * mm) * 1.5 + 0.12 * blot
         col = np.dstack([
             skin[0] * (1 + 0.05 * fine - 0.10 * pores + 0.02 * blot - 0.03 * red),
             skin[1] * (1 + 0.05 * fine - 0.09 * pores + 0.01 * blot - 0.05 * red),
@@ -834,26 +834,34 @@ class Scene:
         col = col * (lit[..., None] ** gamma) * self.look.light_bgr
         col += (0.06 * spec)[..., None]
 
-        def creases(center, axis_dir, width_mm, n_lines, spacing_mm, side):
-            cm = np.zeros((ch, cw), np.uint8)
+        def creases(center, axis_dir, width_mm, n_lines, spacing_mm, side, dorsal=None):
+            """Skin creases across a finger at a joint: a few irregular soft arcs, on the
+            dorsal half when ``dorsal`` (unit vector towards the dorsal side) is given."""
+            cm = np.zeros((ch, cw), np.float32)
             u = np.asarray(axis_dir, float) / np.linalg.norm(axis_dir)
             nv = np.array([-u[1], u[0]])
+            if dorsal is not None and nv @ dorsal < 0:
+                nv = -nv
             for k in range(n_lines):
-                off = (k - (n_lines - 1) / 2) * spacing_mm
+                off = (k - (n_lines - 1) / 2) * spacing_mm + rng.uniform(-0.3, 0.3)
                 cc = np.asarray(center) + u * off * mm
-                pts = [cc + nv * t * width_mm * mm + u * 0.8 * mm * (t * side) ** 2
-                       for t in np.linspace(-0.9, 0.9, 9)]
-                _line(cm, pts, 255, max(1.0, 0.22 * mm))
-            return _blur(cm.astype(np.float32) / 255.0, 0.2 * mm)
+                lo = rng.uniform(-0.2, 0.3) if dorsal is not None else rng.uniform(-0.9, -0.5)
+                hi = rng.uniform(0.75, 0.95) if dorsal is not None else rng.uniform(0.5, 0.9)
+                bend = rng.uniform(0.4, 1.0) * side
+                pts = [cc + nv * t * width_mm * mm + u * bend * mm * t ** 2
+                       for t in np.linspace(lo, hi, 9)]
+                _line(cm, pts, rng.uniform(0.5, 1.0), max(1.0, 0.18 * mm))
+            return _blur(cm, 0.3 * mm)
 
         dark = np.zeros((ch, cw), np.float32)
         for kp in g["knuckles"]:
-            dark += 0.22 * creases(C(kp[0] + 4, kp[1] + 6), (1, 0.9), 3.5, 3, 1.3, 1)
+            dark += 0.24 * creases(C(kp[0] + 4, kp[1] + 6), (1, 0.9), 3.5, 3, 1.2, 1)
         for _name, (m, cp, radii, sgn) in fingers.items():
             mf = m.astype(np.float32) / 255.0
+            dorsal = np.array([0.0, float(sgn)])  # index: up (-y), thumb: down (+y)
             for j in (1, 2):
                 axis = np.subtract(cp[j + 1], cp[j - 1])
-                dark += 0.30 * creases(cp[j], axis, radii[j] * 0.75, 3, 1.0, -sgn) * mf
+                dark += 0.34 * creases(cp[j], axis, radii[j], 3, 0.9, -sgn, dorsal) * mf
         # veins on the dorsum
         vm = np.zeros((ch, cw), np.float32)
         for k in range(3):
@@ -879,10 +887,14 @@ class Scene:
             _poly(nail, npts, 255)
             nail = cv2.bitwise_and(nail, union)
             nf = _blur(nail.astype(np.float32) / 255.0, 0.25 * mm)
-            nail_col = np.array([skin[0] * 1.02 + 0.06, skin[1] * 1.0 + 0.05,
-                                 skin[2] * 1.0 + 0.06], np.float32)
-            ncol = nail_col * (0.55 + 0.5 * _lambert(n, light))[..., None] + (
-                0.35 * _specular(n, light, 40))[..., None]
+            # nail plate: pinker and glossier than the skin, whiter free edge at the tip end
+            nail_col = skin * 0.72 + np.array([0.20, 0.20, 0.24], np.float32)
+            free = np.zeros((ch, cw), np.float32)
+            _circle(free, np.asarray(cp[0]) - ax * r0 * 0.95 + nv * r0 * 0.5, 1.6 * mm, 1.0)
+            free = _blur(free, 0.5 * mm)[..., None]
+            ncol = nail_col * (0.6 + 0.45 * _lambert(n, light))[..., None]
+            ncol = ncol * (1 - 0.6 * free) + 0.6 * free * np.array([0.82, 0.86, 0.9], np.float32)
+            ncol += (0.45 * _specular(n, light, 60))[..., None]
             col = col * (1 - nf[..., None]) + ncol * nf[..., None]
             fm = cv2.bitwise_and(m, union)
             self._finger_masks[name] = (fm, cp, radii, nf, sgn)
