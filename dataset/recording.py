@@ -22,6 +22,8 @@ This module is pure file I/O plus the wrap-around helpers; it imports nothing fr
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import shutil
@@ -84,10 +86,14 @@ CHUNK_ROWS = 8192
 EVENT_CHUNK_ROWS = 256
 
 
-class DiskSpaceError(GripforceError, OSError):
-    """The disk holding the recording is (almost) full; the file was closed before that."""
+class RecordingWriteError(GripforceError, OSError):
+    """Writing the recording failed (I/O error); the writer closed the file."""
 
     exit_code = 1
+
+
+class DiskSpaceError(RecordingWriteError):
+    """The disk holding the recording is (almost) full; the file was closed before that."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -344,7 +350,8 @@ class RecordingWriter:
         self._cam_buf: list[int] = []
         # stream state
         self.n_samples = 0  # written + buffered
-        self.n_written = 0  # flushed to disk
+        self.n_written = 0  # written to the file
+        self.n_flushed = 0  # written and flushed
         self.n_events = 0
         self.n_camera_frames = 0
         self.gaps = 0
@@ -468,7 +475,22 @@ class RecordingWriter:
                 f"(margin {self.min_free_bytes / 2**20:.0f} MiB); recording stopped, "
                 f"{self.n_written} samples kept in {self.path}. Free some space."
             )
-        self._write_buffers()
+        try:
+            self._write_buffers()
+        except OSError as exc:
+            kept = self.n_flushed
+            self._closed = True
+            with contextlib.suppress(Exception):
+                self._f.close()
+            if exc.errno == errno.ENOSPC or "No space left" in str(exc):
+                raise DiskSpaceError(
+                    f"disk full while writing {self.path}; recording stopped, the {kept} samples "
+                    "flushed before are kept. Free some space."
+                ) from exc
+            raise RecordingWriteError(
+                f"cannot write {self.path} ({exc}); recording stopped, the {kept} samples "
+                "flushed before are kept"
+            ) from exc
 
     def close(self, *, reason: str | None = None, **attrs: Any) -> None:
         """Write everything buffered, mark the file complete and close it. Idempotent."""
@@ -646,6 +668,7 @@ class RecordingWriter:
             self._camera[m:] = np.asarray(self._cam_buf, dtype=np.int64)
             self._cam_buf = []
         self._f.flush()
+        self.n_flushed = self.n_written
         self._last_flush = time.monotonic()
 
 

@@ -33,6 +33,7 @@ import numpy as np
 from dataset.errors import UsageError
 from dataset.recording import (
     DiskSpaceError,
+    RecordingWriteError,
     RecordingWriter,
     unwrap_t_mcu_us,
 )
@@ -44,7 +45,7 @@ SUPPORTED_FIRMWARE_MAJOR = (1,)
 HISTORY_LEN = 400
 
 END_REASONS = ("duration", "max_samples", "stopped", "interrupted", "device_lost",
-               "device_reset", "disk_full")
+               "device_reset", "disk_full", "write_error")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -559,8 +560,8 @@ class _Loop:
                 reason = "interrupted"
             if reason != "device_lost":
                 stop_reply = self._stop_stream(keep=reason in ("stopped", "interrupted"))
-        except DiskSpaceError as exc:  # the writer closed the file with everything it had
-            reason = "disk_full"
+        except RecordingWriteError as exc:  # the writer closed the file
+            reason = "disk_full" if isinstance(exc, DiskSpaceError) else "write_error"
             message = str(exc)
             with contextlib.suppress(RigError, OSError):
                 rig.stop()

@@ -347,3 +347,25 @@ def test_incomplete_file_is_trimmed_not_rejected(tmp_path):
 
 def test_schema_constant():
     assert SCHEMA == "gripforce.recording"
+
+
+def test_write_failure_is_a_clear_error_and_keeps_what_was_flushed(tmp_path, monkeypatch):
+    import errno
+
+    p = tmp_path / "w.h5"
+    s = _stream(300)
+    w = RecordingWriter(p, attrs={"rate_hz": 100}, flush_rows=100)
+    w.append(s["seq"][:100], s["t_mcu_us_raw"][:100], s["adc"][:100], s["flags"][:100],
+             s["t_host_ns"][:100])
+
+    def enospc():
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(w._f, "flush", enospc)
+    with pytest.raises(DiskSpaceError, match="disk full while writing.*100 samples"):
+        w.append(s["seq"][100:], s["t_mcu_us_raw"][100:], s["adc"][100:], s["flags"][100:],
+                 s["t_host_ns"][100:])
+    assert w.closed
+    w.close()  # idempotent
+    rec = Recording.open(p)
+    assert rec.n_samples >= 100 and np.array_equal(rec.adc[:100], s["adc"][:100])
