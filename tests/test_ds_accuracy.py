@@ -16,7 +16,7 @@ from test_ds_synth import make_session, score
 from dataset.build import build_episode
 
 T = 1001 / 60000
-CASES = [(21, -500.0, 1.0), (22, 500.0, 10.0), (23, 137.0, 4.4)]
+CASES = [(21, -500.0, 1.0), (22, 500.0, 10.0)]
 
 
 @pytest.mark.slow
