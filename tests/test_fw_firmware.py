@@ -156,7 +156,7 @@ def harness(tmp_path_factory):
 
 
 def test_max_rate_without_overflow(harness):
-    """About 625 Hz is the limit in simavr (its UART takes ~94 us per byte); 600 Hz is safe."""
+    """628 Hz is the limit in simavr (its UART takes ~94 us per byte); 600 Hz is safe."""
     with open_rig(harness.port) as rig:
         rig.set_rate(600)
         rig.start()
