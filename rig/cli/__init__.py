@@ -16,6 +16,7 @@ from rig.cli import _common
 from rig.cli import calibrate as _calibrate
 from rig.cli import dataset as _dataset
 from rig.cli import demo as _demo
+from rig.cli import flash as _flash
 from rig.cli import hw as _hw
 from rig.cli import models as _models
 from rig.cli import record as _record
@@ -38,7 +39,7 @@ def _root(
     _common.STATE.debug = debug
 
 
-for _module in (_hw, _record, _calibrate, _dataset, _models, _demo):
+for _module in (_hw, _record, _calibrate, _dataset, _models, _flash, _demo):
     _module.register(app)
 
 
