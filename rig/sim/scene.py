@@ -932,6 +932,8 @@ class Scene:
         self._map_x = xx - x0
         self._map_y = yy - y0
         self._fields = {}
+        self._anchor = {}
+        self._contact_px = {}
         self._blanch_d = {}
         a = self._hand_alpha[y0:y1, x0:x1]
         colr = self._hand_col[y0:y1, x0:x1]
@@ -972,6 +974,12 @@ class Scene:
             fld = (wc * np.clip(support * 1.5, 0, 1) * self.s).astype(np.float32)
             # displacement towards the middle line: index (+y), thumb (-y)
             self._fields[name] = fld * (-sgn)
+            # the pad is pinned to the sensor by friction: where it touches, the hand's rigid
+            # motion is undone (in y), fading out over 6 mm, so the finger shears instead
+            anchor = near * np.clip(1 - dist_face / (6.0 * mm), 0, 1) * np.clip(
+                support * 1.5, 0, 1)
+            self._anchor[name] = anchor.astype(np.float32)
+            self._contact_px[name] = (float(tip[0] + 0.5 * radii[0] * mm), float(y_face))
             # blanching zones: core = pad in contact (+ nail bed), halo = wider area
             xs = self.px(0, 0)[0]
             dx_mm = (xx - xs) / mm
@@ -1026,8 +1034,8 @@ class Scene:
     # ---------------- per frame
     def hand_matrix(self, dx_px: float, dy_px: float, rot_deg: float) -> np.ndarray:
         """2x3 affine from hand-canvas to frame pixels for a hand displaced by (dx, dy) px at
-        1080p and rotated by ``rot_deg`` about a pivot near the grip."""
-        px, py = self.px(12.0, 0.0)
+        1080p and rotated by ``rot_deg`` about the marker centre."""
+        px, py = self.px(0.0, 0.0)
         th = math.radians(rot_deg)
         c, s = math.cos(th), math.sin(th)
         mv = self._canvas_off[1]
@@ -1055,13 +1063,18 @@ class Scene:
             cv2.scaleAdd(d_halo, bh, acc, dst=acc)
             sub[..., :3] = np.clip(acc, 0, 255).astype(np.uint8)
         d_i, d_t = (float(v) for v in tl.compression_px[i])
+        M = self.hand_matrix(*tl.hand[i])
         map_y = cv2.scaleAdd(self._fields["index"], -d_i, self._map_y)
         cv2.scaleAdd(self._fields["thumb"], -d_t, map_y, dst=map_y)
+        mv = self._canvas_off[1]
+        for name in ("index", "thumb"):
+            cx, cy = self._contact_px[name]  # canvas coords; the rigid motion moves it by dy
+            dy = M[1, 0] * cx + M[1, 1] * cy + M[1, 2] - (cy - mv)
+            cv2.scaleAdd(self._anchor[name], float(dy), map_y, dst=map_y)
         self._work[y0:y1, x0:x1] = cv2.remap(src, self._map_x, map_y, cv2.INTER_LINEAR,
                                              borderMode=cv2.BORDER_REPLICATE)
         # 3) rigid hand motion into the frame's hand ROI
         hx0, hy0, hx1, hy1 = self._hand_roi
-        M = self.hand_matrix(*tl.hand[i])
         M[:, 2] -= (hx0, hy0)
         hand = cv2.warpAffine(self._work, M, (hx1 - hx0, hy1 - hy0), flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)

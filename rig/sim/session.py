@@ -38,6 +38,7 @@ from rig.sim.camera import (
     VideoWriter,
     frame_times_s,
     n_frames_for,
+    probe_video,
 )
 from rig.sim.scene import Scene, SceneParams, SceneTimeline, build_timeline
 
@@ -291,7 +292,13 @@ def _render_video(scene: Scene, tl: SceneTimeline, path: Path,
             vw.write(scene.render(tl, i))
             if progress is not None and (i % 30 == 0 or i == n - 1):
                 progress("rendering", i + 1, n)
-    return n / max(time.perf_counter() - t0, 1e-9)
+    rate = n / max(time.perf_counter() - t0, 1e-9)
+    fps, count, w, h = probe_video(path)
+    if abs(fps - 60000 / 1001) > 1e-6 or count != n or (w, h) != scene.size:
+        from rig.errors import RigError
+        raise RigError(f"{path}: OpenCV reads {count} frames at {fps:.6f} fps, {w}x{h}; "
+                       f"expected {n} at 59.940060 fps, {scene.size[0]}x{scene.size[1]}")
+    return rate
 
 
 def _write_truth(path: Path, *, plan: SessionPlan, tl: SceneTimeline, truth, stream0,
