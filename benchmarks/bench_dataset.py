@@ -8,7 +8,8 @@
 2. Build time of a 100 s 1080p session, split into decoding, LED work while searching and
    once the region is found, labels and writing, against a decode-only pass of the same file.
 
-Usage: .venv/bin/python benchmarks/bench_dataset.py [--quick] [--no-1080p] [--scene]
+Usage: .venv/bin/python benchmarks/bench_dataset.py [--quick] [--no-accuracy] [--no-1080p]
+       [--scene] [--duration S] [--scene-duration S]
 """
 
 from __future__ import annotations
@@ -62,38 +63,53 @@ def accuracy(tmp: Path, quick: bool) -> None:
               f"{max(m['label_full_pct'] for m in rows):.3f} |")
 
 
-def scene_accuracy(tmp: Path, quick: bool) -> None:
+def scene_accuracy(tmp: Path, quick: bool, duration_s: float = 100.0) -> None:
     try:
-        from rig.sim.session import simulate_session  # type: ignore[import-not-found]
+        from rig.sim.camera import FRAME_PERIOD_S, CameraParams
+        from rig.sim.session import simulate_session
     except ImportError:
         print("\n(rig.sim.session not available: scene sessions skipped)")
         return
     import h5py
 
-    print("\n## Sync accuracy on rig.sim.session sessions")
-    print("| seed | on err ms | off err ms | drift err ppm | label err % of range |")
-    print("|---|---|---|---|---|")
-    for seed in ([1] if quick else [1, 2, 3]):
-        d = tmp / f"scene{seed}"
-        simulate_session(d, duration_s=100, seed=seed)
-        with h5py.File(d / "truth.h5", "r") as f:
-            a = dict(f.attrs)
-            ex = f["frames"].attrs.get("exposure_s")
-            if ex is None and "frames/exposure_s" in f:
-                ex = f["frames/exposure_s"][()]
-            ex = float(np.asarray(ex).ravel()[0])
-            ff = f["frames/force_N"][()]
-        r = build_episode(d / "recording.h5", d / "video.mov", None, d / "ep.h5", raw=True,
-                          exposure_s=ex)
-        s = r.sync
-        on_err = (s.led_on_video_s - float(a["led_on_video_s"])) * 1e3
-        off_err = (
-            (s.led_off_video_s - float(a["led_off_video_s"])) * 1e3
-            if s.led_off_video_s is not None else float("nan")
-        )
-        drift_err = (s.scale - float(a["video_from_mcu_scale"])) * 1e6
-        print(f"| {seed} | {on_err:+.3f} | {off_err:+.3f} | {drift_err:+.2f} | "
-              f"(raw build; label check in tests) {np.ptp(ff):.1f} N range |")
+    from dataset.labels import frame_labels
+
+    print(f"\n## Sync accuracy on rig.sim.session sessions ({duration_s:.0f} s, 640x360, "
+          "seeded lead 1..10 s and clock error)")
+    print("| exposure | seed | ppm | lead s | on err ms | off err ms | drift err ppm | "
+          "label err % (pipeline) | build s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    seeds = [11] if quick else [11, 12, 13]
+    for exposure, name in ((FRAME_PERIOD_S, "1/59.94"), (1 / 120, "1/120")):
+        for seed in seeds:
+            d = tmp / f"scene_{name.replace('/', '_')}_{seed}"
+            simulate_session(d, duration_s=duration_s, seed=seed,
+                             camera_params=CameraParams(exposure_s=exposure))
+            with h5py.File(d / "truth.h5", "r") as f:
+                a = dict(f.attrs)
+                ff = f["frames/force_N"][()]
+                mt, mf = f["mcu/t_mcu_us"][()], f["mcu/force_N"][()]
+            t0 = time.perf_counter()
+            r = build_episode(d / "recording.h5", d / "video.mov", None, d / "ep.h5", raw=True,
+                              exposure_s=exposure)
+            bt = time.perf_counter() - t0
+            s = r.sync
+            lab = frame_labels(
+                frame_t_video_s=np.arange(r.n_frames) * T, exposure_s=exposure,
+                sample_t_video_s=s.mcu_to_video_s(mt), force=mf,
+                sample_flags=np.zeros(mf.shape, np.uint8), led_on_video_s=s.led_on_video_s,
+                led_off_video_s=s.led_off_video_s, fps=r.fps, max_gap_s=0.015)
+            v = lab.valid
+            pipe = np.abs(lab.force_N[v] - ff[v]).max() / np.ptp(ff) * 100
+            on_err = (s.led_on_video_s - float(a["led_on_video_s"])) * 1e3
+            off_err = (
+                (s.led_off_video_s - float(a["led_off_video_s"])) * 1e3
+                if s.led_off_video_s is not None else float("nan")
+            )
+            drift_err = (s.scale - float(a["video_from_mcu_scale"])) * 1e6
+            print(f"| {name} | {seed} | {float(a['mcu_clock_ppm']):+.0f} | "
+                  f"{float(a['camera_lead_s']):.1f} | {on_err:+.3f} | {off_err:+.3f} | "
+                  f"{drift_err:+.2f} | {pipe:.3f} | {bt:.1f} |")
 
 
 def render_1080p(tmp: Path, duration_s: float) -> tuple[Path, Path, Path]:
@@ -158,15 +174,18 @@ def build_time(tmp: Path, duration_s: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer sessions")
+    ap.add_argument("--no-accuracy", action="store_true", help="skip the own-renderer sessions")
     ap.add_argument("--no-1080p", action="store_true", help="skip the build-time benchmark")
     ap.add_argument("--scene", action="store_true", help="also run rig.sim.session sessions")
     ap.add_argument("--duration", type=float, default=100.0, help="1080p session length (s)")
+    ap.add_argument("--scene-duration", type=float, default=100.0, help="scene session length")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_ds_") as td:
         tmp = Path(td)
-        accuracy(tmp, args.quick)
+        if not args.no_accuracy:
+            accuracy(tmp, args.quick)
         if args.scene:
-            scene_accuracy(tmp, args.quick)
+            scene_accuracy(tmp, args.quick, args.scene_duration)
         if not args.no_1080p:
             build_time(tmp, args.duration)
 
