@@ -117,10 +117,13 @@ class NoiseBank:
 
     def __init__(self, shape: tuple[int, int, int], sigma: float, rng: np.random.Generator,
                  n: int = 6, margin: int = 16) -> None:
+        if n < 2:
+            raise UsageError(f"NoiseBank needs n >= 2 fields, got {n}")
         h, w, c = shape
         self.shape = shape
         self.margin = margin
         self.enabled = sigma > 0
+        self._last = -1
         self._pos: list[np.ndarray] = []
         self._neg: list[np.ndarray] = []
         if not self.enabled:
@@ -136,7 +139,11 @@ class NoiseBank:
         if not self.enabled:
             return frame
         h, w, _ = self.shape
-        k = int(rng.integers(len(self._pos)))
+        # never the same field twice in a row: consecutive frames get independent noise (a
+        # re-used field at another offset would look like coherent motion to optical flow)
+        k = int(rng.integers(len(self._pos) - 1))
+        k = k + 1 if k >= self._last else k
+        self._last = k
         dy, dx = (int(v) for v in rng.integers(0, self.margin, size=2))
         cv2.add(frame, self._pos[k][dy:dy + h, dx:dx + w], dst=frame)
         cv2.subtract(frame, self._neg[k][dy:dy + h, dx:dx + w], dst=frame)

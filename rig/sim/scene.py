@@ -422,7 +422,7 @@ class Scene:
     """
 
     def __init__(self, params: SceneParams | None = None, camera: CameraParams | None = None,
-                 *, seed: int = 0, size: tuple[int, int] = (960, 540)) -> None:
+                 *, seed: int = 0, size: tuple[int, int] = (640, 360)) -> None:
         self.params = params or SceneParams()
         self.camera = camera or CameraParams()
         w, h = int(size[0]), int(size[1])
