@@ -36,7 +36,7 @@ OUT_OF_RANGE = 32
 
 REASON_NAMES = {
     OUTSIDE_LED: "outside LED window",
-    NO_SAMPLES: "no samples (gap)",
+    NO_SAMPLES: "no samples (gap or outside the recording)",
     BELOW_BREAK: "below break force",
     SATURATED: "saturated",
     NO_DIFF: "no force difference",

@@ -183,7 +183,10 @@ def inspect(
         f"LED          on {s.get('led_on_video_s', float('nan')):.4f} s"
         + (f", off {off:.4f} s" if off is not None else ", no off edge")
         + f", ROI {d['led_roi']}",
-        f"force mean   {d['force_mean_range'][0]}..{d['force_mean_range'][1]} {d['label_units']}",
+        "force mean   " + (
+            f"{d['force_mean_range'][0]:.3f}..{d['force_mean_range'][1]:.3f} {d['label_units']}"
+            if d["force_mean_range"][0] is not None else "no valid frames"
+        ),
         "invalid      " + ", ".join(f"{k}: {v}" for k, v in d["invalid_frames"].items() if v),
         f"video        {d['video']}",
     ]
