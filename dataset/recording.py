@@ -22,7 +22,6 @@ This module is pure file I/O plus the wrap-around helpers; it imports nothing fr
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import json
 import os
@@ -86,10 +85,18 @@ CHUNK_ROWS = 8192
 EVENT_CHUNK_ROWS = 256
 
 
+_BROKEN_WRITERS: list[Any] = []
+
+
 class RecordingWriteError(GripforceError, OSError):
-    """Writing the recording failed (I/O error); the writer closed the file."""
+    """Writing the recording failed (I/O error); the writer gave the file up.
+
+    ``hdf5_broken`` is True when the HDF5 library itself failed a write: h5py 3.16 / HDF5 2.0
+    then crash when such a file is closed or at interpreter exit, so a command line tool should
+    leave with ``os._exit`` after reporting (the file on disk is as the last flush left it)."""
 
     exit_code = 1
+    hdf5_broken = False
 
 
 class DiskSpaceError(RecordingWriteError):
@@ -477,20 +484,33 @@ class RecordingWriter:
             )
         try:
             self._write_buffers()
-        except OSError as exc:
-            kept = self.n_flushed
-            self._closed = True
-            with contextlib.suppress(Exception):
-                self._f.close()
-            if exc.errno == errno.ENOSPC or "No space left" in str(exc):
-                raise DiskSpaceError(
-                    f"disk full while writing {self.path}; recording stopped, the {kept} samples "
-                    "flushed before are kept. Free some space."
-                ) from exc
-            raise RecordingWriteError(
-                f"cannot write {self.path} ({exc}); recording stopped, the {kept} samples "
+        except (OSError, RuntimeError) as exc:  # h5py reports a failed write as RuntimeError
+            raise self._write_failed(exc) from exc
+
+    def _write_failed(self, exc: BaseException) -> RecordingWriteError:
+        """Close the file after a failed write; the error to raise."""
+        kept = self.n_flushed
+        self._closed = True
+        # h5py 3.16 / HDF5 2.0 crash (SIGSEGV) when the ids of a file whose write failed are
+        # closed or freed. Keep them alive and untouched: the file on disk is what the last
+        # successful flush left, like after a kill. A CLI should end with os._exit (see
+        # RecordingWriteError.hdf5_broken) so that the library's exit handlers do not either.
+        _BROKEN_WRITERS.append(self)
+        text = str(exc)
+        err: RecordingWriteError
+        if getattr(exc, "errno", None) == errno.ENOSPC or "No space left" in text:
+            err = DiskSpaceError(
+                f"disk full while writing {self.path}; recording stopped, the {kept} samples "
+                "flushed before are kept. Free some space."
+            )
+        else:
+            first = text.splitlines()[0] if text else type(exc).__name__
+            err = RecordingWriteError(
+                f"cannot write {self.path} ({first}); recording stopped, the {kept} samples "
                 "flushed before are kept"
-            ) from exc
+            )
+        err.hdf5_broken = True
+        return err
 
     def close(self, *, reason: str | None = None, **attrs: Any) -> None:
         """Write everything buffered, mark the file complete and close it. Idempotent."""
@@ -509,9 +529,13 @@ class RecordingWriter:
             f.attrs["end_utc"] = datetime.now(UTC).isoformat(timespec="milliseconds")
             f.attrs["complete"] = True
             f.flush()
-        finally:
-            self._closed = True
+        except (OSError, RuntimeError) as exc:
+            raise self._write_failed(exc) from exc
+        self._closed = True
+        try:
             self._f.close()
+        except (OSError, RuntimeError) as exc:
+            raise self._write_failed(exc) from exc
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -819,6 +843,15 @@ class Recording:
                 n = min(lengths.values())
                 rec.recovered_note = f"datasets trimmed to {n} rows after an unclean end: {lengths}"
                 arrays = {k: v[:n] for k, v in arrays.items()}
+        if not rec.complete and "t_host_ns" in arrays and not problems:
+            # rows allocated by a write that never reached the disk hold the fill value 0
+            host = arrays["t_host_ns"]
+            written = np.flatnonzero(host != 0)
+            n = int(written[-1]) + 1 if written.size else 0
+            if n < host.shape[0]:
+                note = f"{host.shape[0] - n} unwritten rows at the end dropped"
+                rec.recovered_note = f"{rec.recovered_note}; {note}" if rec.recovered_note else note
+                arrays = {k: v[:n] for k, v in arrays.items()}
         if problems:
             raise FormatError(f"{path}: invalid gripforce recording: " + "; ".join(problems))
         rec.seq = arrays["seq"]
@@ -828,8 +861,9 @@ class Recording:
         rec.flags = arrays["flags"]
         rec.t_host_ns = arrays["t_host_ns"].astype(np.int64)
         rec.events = events
-        if not rec.complete and not rec.recovered_note:
-            rec.recovered_note = "the recorder did not close this file (crash or kill)"
+        if not rec.complete:
+            why = "the recorder did not close this file (crash or kill)"
+            rec.recovered_note = f"{why}; {rec.recovered_note}" if rec.recovered_note else why
         return rec
 
     # -- derived quantities -------------------------------------------------------------------

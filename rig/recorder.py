@@ -165,6 +165,8 @@ class RecordResult:
     video_path: Path | None = None
     firmware_version: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    # HDF5 failed a write (see RecordingWriteError.hdf5_broken): a CLI should os._exit
+    hdf5_broken: bool = False
 
     @property
     def ok(self) -> bool:
@@ -351,6 +353,7 @@ class _Loop:
         self.firmware_version = ""
         self.t_start_ns = time.monotonic_ns()
         self.device_reset = False
+        self.hdf5_broken = False
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -560,9 +563,10 @@ class _Loop:
                 reason = "interrupted"
             if reason != "device_lost":
                 stop_reply = self._stop_stream(keep=reason in ("stopped", "interrupted"))
-        except RecordingWriteError as exc:  # the writer closed the file
+        except RecordingWriteError as exc:  # the writer closed (or gave up) the file
             reason = "disk_full" if isinstance(exc, DiskSpaceError) else "write_error"
             message = str(exc)
+            self.hdf5_broken = exc.hdf5_broken
             with contextlib.suppress(RigError, OSError):
                 rig.stop()
         if self.stalled_since is not None and not w.closed:
@@ -588,7 +592,7 @@ class _Loop:
             path=w.path,
             end_reason=str(reason),
             message=message,
-            n_samples=w.n_written,
+            n_samples=w.n_flushed,
             duration_s=self._mcu_elapsed_s(),
             elapsed_s=time.monotonic() - self.t0,
             gaps=w.gaps,
@@ -601,6 +605,7 @@ class _Loop:
             video_path=None if self.camera is None else self.camera.video_path,
             firmware_version=self.firmware_version,
             extra={"decoder_stats": self._decoder_stats()},
+            hdf5_broken=self.hdf5_broken,
         )
 
     def _decoder_stats(self) -> dict[str, int]:

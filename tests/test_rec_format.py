@@ -343,6 +343,13 @@ def test_incomplete_file_is_trimmed_not_rejected(tmp_path):
     assert not rec.complete
     assert rec.n_samples == 100 and rec.adc.shape == (100, 2)
     assert "trimmed to 100" in rec.recovered_note
+    # rows a failed write allocated but never filled hold t_host_ns == 0: dropped
+    with h5py.File(p, "a") as f:
+        f["fsr/seq"].resize(120, axis=0)
+        f["fsr/t_host_ns"][90:] = 0
+    rec = Recording.open(p)
+    assert rec.n_samples == 90 and "30 unwritten rows" in rec.recovered_note
+    assert rec.summary()["host_duration_s"] > 0
 
 
 def test_schema_constant():

@@ -5,7 +5,9 @@ Library code: rig/recorder.py (the loop), dataset/recording.py (the file format)
 
 from __future__ import annotations
 
+import os
 import signal
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -18,6 +20,7 @@ from rich.table import Table
 from rich.text import Text
 
 from dataset.errors import UsageError
+from dataset.recording import RecordingWriteError
 from rig.cli._common import err, err_console, print_json
 
 _SPARK = "▁▂▃▄▅▆▇█"
@@ -139,12 +142,16 @@ def record_cmd(
     max_samples: int | None = typer.Option(
         None, "--max-samples", help="Stop after this many samples.", hidden=True
     ),
+    min_free_mb: float = typer.Option(
+        64.0, "--min-free-mb", help="Stop cleanly when less disk space is free, MiB.",
+        hidden=True,
+    ),
 ) -> None:
     """Record the rig's two FSR channels to a crash-safe HDF5 file until Ctrl-C or --duration.
 
     Example: rig record --port /dev/ttyACM0 -o s01.h5 --subject s01 --duration 120
     """
-    from rig.recorder import RecordConfig, record
+    from rig.recorder import RecordConfig
 
     config = RecordConfig(
         port=port,
@@ -158,6 +165,7 @@ def record_cmd(
         camera=_parse_camera(camera),
         force=force,
         calibration=calibration,
+        min_free_bytes=int(min_free_mb * 2**20),
     )
     stop = threading.Event()
 
@@ -172,27 +180,12 @@ def record_cmd(
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
     try:
-        if err_console.is_terminal:
-            live = Live(console=err_console, transient=False, auto_refresh=False)
-
-            def on_status(status: Any) -> None:
-                for m in status.messages:
-                    live.console.print(m, markup=False, highlight=False)
-                live.update(render_status(status, output.name), refresh=True)
-
-            with live:
-                result = record(config, stop=stop, on_status=on_status)
-        else:  # a log file or a pipe: messages at once, a status line every 10 s
-            last = {"t": 0.0}
-
-            def on_status(status: Any) -> None:
-                for m in status.messages:
-                    err(m)
-                if status.elapsed_s - last["t"] >= 10.0:
-                    last["t"] = status.elapsed_s
-                    err(status_line(status))
-
-            result = record(config, stop=stop, on_status=on_status)
+        result = _record_with_view(config, stop, output.name)
+    except RecordingWriteError as exc:
+        if exc.hdf5_broken:
+            err(f"error: {exc}")
+            _exit_now(1)
+        raise
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
@@ -205,7 +198,44 @@ def record_cmd(
         err(f"{result.camera_frames} camera frames in {result.video_path}")
     if not result.ok:
         err(f"error: {result.message}")
+        if result.hdf5_broken:
+            _exit_now(1)
         raise typer.Exit(1)
+
+
+def _exit_now(code: int) -> None:
+    """After a failed HDF5 write, leave without running the library's exit handlers (h5py 3.16
+    / HDF5 2.0 crash closing such a file); the file on disk is as the last flush left it."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _record_with_view(config: Any, stop: threading.Event, name: str) -> Any:
+    """Run the recorder with the live view (terminal) or plain status lines (log/pipe)."""
+    from rig.recorder import record
+
+    if err_console.is_terminal:
+        live = Live(console=err_console, transient=False, auto_refresh=False)
+
+        def on_live(status: Any) -> None:
+            for m in status.messages:
+                live.console.print(m, markup=False, highlight=False)
+            live.update(render_status(status, name), refresh=True)
+
+        with live:
+            return record(config, stop=stop, on_status=on_live)
+
+    last = {"t": 0.0}  # a log file or a pipe: messages at once, a status line every 10 s
+
+    def on_log(status: Any) -> None:
+        for m in status.messages:
+            err(m)
+        if status.elapsed_s - last["t"] >= 10.0:
+            last["t"] = status.elapsed_s
+            err(status_line(status))
+
+    return record(config, stop=stop, on_status=on_log)
 
 
 def inspect_cmd(
