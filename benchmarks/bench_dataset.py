@@ -165,7 +165,7 @@ def build_time(tmp: Path, duration_s: float) -> None:
     per_roi = sc.led_roi_s / max(1, sc.n_frames - sc.search_frames) * 1e3
     print(f"\nLED search ran on {sc.search_frames} of {sc.n_frames} frames "
           f"({per_search:.2f} CPU-ms per frame, block grid of the whole frame); after that "
-          f"only the {sc.roi.w}x{sc.roi.h} px region {sc.roi.as_text()} is read "
+          f"only a box of blocks around the LED is read (LED blocks used: {sc.roi.as_text()}) "
           f"({per_roi:.3f} CPU-ms per frame). Decoding: "
           f"{sc.decode_s / sc.n_frames * 1e3:.2f} CPU-ms per frame.")
     print(f"Sync on this session: drift {r.sync.drift_ppm:+.1f} ppm, mode {r.sync.mode}.")
