@@ -62,7 +62,7 @@ class PreprocessParams:
     # minimum fill ratio of the blob's enclosing circle (1 for a disc)
     marker_min_roundness: float = 0.6
     # the hand: skin within this many marker radii of marker 1 ("a region around the hand")
-    hand_radius_markers: float = 16.0
+    hand_radius_markers: float = 30.0
     # seed ring of the adaptive model / fingertip zone, in marker radii from marker 1
     seed_ring_markers: tuple[float, float] = (1.8, 5.0)
     # minimum skin area of the hand at the work resolution, px
@@ -183,7 +183,11 @@ def _yellowness(bgr: np.ndarray) -> np.ndarray:
 
 
 def find_marker(
-    frame_bgr: np.ndarray, params: PreprocessParams, *, work_bgr: np.ndarray | None = None
+    frame_bgr: np.ndarray,
+    params: PreprocessParams,
+    *,
+    work_bgr: np.ndarray | None = None,
+    near: Marker | None = None,
 ) -> Marker | None:
     """Find the yellow round marker; ``None`` if there is no round yellow blob.
 
@@ -194,6 +198,14 @@ def find_marker(
     if work_bgr is None:
         work_bgr = shrink(frame_bgr, params.work_width_px)
     ws = work_bgr.shape[1] / w
+    ox = oy = 0
+    if near is not None:  # a window around a previous position (tracking)
+        half = int(near.radius_px * ws * 6 + 8)
+        cx0, cy0 = (near.center_px + 0.5) * ws - 0.5
+        ox, oy = max(int(cx0) - half, 0), max(int(cy0) - half, 0)
+        work_bgr = work_bgr[oy : int(cy0) + half + 1, ox : int(cx0) + half + 1]
+        if work_bgr.size == 0:
+            return None
     m = yellow_mask(cv2.cvtColor(work_bgr, cv2.COLOR_BGR2HSV), params)
     n, lab, stats, cent = cv2.connectedComponentsWithStats(m, connectivity=8)
     best, best_score = None, 0.0
@@ -217,6 +229,7 @@ def find_marker(
     if best is None:
         return None
     (cx, cy), r_w = best
+    cx, cy = cx + ox, cy + oy
     # refine on the full frame
     r = r_w / ws
     cx, cy = cx / ws + 0.5 / ws - 0.5, cy / ws + 0.5 / ws - 0.5  # work px centre -> full px
@@ -333,9 +346,11 @@ class Preprocessor:
     def __init__(self, params: PreprocessParams | None = None) -> None:
         self.params = params or PreprocessParams()
         self.skin_model = SkinModel(self.params.skin_adapt_frames)
+        self._last_marker: Marker | None = None
 
     def reset(self) -> None:
         self.skin_model = SkinModel(self.params.skin_adapt_frames)
+        self._last_marker = None
 
     def _hand(
         self, mask: np.ndarray, m1_w: np.ndarray, r_w: float
@@ -365,16 +380,26 @@ class Preprocessor:
         h, w = frame_bgr.shape[:2]
         work = shrink(frame_bgr, p.work_width_px)
         ws = work.shape[1] / w
-        marker = find_marker(frame_bgr, p, work_bgr=work)
+        marker = None
+        if self._last_marker is not None:  # search near the last position first
+            marker = find_marker(frame_bgr, p, work_bgr=work, near=self._last_marker)
+        if marker is None:
+            marker = find_marker(frame_bgr, p, work_bgr=work)
+        self._last_marker = marker
         if marker is None:
             return _failed("marker not found", ws)
         m1_w = (marker.center_px + 0.5) * ws - 0.5
         r_w = max(marker.radius_px * ws, 1.0)
         hh, ww = work.shape[:2]
-        yy, xx = np.ogrid[0:hh, 0:ww]
-        d2 = (xx - m1_w[0]) ** 2 + (yy - m1_w[1]) ** 2
-        disc = (d2 <= (p.hand_radius_markers * r_w) ** 2).astype(np.uint8)
-        ycrcb = cv2.cvtColor(work, cv2.COLOR_BGR2YCrCb)
+        # everything below runs on the bounding box of the hand disc only
+        rad = p.hand_radius_markers * r_w
+        x0, x1 = max(int(m1_w[0] - rad), 0), min(int(m1_w[0] + rad) + 2, ww)
+        y0, y1 = max(int(m1_w[1] - rad), 0), min(int(m1_w[1] + rad) + 2, hh)
+        m1_c = m1_w - [x0, y0]
+        yy, xx = np.ogrid[0 : y1 - y0, 0 : x1 - x0]
+        d2 = (xx - m1_c[0]) ** 2 + (yy - m1_c[1]) ** 2
+        disc = (d2 <= rad**2).astype(np.uint8)
+        ycrcb = cv2.cvtColor(work[y0:y1, x0:x1], cv2.COLOR_BGR2YCrCb)
         base = skin_threshold(ycrcb, p) & disc
         if p.adaptive_skin:
             ring = (d2 >= (p.seed_ring_markers[0] * r_w) ** 2) & (
@@ -391,10 +416,13 @@ class Preprocessor:
                 m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=p.morph_close_iter)
         else:
             m = base
-        hand = self._hand(m, m1_w, r_w)
+        hand = self._hand(m, m1_c, r_w)
         if hand is None:
             return _failed("no hand skin near the marker", ws)
-        skin, c2_w = hand
+        skin_c, c2_c = hand
+        skin = np.zeros((hh, ww), np.uint8)
+        skin[y0:y1, x0:x1] = skin_c
+        c2_w = c2_c + [x0, y0]
         m2 = (np.asarray(c2_w, float) + 0.5) / ws - 0.5
         d = m2 - marker.center_px
         scale = 0.5 * float(np.hypot(*d))

@@ -49,8 +49,8 @@ class TemporalParams:
     # DIS preset: ultrafast, fast or medium
     dis_preset: str = "medium"
     # hand region in normalised units (marker 1 at 0, marker 2 at u = 2)
-    u_range: tuple[float, float] = (-0.8, 2.6)
-    v_range: tuple[float, float] = (-1.5, 1.5)
+    u_range: tuple[float, float] = (-0.6, 2.0)
+    v_range: tuple[float, float] = (-1.1, 1.1)
     # resampling density for the flow, px per normalised unit (sets the flow resolution)
     px_per_unit: float = 80.0
     # histogram: direction bins over the full circle x signed magnitude bins

@@ -69,6 +69,9 @@ class TrainConfig:
     # time-blocked CV folds and guard rows removed around each held-out fold
     n_folds: int = 5
     cv_guard_frames: int = 60
+    # spatial lag compensation (not in the paper): append the change of each spatial feature
+    # over this many frames (centred for zero_phase, backward for causal); 0 disables
+    spatial_delta_frames: int = 0
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
     kalman_em_iter: int = 20
     # label range for scaling the paper's covariances (None: the training label range)
@@ -137,6 +140,23 @@ def _filtered(
     return out
 
 
+def _deltas(
+    x: np.ndarray, ok: np.ndarray, ranges: list[tuple[int, int]], cfg: TrainConfig
+) -> np.ndarray:
+    """Per-run change of ``x`` over ``spatial_delta_frames`` (clamped at the run's ends)."""
+    k = cfg.spatial_delta_frames
+    out = np.full(x.shape, np.nan)
+    for a, b in ranges:
+        for s, e in runs(ok, a, b):
+            i = np.arange(s, e)
+            if cfg.filter_mode == "causal":
+                lo, hi = np.maximum(i - k, s), i
+            else:
+                lo, hi = np.maximum(i - k, s), np.minimum(i + k, e - 1)
+            out[s:e] = x[hi] - x[lo]
+    return out
+
+
 @dataclass(frozen=True)
 class Limits:
     """Learned histogram limits: spatial (3, 2) integer, temporal (2,) units/frame."""
@@ -192,7 +212,10 @@ def stream_rows(
     if sel.any():
         Xs[sel] = spatial_features(ep.raw.spatial_fine[sel], limits.spatial, fp.spatial)
         Xt[sel] = temporal_features(ep.raw.temporal_fine[sel], limits.temporal, fp.temporal)
-    Xs = _filtered(Xs, sel & ep.raw.ok_spatial & np.isfinite(Xs).all(axis=1), ranges, ep.fps, cfg)
+    ok_s = sel & ep.raw.ok_spatial & np.isfinite(Xs).all(axis=1)
+    Xs = _filtered(Xs, ok_s, ranges, ep.fps, cfg)
+    if cfg.spatial_delta_frames > 0:
+        Xs = np.concatenate([Xs, _deltas(Xs, ok_s, ranges, cfg)], axis=1)
     Xt = _filtered(Xt, sel & ep.raw.ok_temporal & np.isfinite(Xt).all(axis=1), ranges, ep.fps, cfg)
     ys = np.full(n, np.nan)
     yt = np.full(n, np.nan)
@@ -281,6 +304,7 @@ class ForceModel:
                 "n_folds": self.config.n_folds,
                 "cv_guard_frames": self.config.cv_guard_frames,
                 "kalman_em_iter": self.config.kalman_em_iter,
+                "spatial_delta_frames": self.config.spatial_delta_frames,
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
@@ -348,6 +372,7 @@ class ForceModel:
             n_folds=tc["n_folds"],
             cv_guard_frames=tc["cv_guard_frames"],
             kalman_em_iter=tc["kalman_em_iter"],
+            spatial_delta_frames=tc.get("spatial_delta_frames", 0),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )

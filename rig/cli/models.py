@@ -47,6 +47,11 @@ def register(app: typer.Typer) -> None:
         ),
         flow: str = typer.Option("dis", "--flow", help="Optical flow: dis or farneback."),
         em_iter: int = typer.Option(20, "--em-iter", help="EM iterations for Kalman Q and R."),
+        models: str = typer.Option(
+            "ridge,knn,extra_trees,hist_gb",
+            "--models",
+            help="Comma-separated model families searched per stream.",
+        ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
         json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
     ) -> None:
@@ -64,6 +69,7 @@ def register(app: typer.Typer) -> None:
                 features=FeatureParams(temporal=TemporalParams(method=flow)),
                 filter_mode=filter_mode,
                 kalman_em_iter=em_iter,
+                candidates=tuple(m.strip() for m in models.split(",") if m.strip()),
             )
         except UsageError as exc:
             raise UsageError(f"bad option: {exc}") from exc
