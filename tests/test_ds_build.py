@@ -188,3 +188,31 @@ def test_gap_in_recording_is_invalid_not_interpolated(tmp_path) -> None:
     inside = (ep.t_video_s + E_FULL > t_gap[0] + 0.011) & (ep.t_video_s < t_gap[1] - 0.011)
     assert inside.sum() >= 15
     assert not ep.valid[inside].any() and np.isnan(ep.force_N[inside]).all()
+
+
+def test_video_ending_before_led_off_gives_offset_only(tmp_path, capsys) -> None:
+    s = make_session(tmp_path / "short", seed=8, ppm=400, led_ms=3000, camera_early_s=1.0,
+                     tail_s=-1.0, size=(160, 96), exposure_s=E_FULL)
+    out = tmp_path / "e.h5"
+    code = run(["dataset", "build", "-r", str(s.recording), "-v", str(s.video), "-c",
+                str(s.calibration), "-o", str(out), "--exposure-ms", str(E_FULL * 1e3)])
+    assert code == 0
+    assert "offset only" in capsys.readouterr().err
+    ep = Episode.open(out)
+    assert ep.sync["mode"] == "offset-only" and ep.sync["drift_ppm"] == 0.0
+    assert abs(ep.sync["led_on_video_s"] - s.led_on_video_s) < 0.002
+    assert "offset only" in ep.attrs["warnings"]
+
+
+def test_led_roi_elsewhere_and_given(session, tmp_path, capsys) -> None:
+    code = run(["dataset", "build", "-r", str(session.recording), "-v", str(session.video),
+                "-c", str(session.calibration), "-o", str(tmp_path / "e.h5"),
+                "--led-roi", "4,60,16,16"])
+    assert code == 2
+    line = _one_error_line(capsys)
+    assert "no LED found in the LED region 4,60,16,16" in line
+    r = build_episode(session.recording, session.video, session.calibration,
+                      tmp_path / "given.h5", led_roi=",".join(map(str, session.led_roi)),
+                      exposure_s=E_FULL)
+    assert not r.auto_roi
+    assert abs(r.sync.led_on_video_s - session.led_on_video_s) < 0.002
