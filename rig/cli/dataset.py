@@ -132,7 +132,7 @@ def _plot(ep, out: Path) -> None:
         if x is not None:
             for a in axes:
                 a.axvline(x, color="k", ls=style, lw=0.8)
-    ax.set_ylabel("LED green level")
+    ax.set_ylabel("LED region luma")
     ax.set_title(f"{ep.path.name}: sync {ep.sync.get('mode')}, drift "
                  f"{ep.sync.get('drift_ppm', 0):+.1f} ppm")
     u = ep.label_units
