@@ -287,9 +287,7 @@ class Rig:
                         fast_empty = 0
                     continue
                 fast_empty = 0
-                t_ns = time.monotonic_ns()
-                frames = self._decoder.feed(data)
-                self._dispatch(frames, t_ns)
+                self._dispatch(data, time.monotonic_ns())
         except Exception as e:  # the port failed: the device is gone
             if not self._closing:
                 with self._cond:
@@ -298,8 +296,9 @@ class Rig:
                                                     {"error": str(e)}))
                     self._cond.notify_all()
 
-    def _dispatch(self, frames: list[p.Frame], t_ns: int) -> None:
-        with self._cond:
+    def _dispatch(self, data: bytes, t_ns: int) -> None:
+        with self._cond:  # decode under the lock so `stats` snapshots are consistent
+            frames = self._decoder.feed(data)
             for ev in self._decoder.take_events():
                 self._events.append(DeviceEvent(ev.kind, t_ns, dict(ev.detail)))
             for f in frames:
