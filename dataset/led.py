@@ -335,12 +335,17 @@ class FinderConfig:
     min_greenness: float = 0.2
     #: The lit region may cover at most this fraction of the frame.
     max_area_fraction: float = 0.02
+    #: Give up when no LED has lit within this many seconds of video (bounds memory: the
+    #: search keeps one small grid per frame, ~43 kB at 1080p).
+    max_search_s: float = 90.0
 
     def __post_init__(self) -> None:
         if self.block_px is not None and self.block_px < 1:
             raise UsageError(f"block_px must be >= 1, got {self.block_px}")
         if self.pre_frames < 2 or self.post_frames < 2:
             raise UsageError("pre_frames and post_frames must be >= 2")
+        if not self.max_search_s > 0:
+            raise UsageError(f"max_search_s must be > 0, got {self.max_search_s}")
 
 
 class LedFinder:
@@ -648,6 +653,11 @@ def scan_video(
                 lf.feed(frame)
                 if lf.roi is not None:
                     box, mask0, grids = _box_from_finder(lf)
+                elif times[-1] - times[0] > lf.config.max_search_s:
+                    raise SyncError(
+                        f"no LED found in the first {lf.config.max_search_s:g} s of "
+                        f"{str(path)!r}: {lf.where_text()}; {ROI_HINT}"
+                    )
             dt = time.process_time() - c1
             led_s += dt
             if searching:

@@ -216,3 +216,11 @@ def test_led_roi_elsewhere_and_given(session, tmp_path, capsys) -> None:
                       exposure_s=E_FULL)
     assert not r.auto_roi
     assert abs(r.sync.led_on_video_s - session.led_on_video_s) < 0.002
+
+
+def test_search_gives_up_after_max_search_s(session) -> None:
+    from dataset.errors import SyncError
+    from dataset.led import FinderConfig, scan_video
+
+    with pytest.raises(SyncError, match=r"no LED found in the first 1 s.*--led-roi"):
+        scan_video(session.video, finder=FinderConfig(max_search_s=1.0))
