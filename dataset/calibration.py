@@ -53,8 +53,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
-from scipy.optimize import least_squares
 
 from dataset.errors import CalibrationError, FormatError, UsageError
 
@@ -198,6 +196,8 @@ def _power_law_conductance(force_N: np.ndarray, params: Mapping[str, Any]) -> np
 
 def _fit_power_law(load_N: np.ndarray, g: np.ndarray) -> dict[str, Any]:
     """Least squares in log conductance; saturation only fitted with >= 4 points."""
+    from scipy.optimize import least_squares  # lazy: keeps `rig` start-up fast
+
     logf = np.log(load_N)
     logg = np.log(g)
     n0, a0 = np.polyfit(logf, logg, 1)
@@ -239,6 +239,8 @@ def _pchip_parts(params: Mapping[str, Any], circuit: Circuit) -> tuple[np.ndarra
 
 
 def _pchip_force(g: np.ndarray, params: Mapping[str, Any], circuit: Circuit) -> np.ndarray:
+    from scipy.interpolate import PchipInterpolator  # lazy: keeps `rig` start-up fast
+
     x, y = _pchip_parts(params, circuit)
     interp = PchipInterpolator(x, y, extrapolate=False)
     d = interp.derivative()

@@ -43,11 +43,3 @@ class TestRecorderSimavr(RecorderSuite):
         for h in started:
             h.stop()
             assert "firmware crashed" not in h.stderr()
-
-    @pytest.mark.xfail(strict=False, reason=(
-        "recorder/dataset: when the corruption hits sample 0 (which bytes are hit depends on the "
-        "host's timing), the writer counts the missing first sample in "
-        "RecordResult.samples_missing (192) but Recording.summary() only sees gaps between "
-        "stored samples (191). Reported to the lead."))
-    def test_corrupted_bytes_dropped_and_counted(self, rec_target, tmp_path):
-        super().test_corrupted_bytes_dropped_and_counted(rec_target, tmp_path)
