@@ -173,7 +173,9 @@ def test_read_max_samples_and_samples_iterator(virtual_firmware: Make) -> None:
     with Rig.open(fw.port) as rig:
         rig.start()
         first = collect(rig, n=1, timeout_s=5)
-        time.sleep(0.1)
+        deadline = time.monotonic() + 10
+        while rig.pending < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert len(rig.read(timeout_s=1.0, max_samples=3)) == 3
         assert 1 <= len(rig.read(timeout_s=1.0, max_samples=5)) <= 5
         it = rig.samples(timeout_s=1.0)

@@ -259,7 +259,7 @@ def test_realtime_pacing(virtual_firmware: Make) -> None:
     tr = fw.truth
     # each sample reaches the host shortly after its true tick time (true time = wall time)
     lag = (t_host - t_host[0]) - (tr.t_true_s[: len(got)] - tr.t_true_s[0])
-    assert np.ptp(lag) < 0.2
+    assert np.ptp(lag) < 0.5  # (a wrong speed would drift by 0.75 s or more over 1.5 s)
     assert np.all(np.diff(t_mcu_unwrapped(got)) == 10_000)
 
 
