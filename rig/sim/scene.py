@@ -888,13 +888,13 @@ class Scene:
             nail = cv2.bitwise_and(nail, union)
             nf = _blur(nail.astype(np.float32) / 255.0, 0.25 * mm)
             # nail plate: pinker and glossier than the skin, whiter free edge at the tip end
-            nail_col = skin * 0.72 + np.array([0.20, 0.20, 0.24], np.float32)
+            nail_col = skin * 0.75 + np.array([0.13, 0.13, 0.16], np.float32)
             free = np.zeros((ch, cw), np.float32)
             _circle(free, np.asarray(cp[0]) - ax * r0 * 0.95 + nv * r0 * 0.5, 1.6 * mm, 1.0)
             free = _blur(free, 0.5 * mm)[..., None]
             ncol = nail_col * (0.6 + 0.45 * _lambert(n, light))[..., None]
-            ncol = ncol * (1 - 0.6 * free) + 0.6 * free * np.array([0.82, 0.86, 0.9], np.float32)
-            ncol += (0.45 * _specular(n, light, 60))[..., None]
+            ncol = ncol * (1 - 0.5 * free) + 0.5 * free * np.array([0.75, 0.78, 0.82], np.float32)
+            ncol += (0.22 * _specular(n, light, 40))[..., None]
             col = col * (1 - nf[..., None]) + ncol * nf[..., None]
             fm = cv2.bitwise_and(m, union)
             self._finger_masks[name] = (fm, cp, radii, nf, sgn)

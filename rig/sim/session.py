@@ -379,18 +379,18 @@ def write_contact_sheet(scene: Scene, tl: SceneTimeline, path: str | Path, *,
     tile_h = int(round(tile_w * h / w))
     tiles, zooms = [], []
     mx, my = scene.marker_px
-    half = 24 * scene.ppmm
+    half = 30 * scene.ppmm
     for name, i in picks.items():
         frame = scene.render(tl, i)
         tile = cv2.resize(frame, (tile_w, tile_h), interpolation=cv2.INTER_AREA)
-        label = f"{name}: {tl.force_N[i].mean():.1f} N  (frame {i})"
+        label = f"{name}: {tl.force_N[i].mean():.1f} N, frame {i}"
         cv2.putText(tile, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3,
                     cv2.LINE_AA)
         cv2.putText(tile, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1,
                     cv2.LINE_AA)
         tiles.append(tile)
-        x0, x1 = int(max(0, mx - half)), int(min(w, mx + 1.6 * half))
-        y0, y1 = int(max(0, my - 1.2 * half)), int(min(h, my + 1.2 * half))
+        x0, x1 = int(max(0, mx - 0.8 * half)), int(min(w, mx + 1.2 * half))
+        y0, y1 = int(max(0, my - 0.9 * half)), int(min(h, my + 0.9 * half))
         crop = frame[y0:y1, x0:x1]
         zh = int(round(tile_w * crop.shape[0] / crop.shape[1]))
         zooms.append(cv2.resize(crop, (tile_w, zh), interpolation=cv2.INTER_CUBIC))
