@@ -561,7 +561,7 @@ class _Box:
 
 #: A block whose lit level reaches this in any channel is treated as saturated (clipped pixels
 #: make a partially lit frame look brighter than its lit fraction).
-SATURATION_LEVEL = 235.0
+SATURATION_LEVEL = 245.0
 
 
 def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, list[str]]:
