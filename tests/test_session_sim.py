@@ -149,3 +149,15 @@ def test_cli_session_command(tmp_path) -> None:
     bad = CliRunner().invoke(app, ["simulate", "session", "-o", str(tmp_path / "x"),
                                    "--resolution", "big"])
     assert bad.exit_code != 0
+
+
+def test_register_adds_session_to_the_simulate_group() -> None:
+    from rig.cli import hw
+    from rig.cli import simulate_session as mod
+
+    app = typer.Typer()
+    hw.register(app)
+    mod.register(app)
+    result = CliRunner().invoke(app, ["simulate", "session", "--help"])
+    assert result.exit_code == 0, result.output
+    assert "contact-sheet.png" in result.output and "--resolution" in result.output
