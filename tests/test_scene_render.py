@@ -201,3 +201,19 @@ def test_fingertip_displacement_monotone_in_force() -> None:
         assert np.all(np.diff(d) > 0), d
         assert 0.4 * peak < d[-1] < 1.2 * peak, (d, peak)  # a few px at 1080p at peak
         assert d[-1] - d[-2] < 0.5 * (d[2] - d[0])  # saturating: smaller steps at high force
+
+
+def test_preshifted_background_matches_warping_the_frame() -> None:
+    """The fast path (background pre-shifted on a grid) looks like warping the whole frame."""
+    params = replace(SceneParams(), vibration_px=0.6)
+    sc = Scene(params, QUIET, seed=4, size=(320, 180))
+    assert sc._shift_bank is not None
+    t = frame_times_s(5)
+    tl = build_timeline(sc.params, sc.camera, seed=4, t_video_s=t,
+                        force_of_video_time=_const_force(4.0), led_on_s=None, led_off_s=None)
+    fast = [sc.render(tl, i).astype(float) for i in range(5)]
+    sc._shift_bank = None
+    slow = [sc.render(tl, i).astype(float) for i in range(5)]
+    for a, b in zip(fast, slow, strict=True):
+        inner = (slice(4, -4), slice(4, -4))
+        assert np.mean(np.abs(a[inner] - b[inner])) < 1.0

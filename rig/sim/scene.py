@@ -468,6 +468,7 @@ class Scene:
         self._hand(rng)
         self._led_layers()
         self._ramp = np.arange(256, dtype=np.float64)
+        self._shift_bank = self._make_shift_bank()
 
     def _desk(self, rng) -> np.ndarray:
         w, h = self.size
@@ -1031,6 +1032,27 @@ class Scene:
         self._led_roi = (x0, y0, x1, y1)
         self.led_glow = np.clip(glow, 0, 255).astype(np.uint8)
 
+    def _make_shift_bank(self, budget_bytes: int = 96 * 2**20):
+        """The background pre-shifted on a grid (1/8 px, or 7 x 7 steps) covering +/-4 sigma
+        of the stand's vibration, so that a frame needs no full-frame warp (None: it would
+        not fit the memory budget; then the finished frame is warped instead)."""
+        sigma = self.params.vibration_px * self.s
+        if sigma == 0:
+            return None
+        step = max(0.125, 4 * sigma / 3)
+        k = int(math.ceil(4 * sigma / step - 1e-9))
+        n = 2 * k + 1
+        if n * n * self.background.nbytes > budget_bytes:
+            return None
+        w, h = self.size
+        bank = np.empty((n, n) + self.background.shape, np.uint8)
+        for iy in range(n):
+            for ix in range(n):
+                m = np.float32([[1, 0, (ix - k) * step], [0, 1, (iy - k) * step]])
+                cv2.warpAffine(self.background, m, (w, h), dst=bank[iy, ix],
+                               flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        return step, k, bank
+
     # ---------------- per frame
     def hand_matrix(self, dx_px: float, dy_px: float, rot_deg: float) -> np.ndarray:
         """2x3 affine from hand-canvas to frame pixels for a hand displaced by (dx, dy) px at
@@ -1073,13 +1095,24 @@ class Scene:
             cv2.scaleAdd(self._anchor[name], float(dy), map_y, dst=map_y)
         self._work[y0:y1, x0:x1] = cv2.remap(src, self._map_x, map_y, cv2.INTER_LINEAR,
                                              borderMode=cv2.BORDER_REPLICATE)
-        # 3) rigid hand motion into the frame's hand ROI
+        # 3) rigid hand motion into the frame's hand ROI (with the camera shake when the
+        # background comes pre-shifted from the bank)
+        vx, vy = (float(v) for v in tl.camera[i] * self.s)
+        bank = self._shift_bank
         hx0, hy0, hx1, hy1 = self._hand_roi
         M[:, 2] -= (hx0, hy0)
+        if bank is not None:
+            M[:, 2] += (vx, vy)
         hand = cv2.warpAffine(self._work, M, (hx1 - hx0, hy1 - hy0), flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         # 4) composite (premultiplied)
-        frame = self.background.copy()
+        if bank is not None:
+            step, k, arr = bank
+            ix = min(max(int(round(vx / step)), -k), k)
+            iy = min(max(int(round(vy / step)), -k), k)
+            frame = arr[iy + k, ix + k].copy()
+        else:
+            frame = self.background.copy()
         bg = frame[hy0:hy1, hx0:hx1]
         inv = cv2.bitwise_not(hand[..., 3])
         inv3 = cv2.merge((inv, inv, inv))
@@ -1093,8 +1126,7 @@ class Scene:
             lx0, ly0, lx1, ly1 = self._led_roi
             patch = frame[ly0:ly1, lx0:lx1]
             cv2.addWeighted(patch, 1.0, self.led_glow, led, 0.0, dst=patch)
-        vx, vy = tl.camera[i] * self.s
-        if vx or vy:
+        if bank is None and (vx or vy):
             frame = cv2.warpAffine(frame, np.float32([[1, 0, vx], [0, 1, vy]]), (w, h),
                                    flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         if noise:
