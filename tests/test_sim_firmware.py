@@ -254,12 +254,15 @@ def test_realtime_pacing(virtual_firmware: Make) -> None:
         got = collect(rig, n=151, timeout_s=10)
         wall = time.monotonic() - t0
         rig.stop()
-    assert 1.2 < wall < 2.5
+    assert 1.2 < wall < 5.0  # not faster than real time (slower only on a loaded machine)
     t_host = np.array([s.t_host_ns for s in got]) * 1e-9
     tr = fw.truth
     # each sample reaches the host shortly after its true tick time (true time = wall time)
     lag = (t_host - t_host[0]) - (tr.t_true_s[: len(got)] - tr.t_true_s[0])
-    assert np.ptp(lag) < 0.5  # (a wrong speed would drift by 0.75 s or more over 1.5 s)
+    # the smallest lag (least disturbed by host scheduling) stays put: a wrong speed would
+    # drift by 0.5 s or more over these 1.5 s
+    third = len(lag) // 3
+    assert abs(lag[-third:].min() - lag[:third].min()) < 0.15
     assert np.all(np.diff(t_mcu_unwrapped(got)) == 10_000)
 
 
