@@ -889,7 +889,7 @@ class Scene:
             nail = cv2.bitwise_and(nail, union)
             nf = _blur(nail.astype(np.float32) / 255.0, 0.25 * mm)
             # nail plate: pinker and glossier than the skin, whiter free edge at the tip end
-            nail_col = skin * 0.75 + np.array([0.13, 0.13, 0.16], np.float32)
+            nail_col = skin * 0.78 + np.array([0.08, 0.10, 0.17], np.float32)
             free = np.zeros((ch, cw), np.float32)
             _circle(free, np.asarray(cp[0]) - ax * r0 * 0.95 + nv * r0 * 0.5, 1.6 * mm, 1.0)
             free = _blur(free, 0.5 * mm)[..., None]

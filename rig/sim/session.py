@@ -384,10 +384,10 @@ def write_contact_sheet(scene: Scene, tl: SceneTimeline, path: str | Path, *,
         frame = scene.render(tl, i)
         tile = cv2.resize(frame, (tile_w, tile_h), interpolation=cv2.INTER_AREA)
         label = f"{name}: {tl.force_N[i].mean():.1f} N, frame {i}"
-        cv2.putText(tile, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3,
-                    cv2.LINE_AA)
-        cv2.putText(tile, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1,
-                    cv2.LINE_AA)
+        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)
+        cv2.rectangle(tile, (0, 0), (tw + 14, th + 14), (30, 30, 30), -1)
+        cv2.putText(tile, label, (7, th + 7), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255),
+                    1, cv2.LINE_AA)
         tiles.append(tile)
         x0, x1 = int(max(0, mx - 0.8 * half)), int(min(w, mx + 1.2 * half))
         y0, y1 = int(max(0, my - 0.9 * half)), int(min(h, my + 0.9 * half))
