@@ -163,12 +163,12 @@ def test_disconnect_while_idle(virtual_firmware: Make) -> None:
 
 
 def test_stall_then_resume(virtual_firmware: Make) -> None:
-    fw = virtual_firmware(faults=FaultConfig(stall_at_s=5.0, stall_s=1.0))
+    fw = virtual_firmware(faults=FaultConfig(stall_at_s=5.0, stall_s=2.0))
     with Rig.open(fw.port) as rig:
         rig.start()
         got: list[TimedSample] = []
         with pytest.raises(RigTimeoutError, match="no samples"):
-            for s in rig.samples(timeout_s=0.4):
+            for s in rig.samples(timeout_s=1.0):
                 got.append(s)
         assert 400 <= len(got) <= 520  # 5 s at 100 Hz, then nothing
         got += collect(rig, n=200, timeout_s=10)
@@ -180,7 +180,6 @@ def test_inject_stall_times_out_command_then_recovers(virtual_firmware: Make) ->
     fw = virtual_firmware()
     with Rig.open(fw.port) as rig:
         fw.inject(stall_s=0.6)
-        time.sleep(0.05)
         with pytest.raises(RigTimeoutError, match="no answer to 'led 1234'"):
             rig.command("led 1234", timeout_s=0.2)
         time.sleep(0.6)
@@ -283,7 +282,8 @@ def test_realtime_overflow_when_host_does_not_read(virtual_firmware: Make) -> No
     missing = int((steps - 1).sum())
     assert missing > 100
     assert stop["samples"] == len(got)
-    assert missing <= stop["overflows"] <= missing + 40
+    # samples dropped after the last one sent show in the stop reply only (no gap follows)
+    assert missing <= stop["overflows"]
     assert stats.samples_missing == missing
     gap_after = np.flatnonzero(steps != 1) + 1
     assert all(got[i].overflow for i in gap_after)

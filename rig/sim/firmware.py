@@ -221,7 +221,6 @@ class VirtualFirmware:
         self._sim_now = 0.0
         self._stall_done = False
         self._stall_until_wall = 0.0
-        self._pending_stall_s: float | None = None
 
     # ---------------------------------------------------------------- public API
 
@@ -299,8 +298,9 @@ class VirtualFirmware:
         if stall_s is not None:
             if stall_s < 0:
                 raise ValueError(f"stall_s must be >= 0, got {stall_s!r}")
-            with self._lock:
-                self._pending_stall_s = float(stall_s)
+            # takes effect at once: nothing is written from now on until the stall ends
+            wall = stall_s / self.speed if self.speed > 0 else stall_s
+            self._stall_until_wall = time.monotonic() + wall
         if disconnect:
             self.disconnect()
 
@@ -393,11 +393,7 @@ class VirtualFirmware:
         if f.disconnect_at_s is not None and now >= f.disconnect_at_s:
             raise _Disconnect
         stall: float | None = None
-        with self._lock:
-            if self._pending_stall_s is not None:
-                stall, self._pending_stall_s = self._pending_stall_s, None
-        if stall is None and not self._stall_done and f.stall_at_s is not None \
-                and now >= f.stall_at_s:
+        if not self._stall_done and f.stall_at_s is not None and now >= f.stall_at_s:
             self._stall_done = True
             stall = f.stall_s
         if stall:
