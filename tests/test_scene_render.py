@@ -217,3 +217,15 @@ def test_preshifted_background_matches_warping_the_frame() -> None:
     for a, b in zip(fast, slow, strict=True):
         inner = (slice(4, -4), slice(4, -4))
         assert np.mean(np.abs(a[inner] - b[inner])) < 1.0
+
+
+def test_scene_overrides_from_the_command_line() -> None:
+    p = SceneParams().with_overrides(["compression_px=2", "flicker-depth=0", "vary_by_seed=no"])
+    assert p.compression_px == 2.0 and p.flicker_depth == 0.0 and p.vary_by_seed is False
+    assert SceneParams().with_overrides([]) == SceneParams()
+    with pytest.raises(UsageError, match="NAME=VALUE"):
+        SceneParams().with_overrides(["no_such=1"])
+    with pytest.raises(UsageError, match="float"):
+        SceneParams().with_overrides(["tremor_px=lots"])
+    with pytest.raises(UsageError, match=">= 0"):
+        SceneParams().with_overrides(["tremor_px=-1"])

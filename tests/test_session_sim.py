@@ -142,10 +142,13 @@ def test_cli_session_command(tmp_path) -> None:
     app.add_typer(group, name="simulate")
     out = tmp_path / "cli"
     result = CliRunner().invoke(app, ["simulate", "session", "-o", str(out), "--duration", "1",
-                                      "--seed", "3", "--resolution", "320x180", "--json"])
+                                      "--seed", "3", "--resolution", "320x180", "--json",
+                                      "--scene", "compression_px=2.5"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout[result.stdout.index("{"):])
     assert doc["n_frames"] > 60 and Path(doc["video_path"]).is_file()
+    with h5py.File(doc["truth_path"]) as t:
+        assert json.loads(t.attrs["scene_params"])["compression_px"] == 2.5
     bad = CliRunner().invoke(app, ["simulate", "session", "-o", str(tmp_path / "x"),
                                    "--resolution", "big"])
     assert bad.exit_code != 0

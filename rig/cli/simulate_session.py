@@ -18,6 +18,9 @@ def session(
         None, "--profile", help="Force profile CSV (t_s,left_N,right_N); default: built-in."),
     preview: bool = typer.Option(
         False, "--preview", help="Also write contact-sheet.png (rest, mid-clench, peak)."),
+    scene: list[str] = typer.Option(
+        [], "--scene", help="Change a difficulty setting, NAME=VALUE (repeatable; see "
+        "docs/scene.md), e.g. --scene compression_px=2 --scene flicker_depth=0."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
     """Simulate a session: DIR/video.mov, DIR/recording.h5 (real recorder against the
@@ -28,11 +31,14 @@ def session(
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from rig.sim.profiles import CsvProfile
+    from rig.sim.scene import SceneParams
     from rig.sim.session import parse_resolution, simulate_session
 
     size = parse_resolution(resolution)
+    params = SceneParams().with_overrides(scene)
     prof = CsvProfile(profile) if profile is not None else None
-    kw = dict(duration_s=duration, seed=seed, resolution=size, profile=prof, preview=preview)
+    kw = dict(duration_s=duration, seed=seed, resolution=size, profile=prof, preview=preview,
+              scene_params=params)
     if not err_console.is_terminal:
         res = simulate_session(output, **kw)
     else:

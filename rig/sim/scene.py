@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import cv2
 import numpy as np
@@ -128,6 +128,31 @@ class SceneParams:
     def to_json(self) -> str:
         """The parameters as a JSON object (stored in truth.h5)."""
         return json.dumps(asdict(self), sort_keys=True)
+
+    def with_overrides(self, items: list[str]) -> SceneParams:
+        """A copy with ``["name=value", ...]`` applied (the CLI's ``--scene``); UsageError
+        names an unknown setting or a bad value."""
+        known = {f.name: f for f in fields(self)}
+        changes: dict[str, object] = {}
+        for item in items:
+            name, sep, text = item.partition("=")
+            name = name.strip().replace("-", "_")
+            if not sep or name not in known:
+                raise UsageError(f"--scene wants NAME=VALUE with NAME one of "
+                                 f"{', '.join(sorted(known))}; got {item!r}")
+            cur = getattr(self, name)
+            try:
+                if isinstance(cur, bool):
+                    low = text.strip().lower()
+                    if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                        raise ValueError(text)
+                    changes[name] = low in ("true", "1", "yes", "on")
+                else:
+                    changes[name] = float(text)
+            except ValueError:
+                raise UsageError(f"--scene {name} needs a {type(cur).__name__}, got {text!r}"
+                                 ) from None
+        return replace(self, **changes)
 
 
 def blanch_response(force_N: np.ndarray, force0_N: float) -> np.ndarray:
@@ -352,15 +377,6 @@ def _specular(n: np.ndarray, light: np.ndarray, power: float) -> np.ndarray:
     hv = light + np.array([0.0, 0.0, 1.0])
     hv = (hv / np.linalg.norm(hv)).astype(np.float32)
     return np.clip(n @ hv, 0.0, 1.0) ** power
-
-
-def _over(dst_rgb, dst_a, src_rgb, src_a) -> None:
-    """In place 'over' compositing of float images (colours not premultiplied)."""
-    a = src_a[..., None]
-    dst_rgb *= 1 - a
-    dst_rgb += src_rgb * a
-    dst_a *= 1 - src_a
-    dst_a += src_a
 
 
 @dataclass
