@@ -567,13 +567,16 @@ SATURATION_LEVEL = 245.0
 def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, list[str]]:
     """Choose the LED blocks whose brightness is linear in the lit fraction.
 
-    ``grids``: (F, bh, bw, 3) block means; ``mask0``: (bh, bw) provisional LED blocks. Lit and
-    dark frames come from the provisional trace; blocks are kept when their lit level stays
-    below :data:`SATURATION_LEVEL` in every channel and their luma step is at least a fifth of
-    the strongest such step (and >= 8 levels). Returns (mask, warnings); falls back to
+    ``grids``: (F, bh, bw, 3) block means; ``mask0``: (bh, bw) provisional LED blocks. The
+    edges come from the provisional trace; each block's step is measured locally at each edge
+    (medians of 12 frames on either side, so a hand that covers a block for a while does not
+    count), and blocks are kept when the step is >= 8 levels at every edge, the lit level
+    near the edges stays below :data:`SATURATION_LEVEL` in every channel, and the step is at
+    least a fifth of the strongest such step. Returns (mask, warnings); falls back to
     ``mask0`` when the provisional trace has no clear single step or nothing qualifies.
     """
     y = grids @ LUMA_BGR  # (F, bh, bw)
+    n = y.shape[0]
     prov = y[:, mask0].mean(axis=1)
     lo, hi = _two_levels(prov)
     if hi - lo < 4:
@@ -581,22 +584,32 @@ def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, lis
     rises, falls, initially_on = _transitions(prov, lo, hi)
     if initially_on or len(rises) != 1 or len(falls) > 1:
         return mask0, []
-    k_on = rises[0]
-    k_off = falls[0] if falls else prov.size
-    lit = np.arange(k_on + 2, max(k_on + 3, k_off - 2))
-    dark = np.concatenate([np.arange(0, max(0, k_on - 2)), np.arange(k_off + 2, prov.size)])
-    if lit.size < 3 or dark.size < 3:
+    w = 12
+
+    def med(i0: int, i1: int) -> np.ndarray | None:
+        i0, i1 = max(0, i0), min(n, i1)
+        return None if i1 - i0 < 3 else np.median(grids[i0:i1], axis=0)  # (bh, bw, 3)
+
+    pairs = [(med(rises[0] - 2 - w, rises[0] - 2), med(rises[0] + 2, rises[0] + 2 + w))]
+    if falls:
+        pairs.append((med(falls[0] + 2, falls[0] + 2 + w), med(falls[0] - 2 - w, falls[0] - 2)))
+    pairs = [(d, lit) for d, lit in pairs if d is not None and lit is not None]
+    if not pairs:
         return mask0, []
-    step_every = max(1, lit.size // 400)
-    lit_lvl = np.median(grids[lit[::step_every]], axis=0)  # (bh, bw, 3)
-    dark_lvl = np.median(grids[dark[:: max(1, dark.size // 400)]], axis=0)
-    step = (lit_lvl - dark_lvl) @ LUMA_BGR
-    unsat = lit_lvl.max(axis=-1) < SATURATION_LEVEL
-    good = unsat & (step >= 8.0)
+    steps = np.stack([(lit - d) @ LUMA_BGR for d, lit in pairs])  # (edges, bh, bw)
+    lit_max = np.stack([lit.max(axis=-1) for _, lit in pairs]).max(axis=0)
+    step = steps.min(axis=0)
+    good = (lit_max < SATURATION_LEVEL) & (step >= 8.0)
     if not good.any():
         return mask0, ["the LED saturates the camera in every block of its region: sub-frame "
                        "timing may be biased (lower the LED brightness or the exposure)"]
     mask = good & (step >= 0.2 * step[good].max())
+    # The chosen blocks must show the same single on (and off) edge as the provisional trace.
+    tr = y[:, mask].mean(axis=1)
+    lo2, hi2 = _two_levels(tr)
+    r2, f2, on2 = _transitions(tr, lo2, hi2) if hi2 - lo2 >= 4 else ([], [], True)
+    if on2 or len(r2) != 1 or len(f2) != len(falls) or abs(r2[0] - rises[0]) > 1:
+        return mask0, []
     return mask, []
 
 
