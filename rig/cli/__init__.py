@@ -20,6 +20,7 @@ from rig.cli import flash as _flash
 from rig.cli import hw as _hw
 from rig.cli import models as _models
 from rig.cli import record as _record
+from rig.cli import simulate_session as _simulate_session
 
 app = typer.Typer(
     name="rig",
@@ -39,7 +40,7 @@ def _root(
     _common.STATE.debug = debug
 
 
-for _module in (_hw, _record, _calibrate, _dataset, _models, _flash, _demo):
+for _module in (_hw, _simulate_session, _record, _calibrate, _dataset, _models, _flash, _demo):
     _module.register(app)
 
 
