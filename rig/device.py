@@ -180,6 +180,7 @@ class Rig:
         self._cmd_lock = threading.Lock()
         self._write_lock = threading.Lock()
         self.hello: p.Hello | None = None
+        self.open_stats = p.DecoderStats()
         self._reader = threading.Thread(target=self._read_loop, name=f"rig-reader {url}",
                                         daemon=True)
         self._reader.start()
@@ -253,6 +254,13 @@ class Rig:
         with self._cond:
             self._samples.clear()
             self._decoder.reset_sequence()
+            # counters and events start now: boot noise (bootloader bytes, an old stream, the
+            # duplicate info answers) is not the business of whoever uses this Rig
+            self.open_stats = self._decoder.stats.copy()
+            self._decoder.stats = p.DecoderStats()
+            self._decoder.take_events()
+            self._events = deque((e for e in self._events if e.kind == "hello"),
+                                 maxlen=self._events.maxlen)
 
     def _mismatch(self, text: str) -> None:
         kv = p.parse_kv(text)
@@ -483,7 +491,8 @@ class Rig:
 
     @property
     def stats(self) -> p.DecoderStats:
-        """A snapshot of the decoder counters (frames, crc_errors, junk_bytes, seq_gaps ...)."""
+        """A snapshot of the decoder counters (frames, crc_errors, junk_bytes, seq_gaps ...),
+        counted from the end of :meth:`open` (the handshake's are in ``open_stats``)."""
         with self._cond:
             return self._decoder.stats.copy()
 

@@ -271,7 +271,10 @@ def test_realtime_overflow_when_host_does_not_read(virtual_firmware: Make) -> No
     with Rig.open(fw.port, queue_size=50) as rig:
         rig.set_rate(1000)
         rig.start()
-        time.sleep(2.5)  # reader blocks at 50 queued; the pty fills (~20 kB); the ring overflows
+        # the reader blocks at 50 queued; the pty fills (20..70 kB); then the ring overflows
+        deadline = time.monotonic() + 15
+        while fw.stats.samples_dropped < 300 and time.monotonic() < deadline:
+            time.sleep(0.05)
         got = rig.read(timeout_s=0.0)
         got += collect(rig, n=500, timeout_s=10)
         stop = rig.stop()
@@ -280,7 +283,7 @@ def test_realtime_overflow_when_host_does_not_read(virtual_firmware: Make) -> No
         stats = rig.stats
     steps = seq_steps(got)
     missing = int((steps - 1).sum())
-    assert missing > 100
+    assert missing >= 300
     assert stop["samples"] == len(got)
     # samples dropped after the last one sent show in the stop reply only (no gap follows)
     assert missing <= stop["overflows"]
