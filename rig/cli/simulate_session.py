@@ -13,6 +13,9 @@ def session(
     output: Path = typer.Option(..., "-o", "--output", help="Session directory to write."),
     duration: float = typer.Option(100.0, "--duration", help="MCU recording length, s."),
     seed: int = typer.Option(0, "--seed", help="Seed: profile, sensors, clocks, look."),
+    rig_seed: int | None = typer.Option(
+        None, "--rig-seed", help="Seed of the two FSR parts (default: --seed); sessions of one "
+        "bench rig share it, so one calibration serves them all."),
     resolution: str = typer.Option("640x360", "--resolution", help="Video size WxH."),
     profile: Path | None = typer.Option(
         None, "--profile", help="Force profile CSV (t_s,left_N,right_N); default: built-in."),
@@ -38,7 +41,7 @@ def session(
     params = SceneParams().with_overrides(scene)
     prof = CsvProfile(profile) if profile is not None else None
     kw = dict(duration_s=duration, seed=seed, resolution=size, profile=prof, preview=preview,
-              scene_params=params)
+              scene_params=params, rig_seed=rig_seed)
     if not err_console.is_terminal:
         res = simulate_session(output, **kw)
     else:

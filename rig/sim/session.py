@@ -190,6 +190,7 @@ def simulate_session(
     camera_params: CameraParams | None = None,
     rate_hz: int = 100,
     camera_lead_s: float | None = None,
+    rig_seed: int | None = None,
 ) -> SessionResult:
     """Write video.mov, recording.h5 and truth.h5 of one synthetic session into ``out_dir``.
 
@@ -205,6 +206,8 @@ def simulate_session(
         scene_params, camera_params: difficulty settings (defaults: the measuring stick).
         rate_hz: MCU sample rate.
         camera_lead_s: override the seed's camera lead (seconds before the LED; tests).
+        rig_seed: seed of the two FSR parts (default: ``seed``). Sessions recorded on the same
+            bench rig share it, so one calibration serves them all.
 
     Returns:
         A :class:`SessionResult` with the paths and the true clock relation.
@@ -231,7 +234,8 @@ def simulate_session(
     base = profile if profile is not None else builtin_profile(seed, duration_s)
     end_s = getattr(base, "duration_s", None)
     fw_profile = _StreamAligned(base, end_s)
-    fsr_pair = make_sensor_pair(seed)
+    rig_seed = int(seed if rig_seed is None else rig_seed)
+    fsr_pair = make_sensor_pair(rig_seed)
 
     # 1) the recording (fast; the firmware's truth fixes the clocks)
     truth = _record(plan, fw_profile, paths["rec"], fsr_pair, progress)
@@ -270,6 +274,8 @@ def simulate_session(
     _write_truth(paths["truth"], plan=plan, tl=tl, truth=truth, stream0=stream0, scale=scale,
                  offset=offset, led=(led_on_v, led_off_v, led_on_mcu_us, led_off_mcu_us),
                  scene=scene, fsr_pair=fsr_pair, profile=base)
+    with h5py.File(paths["truth"], "a") as f:
+        f.attrs["rig_seed"] = rig_seed  # seed of the FSR parts (make_sensor_pair)
     preview_path = None
     if preview:
         preview_path = write_contact_sheet(scene, tl, out / "contact-sheet.png",
