@@ -374,6 +374,8 @@ class LedFinder:
         self._checked_to = 0
         self.roi: Roi | None = None
         self.roi_blocks: tuple[int, int, int, int] | None = None
+        self.glow_blocks: tuple[int, int, int, int] | None = None
+        self.prov_mask: np.ndarray | None = None
         self.step_frame: int | None = None
         self.best_step = 0.0
         self.best_where = (0, 0)
@@ -450,6 +452,20 @@ class LedFinder:
             ys, xs = np.nonzero(region)
             y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
             self.roi_blocks = (y0, y1, x0, x1)
+            # The whole glow, for the box read from now on: connected blocks that stepped by a
+            # quarter of the seed's step, steady or not (a saturated or shaken core is neither
+            # a good seed nor flat, but it is part of the LED).
+            wide = (step[kk] >= max(0.5 * cfg.min_step, 0.25 * st[by, bx])).astype(np.uint8)
+            _, lab2 = cv2.connectedComponents(wide, connectivity=8)
+            reg2 = (lab2 == lab2[by, bx]) | region
+            if reg2.sum() > cfg.max_area_fraction * reg2.size + 1:
+                reg2 = region
+            ys, xs = np.nonzero(reg2)
+            self.glow_blocks = (int(ys.min()), int(ys.max()) + 1, int(xs.min()),
+                                int(xs.max()) + 1)
+            # Provisional trace (to find the edges before choosing blocks): the glow's
+            # strongest blocks.
+            self.prov_mask = reg2 & (step[kk] >= 0.5 * float(step[kk][reg2].max()))
             b = self.block
             self.roi = Roi(x=x0 * b, y=y0 * b, w=(x1 - x0) * b, h=(y1 - y0) * b)
             self.step_frame = int(ks[kk] + first)
@@ -721,16 +737,21 @@ def scan_video(
 
 
 def _box_from_finder(lf: LedFinder) -> tuple[_Box, np.ndarray, list[np.ndarray]]:
-    """The box (found region + 2 blocks margin) and its past block grids; frees the finder."""
+    """The box (found region and glow + 2 blocks margin) and its past block grids; frees the
+    finder."""
     assert lf.roi_blocks is not None
     y0, y1, x0, x1 = lf.roi_blocks
+    gy0, gy1, gx0, gx1 = lf.glow_blocks or lf.roi_blocks
     m = 2
-    by0, by1 = max(0, y0 - m), min(lf.gh, y1 + m)
-    bx0, bx1 = max(0, x0 - m), min(lf.gw, x1 + m)
+    by0, by1 = max(0, min(y0, gy0) - m), min(lf.gh, max(y1, gy1) + m)
+    bx0, bx1 = max(0, min(x0, gx0) - m), min(lf.gw, max(x1, gx1) + m)
     b = lf.block
     box = _Box(x=bx0 * b, y=by0 * b, bw=bx1 - bx0, bh=by1 - by0, block=b)
-    mask0 = np.zeros((box.bh, box.bw), bool)
-    mask0[y0 - by0 : y1 - by0, x0 - bx0 : x1 - bx0] = True
+    if lf.prov_mask is not None:
+        mask0 = lf.prov_mask[by0:by1, bx0:bx1].copy()
+    else:
+        mask0 = np.zeros((box.bh, box.bw), bool)
+        mask0[y0 - by0 : y1 - by0, x0 - bx0 : x1 - bx0] = True
     past = [gr[by0:by1, bx0:bx1].astype(np.float32) for gr in lf._grids]
     lf.release()
     return box, mask0, past
