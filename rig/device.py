@@ -462,6 +462,8 @@ class Rig:
                 if self._lost is not None:
                     self._lost_raised = True
                     raise self._lost_error()
+                if self._closing:
+                    raise RigConnectionError(f"'{self.url}' is closed: open it again")
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return []

@@ -150,6 +150,9 @@ def test_context_manager_stops_and_closes(virtual_firmware: Make) -> None:
     assert not fw.is_streaming
     assert not rig.is_connected
     rig.close()  # idempotent
+    rig.read(timeout_s=0.0)  # what was still queued
+    with pytest.raises(RigConnectionError, match="is closed"):
+        rig.read(timeout_s=1.0)
     assert "closed" in repr(rig)
 
 
