@@ -627,6 +627,11 @@ class VirtualFirmware:
         self._k += 1
         self._seq = (seq + 1) % p.SEQ_MODULO
         if self.speed > 0 and self._out_samples >= self.ring_size:
+            # the UART drains the ring while ticks come: write what the pty takes first (this
+            # thread may have been late, and the ticks it catches up on must not be dropped
+            # when the link has room)
+            self._flush()
+        if self.speed > 0 and self._out_samples >= self.ring_size:
             # the host is not reading: the ring buffer is full, this sample is lost
             self._stream_dropped += 1
             self._drop_report += 1
