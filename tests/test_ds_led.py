@@ -155,3 +155,46 @@ def test_finder_ignores_global_light_change() -> None:
         level = 40 if i < 100 else 120
         f.feed(np.full((48, 64, 3), (level * 0.5, level, level * 0.5), np.uint8))
     assert f.finish() is None
+
+
+def test_saturated_shaking_led_box_covers_core_and_trace_is_linear() -> None:
+    """A bright LED that clips at 255 in its core, on a shaking camera: the search may seed on
+    the steady halo, but the box read afterwards must cover the whole glow, and the chosen
+    blocks' mean lit level must stay below saturation."""
+    from dataset.led import _box_from_finder, select_blocks
+
+    rng = np.random.default_rng(9)
+    w, h, n = 160, 96, 260
+    on, off = 1.2071, 3.4137
+    t = np.arange(n) * T
+    lit = lit_fraction(t, T, on, off)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    frames = []
+    for i in range(n):
+        cx, cy = 100 + rng.normal(0, 0.7), 40 + rng.normal(0, 0.7)  # camera shake
+        d = np.hypot(xx - cx, yy - cy)
+        glow = 400 * np.clip(1.5 - d / 3, 0, 1) + 60 * np.exp(-0.5 * (d / 8) ** 2)
+        img = np.full((h, w, 3), 60, np.float32)
+        img[..., 1] += lit[i] * glow
+        img[..., 0] += lit[i] * 0.3 * glow
+        img += rng.normal(0, 1.0, img.shape).astype(np.float32)
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+    f = LedFinder(w, h)
+    for fr in frames:
+        if f.feed(fr) is not None:
+            break
+    assert f.roi is not None
+    box, mask0, grids = _box_from_finder(f)
+    assert box.x <= 100 < box.x + box.bw * box.block and box.y <= 40 < box.y + box.bh * box.block
+    grids += [box.grid(fr) for fr in frames[len(grids) :]]
+    g = np.stack(grids)
+    mask, warnings = select_blocks(g, mask0)
+    assert not warnings and mask.sum() >= 2
+    lit_lvl = np.median(g[int(2 / T) : int(3 / T)], axis=0)
+    assert (lit_lvl[mask].max(axis=-1) < 250).all()
+    from dataset.led import LUMA_BGR
+
+    tr = (g[:, mask] @ LUMA_BGR).mean(axis=1)
+    e = find_led_edges(tr, t, T)
+    # Blocks partly clipped at their edge still bias partial frames a little (~0.1 frame here).
+    assert abs(e.on.t_video_s - on) < 0.15 * T and abs(e.off.t_video_s - off) < 0.15 * T
