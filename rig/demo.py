@@ -1,0 +1,169 @@
+"""`rig demo`: the main job end to end on the virtual rig, no hardware.
+
+Stages (each prints what it did):
+1. two synthetic sessions like the paper's two videos (one bench rig, two recordings):
+   video.mov + recording.h5 (the real recorder against the virtual firmware) + truth.h5;
+2. calibration of both virtual sensors through the real command path (the demo plays the
+   person who places the loads: it sets the virtual rig's force at each prompt);
+3. `rig dataset build` for each session (LED sync, clock alignment, labels in newtons);
+4. `rig dataset split` (one contiguous 25 s test block per episode, 1 s guards);
+5. `rig train`, 6. `rig evaluate` (the paper-style table; the report with plots).
+
+Stages 3-6 run the very commands a user types (``rig.cli.run``), so the demo also shows
+them; the command lines are printed before each stage.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from dataset.errors import GripforceError, UsageError
+
+#: The demo's default resolution (the full camera resolution with ``--full``).
+DEMO_RESOLUTION = (640, 360)
+FULL_RESOLUTION = (1920, 1080)
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoConfig:
+    """What `rig demo` runs."""
+
+    # Output folder; must not exist yet or be empty (nothing is ever overwritten).
+    out_dir: Path
+    # Length of each session's recording (the LED on-time), seconds (the paper: 100 s).
+    duration_s: float = 100.0
+    # Video resolution (width, height).
+    resolution: tuple[int, int] = DEMO_RESOLUTION
+    # One seed per session (scene, hand, lighting, profile, clocks).
+    session_seeds: tuple[int, ...] = (1, 2)
+    # Seed of the virtual rig's two FSR parts (shared by all sessions, like one bench rig).
+    rig_seed: int = 7
+    # Calibration loads, newtons.
+    loads_N: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 15.0)
+    # Test block per episode and guard gap, seconds.
+    test_seconds: float = 25.0
+    guard_seconds: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.duration_s > 0:
+            raise UsageError(f"--duration must be > 0 s, got {self.duration_s}")
+        if len(self.session_seeds) < 1:
+            raise UsageError("at least one session is needed")
+        if self.test_seconds + 2 * self.guard_seconds >= self.duration_s:
+            raise UsageError(
+                f"--duration {self.duration_s:g} s is too short for a {self.test_seconds:g} s "
+                f"test block with {self.guard_seconds:g} s guards"
+            )
+
+
+def default_out_dir() -> Path:
+    """``demo-output/<UTC timestamp>``: a new folder per run, so nothing is overwritten."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+    return Path("demo-output") / stamp
+
+
+def _cli(args: list[str], say: Callable[[str], None]) -> None:
+    """Run one `rig` command line in-process, as a user would type it."""
+    from rig.cli import run
+
+    say(f"[dim]$ rig {' '.join(args)}[/]")
+    code = run(args)
+    if code != 0:
+        raise GripforceError(f"demo stage failed: `rig {' '.join(args)}` exited {code}")
+
+
+def calibrate_virtual_rig(
+    out: Path, *, rig_seed: int, loads_N: tuple[float, ...], say: Callable[[str], None]
+) -> Path:
+    """Calibrate both sensors of the virtual rig with seed ``rig_seed``; returns cal.json."""
+    from rig.calibrate import PromptRequest, SessionConfig, calibrate_port
+    from rig.sim.firmware import VirtualFirmware
+    from rig.sim.fsr import make_sensor_pair
+    from rig.sim.profiles import ManualProfile
+
+    profile = ManualProfile()
+    left, right = make_sensor_pair(rig_seed)
+    config = SessionConfig(
+        sensors=("left", "right"),
+        loads_N=loads_N,
+        sensor_ids={"left": f"virtual-{rig_seed}-A0", "right": f"virtual-{rig_seed}-A1"},
+    )
+
+    def place_load(req: PromptRequest) -> None:
+        # The person at the bench: put the load on the named sensor, nothing on the other.
+        f = (req.load_N, 0.0) if req.sensor == "left" else (0.0, req.load_N)
+        profile.set(*f)
+
+    with VirtualFirmware(profile, seed=rig_seed, speed=0, fsr_left=left, fsr_right=right,
+                         keep_truth=False) as fw:
+        result = calibrate_port(fw.port, config, prompt=place_load)
+    path = out / "cal.json"
+    result.calibration.save(path)
+    for name, curve in result.calibration.sensors.items():
+        res = curve.info.get("residuals", {})
+        hyst = curve.info.get("hysteresis", {})
+        band = hyst.get("band_N")
+        say(f"  {name}: model {curve.model}, calibrated {curve.range_N[0]:g}..{curve.range_N[1]:g}"
+            f" N, fit RMS {res.get('rms_N', float('nan')):.3f} N"
+            + (f", hysteresis band +/-{band:.2f} N" if band is not None else ""))
+    return path
+
+
+def run_demo(config: DemoConfig, say: Callable[[str], None]) -> Path:
+    """Run every stage; returns the report folder."""
+    from rig.sim.session import simulate_session
+
+    out = config.out_dir
+    if out.exists() and any(out.iterdir()):
+        raise UsageError(f"{out} exists and is not empty; choose another --output")
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    n = len(config.session_seeds)
+    w, h = config.resolution
+
+    say(f"[bold]1/6 sessions[/]: {n} synthetic sessions of {config.duration_s:g} s at {w}x{h} "
+        f"into {out}")
+    sessions = []
+    for i, seed in enumerate(config.session_seeds, 1):
+        t0 = time.perf_counter()
+        res = simulate_session(out / f"session{i}", duration_s=config.duration_s, seed=seed,
+                               resolution=config.resolution, rig_seed=config.rig_seed,
+                               preview=(i == 1))
+        sessions.append(res)
+        say(f"  session{i} (seed {seed}): {res.n_frames} frames, {res.n_samples} samples, "
+            f"MCU clock {1e6 * (1 / res.video_from_mcu_scale - 1):+.0f} ppm, camera started "
+            f"{res.led_on_video_s:.2f} s before the LED ({time.perf_counter() - t0:.0f} s)")
+
+    say("[bold]2/6 calibration[/]: both virtual sensors, loads "
+        + ", ".join(f"{v:g}" for v in config.loads_N) + " N, up and down")
+    t0 = time.perf_counter()
+    cal = calibrate_virtual_rig(out, rig_seed=config.rig_seed, loads_N=config.loads_N, say=say)
+    say(f"  wrote {cal} ({time.perf_counter() - t0:.0f} s)")
+
+    say("[bold]3/6 dataset build[/]: LED sync, clock alignment, labels in newtons")
+    episodes = []
+    for i, res in enumerate(sessions, 1):
+        ep = out / f"episode{i}.h5"
+        _cli(["dataset", "build", "--recording", str(res.recording_path), "--video",
+              str(res.video_path), "--calibration", str(cal), "-o", str(ep)], say)
+        episodes.append(ep)
+
+    say("[bold]4/6 split[/]: one contiguous test block per episode, guard gaps")
+    split = out / "split.json"
+    _cli(["dataset", "split", *map(str, episodes), "-o", str(split), "--test-seconds",
+          f"{config.test_seconds:g}", "--guard-seconds", f"{config.guard_seconds:g}"], say)
+
+    say("[bold]5/6 train[/]: spatial + temporal streams, Kalman fusion (train frames only)")
+    model = out / "model"
+    _cli(["train", str(split), "-o", str(model)], say)
+
+    say("[bold]6/6 evaluate[/]: test blocks only")
+    report = out / "report"
+    _cli(["evaluate", str(model), str(split), "-o", str(report)], say)
+    say(f"[bold green]demo done[/] in {time.perf_counter() - t_start:.0f} s: report in "
+        f"{report / 'report.md'}")
+    return report
