@@ -204,20 +204,29 @@ def test_set_force_override(virtual_firmware: Make) -> None:
     np.testing.assert_array_equal(fw.truth.force_N[: len(got)], [[5.0, 12.0]] * len(got))
 
 
+def _answers_after(link: RawLink, data: bytes, n: int, timeout_s: float = 5.0) -> list[p.Frame]:
+    """Write ``data``; collect answers until ``n`` of them (then 0.2 s more for extras)."""
+    link.ser.write(data)
+    got: list[p.Frame] = []
+    end = time.monotonic() + timeout_s
+    while len(got) < n and time.monotonic() < end:
+        got += answers(link.read_frames(0.05))
+    return got + answers(link.read_frames(0.2))
+
+
 def test_line_handling_blank_lines_and_cr(virtual_firmware: Make) -> None:
     fw = virtual_firmware()
     link = RawLink(fw.port)
     try:
-        link.ser.write(b"\n\r\n   \n")
-        assert answers(link.read_frames(0.2)) == [], "blank lines get no answer"
-        link.ser.write(b"ra\rte 20\r\n")
-        got = link.read_frames(0.2)
-        assert [f.text for f in answers(got)] == ["ok rate_hz=20 period_us=50000"]  # type: ignore
-        link.ser.write(b"x" * 100 + b"\ninfo\n")
-        got = answers(link.read_frames(0.3))
+        got = _answers_after(link, b"\n\r\n   \ninfo\n", 1)
+        assert len(got) == 1, "blank lines get no answer"
+        assert isinstance(got[0], p.Reply) and got[0].text.startswith("gripforce")
+        got = _answers_after(link, b"ra\rte 20\r\n", 1)
+        assert [f.text for f in got] == ["ok rate_hz=20 period_us=50000"]  # type: ignore
+        got = _answers_after(link, b"x" * 100 + b"\ninfo\n", 2)
+        assert len(got) == 2
         assert isinstance(got[0], p.ErrorFrame) and got[0].code == p.ErrorCode.LINE_TOO_LONG
         assert isinstance(got[1], p.Reply) and got[1].text.startswith("gripforce")
-        assert len(got) == 2
     finally:
         link.close()
 
@@ -234,7 +243,9 @@ def test_hello_on_boot(virtual_firmware: Make) -> None:
         # pyserial flushes input on open, so the HELLO may be gone: ask for the same text
         frames = dec.feed(ser.read(400))
         ser.write(b"info\n")
-        frames += dec.feed(ser.read(400))
+        end = time.monotonic() + 5
+        while not any(isinstance(f, p.Reply) for f in frames) and time.monotonic() < end:
+            frames += dec.feed(ser.read(400))
         texts = [f.text for f in frames if isinstance(f, (p.Hello, p.Reply))]
         assert texts and all(t == fw.info_text() for t in texts)
         assert "sim=1" in texts[0] and "proto=1" in texts[0]
