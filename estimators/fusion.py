@@ -189,41 +189,91 @@ def _initial_state(z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return x0, P0
 
 
-class KalmanFusion:
-    """The paper's fusion filter, fitted by EM on training predictions.
+def supervised_covariances(
+    f_pred: np.ndarray, df_pred: np.ndarray, f_true: np.ndarray, df_true: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q, R)`` estimated directly from labelled training frames (fully observed state).
 
-    ``fit(f_pred, df_pred)`` learns Q and R from (out-of-fold) stream predictions on training
-    frames; ``fuse(f_pred, df_pred, smooth=...)`` returns the fused state (T, 2).
-    Attributes after fit: ``Q_``, ``R_`` (2, 2), ``Q_init_``, ``R_init_``, ``loglik_``.
+    ``R`` = covariance of the prediction errors (f, df); ``Q`` = covariance of the state
+    transition residuals ``x_{k+1} - F x_k`` of the true (f, df) sequence.
+    """
+    zp = np.column_stack([f_pred, df_pred]).astype(float)
+    x = np.column_stack([f_true, df_true]).astype(float)
+    e = zp - x
+    e = e[np.isfinite(e).all(axis=1)]
+    w = x[1:] - x[:-1] @ F.T
+    w = w[np.isfinite(w).all(axis=1)]
+    if e.shape[0] < 3 or w.shape[0] < 3:
+        raise UsageError("too few labelled frames to estimate the Kalman covariances")
+    return _sym_psd(w.T @ w / w.shape[0]), _sym_psd(e.T @ e / e.shape[0])
+
+
+class KalmanFusion:
+    """The paper's fusion filter with Q and R learned on training predictions.
+
+    ``fit(f_pred, df_pred, f_true, df_true)`` with the (out-of-fold) stream predictions and
+    the labels of one training block (T,) each. ``method``:
+
+    - ``"em"``: the paper's way: EM from the paper's initial Q, R (scaled by ``scale``);
+      unsupervised, it only sees the predictions;
+    - ``"supervised"``: Q and R measured against the labels (``supervised_covariances``);
+    - ``"auto"`` (default): both, then the one whose causal filter has the lower MSE against
+      the training labels on that block (model selection inside the training data).
+
+    ``fuse(f_pred, df_pred, smooth=...)`` returns the fused state (T, 2).
+    Attributes after fit: ``Q_``, ``R_`` (2, 2), ``Q_init_``, ``R_init_``, ``loglik_``,
+    ``method_`` (what was used) and ``train_mse_`` (method -> MSE on the training block).
     """
 
-    def __init__(self, *, scale: float = 1.0, n_iter: int = 20, use_em: bool = True) -> None:
+    def __init__(
+        self, *, scale: float = 1.0, n_iter: int = 20, use_em: bool = True, method: str = "auto"
+    ) -> None:
         self.scale = scale
         self.n_iter = n_iter
         self.use_em = use_em
+        self.method = method
 
     def fit(
         self,
         f_pred: np.ndarray,
         df_pred: np.ndarray,
-        blocks: list[tuple[int, int]] | None = None,
+        f_true: np.ndarray | None = None,
+        df_true: np.ndarray | None = None,
     ) -> KalmanFusion:
-        """Learn Q, R from stream predictions (T,), (T,); ``blocks`` are independent runs."""
+        """Learn Q, R from one training block's predictions (T,), (T,) and labels."""
+        if self.method not in ("auto", "em", "supervised"):
+            raise UsageError(
+                f"Kalman fit method must be auto, em or supervised, got {self.method!r}"
+            )
         Q0, R0 = paper_initial_covariances(self.scale)
         self.Q_init_, self.R_init_ = Q0, R0
         z = np.column_stack([f_pred, df_pred]).astype(float)
-        if blocks is None:
-            blocks = [(0, z.shape[0])]
-        if not self.use_em:
-            self.Q_, self.R_, self.loglik_ = Q0, R0, []
-            return self
-        # EM over the concatenation of blocks would integrate across block gaps; run it on
-        # the longest block only if there are several (simple and honest), iterating there.
-        a, b = max(blocks, key=lambda r: r[1] - r[0])
-        zb = z[a:b]
-        x0, P0 = _initial_state(zb, R0)
-        out = em(zb, Q0, R0, x0, P0, n_iter=self.n_iter)
-        self.Q_, self.R_, self.loglik_ = out.Q, out.R, out.loglik
+        cands: dict[str, tuple[np.ndarray, np.ndarray, list[float]]] = {}
+        if self.method in ("auto", "em"):
+            if self.use_em and self.n_iter > 0:
+                x0, P0 = _initial_state(z, R0)
+                out = em(z, Q0, R0, x0, P0, n_iter=self.n_iter)
+                cands["em"] = (out.Q, out.R, out.loglik)
+            else:
+                cands["em"] = (Q0, R0, [])
+        has_labels = f_true is not None and df_true is not None
+        if self.method in ("auto", "supervised"):
+            if not has_labels:
+                raise UsageError("supervised Kalman covariances need the training labels")
+            Qs, Rs = supervised_covariances(f_pred, df_pred, f_true, df_true)
+            cands["supervised"] = (Qs, Rs, [])
+        self.train_mse_: dict[str, float] = {}
+        if has_labels:
+            for name, (Q, R, _) in cands.items():
+                x0, P0 = _initial_state(z, R)
+                xf = kalman_filter(z, Q, R, x0, P0).x_filt[:, 0]
+                m = np.isfinite(f_true)
+                self.train_mse_[name] = float(np.mean((xf[m] - np.asarray(f_true)[m]) ** 2))
+        if len(cands) == 1:
+            self.method_ = next(iter(cands))
+        else:
+            self.method_ = min(self.train_mse_, key=self.train_mse_.get)
+        self.Q_, self.R_, self.loglik_ = cands[self.method_]
         return self
 
     def fuse(self, f_pred: np.ndarray, df_pred: np.ndarray, *, smooth: bool = False) -> np.ndarray:
@@ -245,6 +295,9 @@ class KalmanFusion:
             "scale": self.scale,
             "n_iter": self.n_iter,
             "use_em": self.use_em,
+            "method": self.method,
+            "method_used": self.method_,
+            "train_mse": self.train_mse_,
             "Q_init": self.Q_init_.tolist(),
             "R_init": self.R_init_.tolist(),
             "Q": self.Q_.tolist(),

@@ -14,8 +14,9 @@
    the OOF MSE; the weights are how often each candidate was picked. This contains "the best
    single model" as a special case.
 4. The selected candidates are refitted on all training rows; ``predict`` is the weighted
-   average. ``oof_`` keeps the ensemble's OOF predictions (used to fit the Kalman filter's
-   covariances without training-set optimism). ``summary()`` goes into the model manifest.
+   average, clipped to the training labels' range +- 10 % (also inside CV). ``oof_`` keeps
+   the ensemble's OOF predictions (used to fit the Kalman filter's covariances without
+   training-set optimism). ``summary()`` goes into the model manifest.
 """
 
 from __future__ import annotations
@@ -165,7 +166,9 @@ class StreamModel(RegressorMixin, BaseEstimator):
             pred = np.full(X.shape[0], np.nan)
             for tr, te in folds:
                 m = clone(pool[name]).fit(X[tr], y[tr])
-                pred[te] = m.predict(X[te])
+                span = float(np.ptp(y[tr]))
+                lo, hi = float(y[tr].min()) - 0.1 * span, float(y[tr].max()) + 0.1 * span
+                pred[te] = np.clip(m.predict(X[te]), lo, hi)
             oof[name] = pred[covered]
             cv_mse[name] = float(np.mean((pred[covered] - y[covered]) ** 2))
         self.weights_ = ensemble_selection(oof, y[covered], self.n_rounds)
@@ -180,6 +183,8 @@ class StreamModel(RegressorMixin, BaseEstimator):
                 on_progress(f"fit {name}")
             self.estimators_[name] = clone(pool[name]).fit(X, y)
         self.n_features_in_ = X.shape[1]
+        lo, hi = float(y.min()), float(y.max())
+        self.y_range_ = (lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo))
         return self
 
     def predict(self, X: np.ndarray) -> np.ndarray:
@@ -190,7 +195,9 @@ class StreamModel(RegressorMixin, BaseEstimator):
         ok = np.isfinite(X).all(axis=1)
         if ok.any():
             out[ok] = sum(w * self.estimators_[n].predict(X[ok]) for n, w in self.weights_.items())
-        return out
+        # never extrapolate beyond the training labels' range (+-10 %): a linear model on
+        # histogram bins that were almost always empty in training can explode on a test frame
+        return np.clip(out, *self.y_range_)
 
     def summary(self) -> dict[str, Any]:
         """What was chosen and why (for the manifest)."""

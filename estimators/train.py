@@ -65,25 +65,37 @@ class TrainConfig:
     cutoff_hz: float = 3.0
     filter_order: int = 1
     # model families searched for each stream
-    candidates: tuple[str, ...] = ("ridge", "knn", "extra_trees", "hist_gb")
+    candidates: tuple[str, ...] = ("ridge", "knn", "extra_trees")
     # time-blocked CV folds and guard rows removed around each held-out fold
     n_folds: int = 5
     cv_guard_frames: int = 60
     # spatial lag compensation (not in the paper): append the change of each spatial feature
     # over this many frames (centred for zero_phase, backward for causal); 0 disables
-    spatial_delta_frames: int = 0
+    spatial_delta_frames: int = 10
+    # spatial lag compensation, offline only (not in the paper): frame k uses the spatial
+    # features of frame k + lead (clamped at the run's end): skin colour lags force
+    spatial_lead_frames: int = 18
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
     kalman_em_iter: int = 20
+    # Kalman Q, R: "em" (the paper), "supervised" (against the labels) or "auto" (the one
+    # with the lower training-block MSE)
+    kalman_fit: str = "auto"
     # label range for scaling the paper's covariances (None: the training label range)
     label_range_N: float | None = None
     seed: int = 0
     n_jobs: int = 2
 
     def __post_init__(self) -> None:
+        if self.spatial_lead_frames and self.filter_mode == "causal":
+            raise UsageError("spatial_lead_frames looks into the future; it needs zero_phase")
         if self.filter_mode not in FILTER_MODES:
             raise UsageError(f"filter_mode must be one of {FILTER_MODES}, got {self.filter_mode!r}")
         if self.n_folds < 2:
             raise UsageError(f"n_folds must be >= 2, got {self.n_folds}")
+        if self.kalman_fit not in ("auto", "em", "supervised"):
+            raise UsageError(f"kalman_fit must be auto, em or supervised, got {self.kalman_fit!r}")
+        if self.spatial_delta_frames < 0 or self.spatial_lead_frames < 0:
+            raise UsageError("spatial_delta_frames and spatial_lead_frames must be >= 0")
         if self.kalman_em_iter < 0:
             raise UsageError(f"kalman_em_iter must be >= 0, got {self.kalman_em_iter}")
 
@@ -137,6 +149,16 @@ def _filtered(
             out[s:e] = lowpass(
                 x[s:e], fps, cutoff_hz=cfg.cutoff_hz, order=cfg.filter_order, mode=cfg.filter_mode
             )
+    return out
+
+
+def _lead(x: np.ndarray, ok: np.ndarray, ranges: list[tuple[int, int]], lead: int) -> np.ndarray:
+    """Row k takes row min(k + lead, run end - 1) of its run."""
+    out = np.full(x.shape, np.nan)
+    for a, b in ranges:
+        for s, e in runs(ok, a, b):
+            i = np.arange(s, e)
+            out[s:e] = x[np.minimum(i + lead, e - 1)]
     return out
 
 
@@ -214,6 +236,8 @@ def stream_rows(
         Xt[sel] = temporal_features(ep.raw.temporal_fine[sel], limits.temporal, fp.temporal)
     ok_s = sel & ep.raw.ok_spatial & np.isfinite(Xs).all(axis=1)
     Xs = _filtered(Xs, ok_s, ranges, ep.fps, cfg)
+    if cfg.spatial_lead_frames > 0:
+        Xs = _lead(Xs, ok_s, ranges, cfg.spatial_lead_frames)
     if cfg.spatial_delta_frames > 0:
         Xs = np.concatenate([Xs, _deltas(Xs, ok_s, ranges, cfg)], axis=1)
     Xt = _filtered(Xt, sel & ep.raw.ok_temporal & np.isfinite(Xt).all(axis=1), ranges, ep.fps, cfg)
@@ -305,6 +329,8 @@ class ForceModel:
                 "cv_guard_frames": self.config.cv_guard_frames,
                 "kalman_em_iter": self.config.kalman_em_iter,
                 "spatial_delta_frames": self.config.spatial_delta_frames,
+                "kalman_fit": self.config.kalman_fit,
+                "spatial_lead_frames": self.config.spatial_lead_frames,
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
@@ -373,12 +399,17 @@ class ForceModel:
             cv_guard_frames=tc["cv_guard_frames"],
             kalman_em_iter=tc["kalman_em_iter"],
             spatial_delta_frames=tc.get("spatial_delta_frames", 0),
+            kalman_fit=tc.get("kalman_fit", "auto"),
+            spatial_lead_frames=tc.get("spatial_lead_frames", 0),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )
         k = man["kalman"]
-        fusion = KalmanFusion(scale=k["scale"], n_iter=k["n_iter"], use_em=k["use_em"])
+        fusion = KalmanFusion(
+            scale=k["scale"], n_iter=k["n_iter"], use_em=k["use_em"], method=k.get("method", "auto")
+        )
         fusion.Q_, fusion.R_ = np.array(k["Q"]), np.array(k["R"])
+        fusion.method_, fusion.train_mse_ = k.get("method_used", "em"), k.get("train_mse", {})
         fusion.Q_init_, fusion.R_init_ = np.array(k["Q_init"]), np.array(k["R_init"])
         fusion.loglik_ = k["loglik"]
         lim = Limits(
@@ -465,14 +496,17 @@ def fit_force_model(
         label_range = float(np.ptp(ys_)) or 1.0
     scale = (label_range / ADC_FULL_SCALE) ** 2
     say("Kalman fusion: EM on out-of-fold training predictions")
-    fusion = KalmanFusion(scale=scale, n_iter=cfg.kalman_em_iter, use_em=cfg.kalman_em_iter > 0)
+    fusion = KalmanFusion(
+        scale=scale, n_iter=cfg.kalman_em_iter, use_em=cfg.kalman_em_iter > 0, method=cfg.kalman_fit
+    )
     # EM on the longest training range (the filter must not integrate across range gaps)
     best = max(
         ((ei, a, b) for ei, ep in enumerate(episodes) for a, b in ep.train),
         key=lambda r: r[2] - r[1],
     )
     ei, a, b = best
-    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b])
+    rows = per_ep_rows[ei]
+    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_s[a:b], rows.y_t[a:b])
     info = {
         "training_data_sha256": training_hash(episodes),
         "training": {

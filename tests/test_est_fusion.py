@@ -105,9 +105,18 @@ def test_em_matches_pykalman() -> None:
     assert np.all(np.diff(ours.loglik) > -1e-6)
 
 
-def test_fusion_beats_spatial_alone() -> None:
+@pytest.mark.parametrize("method", ["em", "supervised", "auto"])
+def test_fusion_beats_spatial_alone(method: str) -> None:
     f, z = _simulate(2000, 5)
-    kf = fusion.KalmanFusion(scale=(15.0 / 1023) ** 2).fit(z[:1000, 0], z[:1000, 1])
+    df = np.diff(f, prepend=f[0])
+    kf = fusion.KalmanFusion(scale=(15.0 / 1023) ** 2, method=method).fit(
+        z[:1000, 0], z[:1000, 1], f[:1000], df[:1000]
+    )
+    assert kf.method_ in ("em", "supervised")
+    if method != "auto":
+        assert kf.method_ == method
+    else:
+        assert kf.train_mse_[kf.method_] == min(kf.train_mse_.values())
     fused = kf.fuse(z[1000:, 0], z[1000:, 1])
     smooth = kf.fuse(z[1000:, 0], z[1000:, 1], smooth=True)
     truth = f[1000:]
@@ -117,3 +126,12 @@ def test_fusion_beats_spatial_alone() -> None:
     assert mse_f < 0.5 * mse_sp
     assert mse_s < mse_f
     assert kf.R_[0, 0] == pytest.approx(1.0, rel=0.3)
+
+
+def test_supervised_covariances_recover_the_noise() -> None:
+    f, z = _simulate(5000, 6)
+    df = np.diff(f, prepend=f[0])
+    Q, R = fusion.supervised_covariances(z[:, 0], z[:, 1], f, df)
+    assert R[0, 0] == pytest.approx(1.0, rel=0.1)
+    assert R[1, 1] == pytest.approx(0.05**2, rel=0.1)
+    assert Q[0, 0] < 5e-3  # second difference of a smooth force

@@ -48,9 +48,24 @@ def register(app: typer.Typer) -> None:
         flow: str = typer.Option("dis", "--flow", help="Optical flow: dis or farneback."),
         em_iter: int = typer.Option(20, "--em-iter", help="EM iterations for Kalman Q and R."),
         models: str = typer.Option(
-            "ridge,knn,extra_trees,hist_gb",
+            "ridge,knn,extra_trees",
             "--models",
             help="Comma-separated model families searched per stream.",
+        ),
+        spatial_delta: int = typer.Option(
+            10,
+            "--spatial-delta",
+            help="Spatial lag compensation: feature change over N frames "
+            "(0 = the paper's spatial stream).",
+        ),
+        spatial_lead: int = typer.Option(
+            18,
+            "--spatial-lead",
+            help="Offline lag compensation: frame k uses the spatial "
+            "features of k + N (0 = off; forced to 0 with --filter causal).",
+        ),
+        kalman_fit: str = typer.Option(
+            "auto", "--kalman-fit", help="Kalman Q, R: em (the paper), supervised, or auto."
         ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
         json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
@@ -70,6 +85,9 @@ def register(app: typer.Typer) -> None:
                 filter_mode=filter_mode,
                 kalman_em_iter=em_iter,
                 candidates=tuple(m.strip() for m in models.split(",") if m.strip()),
+                spatial_delta_frames=spatial_delta,
+                spatial_lead_frames=0 if filter_mode == "causal" else spatial_lead,
+                kalman_fit=kalman_fit,
             )
         except UsageError as exc:
             raise UsageError(f"bad option: {exc}") from exc

@@ -1,0 +1,95 @@
+"""rig train / evaluate / predict end to end on a tiny synthetic session (real files)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rig.cli import run
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+
+@pytest.fixture(scope="module")
+def split_file(tmp_path_factory) -> Path:
+    from bench_estimators import calibrate_memory
+
+    from dataset.build import build_episode
+    from dataset.split import SplitConfig, make_split
+    from rig.sim.session import simulate_session
+
+    d = tmp_path_factory.mktemp("est_cli")
+    eps = []
+    for seed in (1, 2):
+        s = d / f"s{seed}"
+        simulate_session(s, duration_s=10.0, seed=seed, resolution=(320, 180), camera_lead_s=1.0)
+        cal = calibrate_memory(seed, d / f"cal{seed}.json")
+        ep = d / f"ep{seed}.h5"
+        build_episode(s / "recording.h5", s / "video.mov", cal, ep)
+        eps.append(ep)
+    path = d / "split.json"
+    make_split(eps, SplitConfig(test_seconds=3.0, guard_seconds=0.5, seed=0)).save(path)
+    return path
+
+
+def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> None:
+    model = tmp_path / "model"
+    rc = run(
+        [
+            "train",
+            str(split_file),
+            "-o",
+            str(model),
+            "--models",
+            "ridge",
+            "--em-iter",
+            "3",
+        ]
+    )
+    assert rc == 0, capsys.readouterr().err
+    man = json.loads((model / "manifest.json").read_text())
+    assert man["schema"] == "gripforce.model"
+    assert set(man["models"]) == {"spatial", "temporal"}
+    assert len(man["limits"]["spatial"]) == 3 and len(man["limits"]["temporal"]) == 2
+    assert np.array(man["kalman"]["Q"]).shape == (2, 2)
+    assert len(man["training_data_sha256"]) == 64
+    # the feature cache was written next to each episode, keyed by the parameters
+    caches = sorted(split_file.parent.glob("ep*.features-*.h5"))
+    assert len(caches) == 2 and man["feature_key"] in caches[0].name
+    # a second run refuses to clobber the model
+    assert run(["train", str(split_file), "-o", str(model)]) == 2
+    capsys.readouterr()
+
+    report = tmp_path / "report"
+    rc = run(["evaluate", str(model), str(split_file), "-o", str(report), "--json"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    summary = json.loads(out.out)
+    assert set(summary["episodes"]) == {"ep1", "ep2"}
+    for m in summary["episodes"].values():
+        assert set(m) == {"spatial", "temporal_cumsum", "fused", "fused_smooth"}
+        assert m["fused"]["n_frames"] > 100
+    text = (report / "report.md").read_text()
+    assert "Spatial stream" in text and "Temporal stream (cumulative sum)" in text
+    rows = list(csv.DictReader((report / "metrics.csv").read_text().splitlines()))
+    assert len(rows) == 8 and {"mse_N2", "r2", "rmse_N", "mse_adc"} <= set(rows[0])
+    assert (report / "time_ep1.png").stat().st_size > 1000
+    assert (report / "scatter_ep2.png").stat().st_size > 1000
+
+    video = split_file.parent / "s1" / "video.mov"
+    forces = tmp_path / "forces.csv"
+    assert run(["predict", str(model), "--video", str(video), "-o", str(forces)]) == 0
+    rows = list(csv.DictReader(forces.read_text().splitlines()))
+    assert len(rows) > 550 and "fused_N" in rows[0]
+    assert sum(1 for r in rows if r["fused_N"]) > 0.9 * len(rows)
+    assert run(["predict", str(model), "--video", str(video), "-o", str(forces)]) == 2
+
+
+def test_bad_model_dir_is_a_usage_error(tmp_path: Path, split_file: Path, capsys) -> None:
+    assert run(["evaluate", str(tmp_path), str(split_file), "-o", str(tmp_path / "r")]) == 2
+    assert "model directory" in capsys.readouterr().err
