@@ -13,9 +13,12 @@
   contiguous run of finite frames, so nothing leaks across a gap.
 - **Valid** mask and the reasons (bits of ``invalid_reason``): :data:`OUTSIDE_LED` (window not
   inside the LED-on interval), :data:`NO_SAMPLES` (gap or outside the recording),
-  :data:`BELOW_BREAK`, :data:`SATURATED` (any contributing sample flagged so by the
-  calibration), :data:`NO_DIFF` (first frame of a run: no difference). :data:`OUT_OF_RANGE`
-  (outside the calibrated range) is recorded but does not invalidate.
+  :data:`SATURATED` (any contributing sample flagged so by the calibration), :data:`NO_DIFF`
+  (first frame of a run: no difference). :data:`OUT_OF_RANGE` (outside the calibrated range)
+  and :data:`BELOW_BREAK` are recorded but do not invalidate: below the break force (about
+  0.2 N) an FSR reads its no-load level, the calibration reports 0 N, and that label is right
+  to within the break force. Rest frames are genuine data (the paper trains on them too);
+  dropping them would teach the estimators that hands never rest.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ REASON_NAMES = {
     NO_DIFF: "no force difference",
     OUT_OF_RANGE: "outside calibrated range",
 }
-INVALIDATING = OUTSIDE_LED | NO_SAMPLES | BELOW_BREAK | SATURATED | NO_DIFF
+INVALIDATING = OUTSIDE_LED | NO_SAMPLES | SATURATED | NO_DIFF
 
 #: Calibration flag bits (dataset.calibration.counts_to_newtons).
 FLAG_BELOW_BREAK = 1

@@ -63,6 +63,8 @@ def test_valid_mask_reasons() -> None:
     assert (r[(tf > 1.21) & (tf < 1.38)] & L.NO_SAMPLES).all()
     assert (r[(tf > 2.02) & (tf < 2.08)] & L.SATURATED).all()
     assert (r[(tf > 3.02) & (tf < 3.08)] & L.BELOW_BREAK).all()
+    # below the break force the label is 0 N and stays valid (rest frames are data)
+    assert lab.valid[(tf > 3.02) & (tf < 3.08)].all()
     ok = (tf > 0.6) & (tf < 1.1)
     assert lab.valid[ok].all()
     assert np.allclose(lab.force_mean_N, lab.force_N.mean(axis=1), equal_nan=True)
