@@ -138,7 +138,7 @@ def test_simulate_subprocess_until_ctrl_c(tmp_path) -> None:
 
 def test_demo_prints_a_table(capsys) -> None:
     t0 = time.monotonic()
-    assert run(["demo", "--seconds", "1", "--speed", "0", "--every", "25"]) == 0
+    assert run(["demo", "--live", "--seconds", "1", "--speed", "0", "--every", "25"]) == 0
     assert time.monotonic() - t0 < 10
     out, errs = capsys.readouterr()
     lines = out.splitlines()
@@ -151,6 +151,6 @@ def test_demo_prints_a_table(capsys) -> None:
 
 
 def test_demo_bad_input(capsys) -> None:
-    assert run(["demo", "--every", "0"]) == 2
+    assert run(["demo", "--live", "--every", "0"]) == 2
     _, errs = capsys.readouterr()
     assert errs.strip() == "error: --every must be >= 1, got 0"

@@ -1,13 +1,15 @@
-"""`rig demo`: the virtual rig end to end through the real device API (no hardware needed).
+"""`rig demo`: the main job end to end on the virtual rig (no hardware needed).
 
-For now it starts the virtual firmware on a pseudo-terminal, opens it with ``Rig.open`` like a
-real port and prints a few seconds of live samples as a table.
+By default it runs the whole pipeline (rig.demo: two synthetic sessions, calibration, dataset
+build, split, train, evaluate). ``--live`` instead starts the virtual firmware on a
+pseudo-terminal, opens it with ``Rig.open`` like a real port and prints live samples.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 import typer
 
@@ -23,16 +25,44 @@ def _bar(counts: int) -> str:
 
 
 def demo(
-    seconds: float = typer.Option(3.0, "--seconds", help="How long to stream (wall seconds)."),
-    rate_hz: int = typer.Option(100, "--rate", help="Sample rate, 10..1000 Hz."),
-    every: int = typer.Option(10, "--every", help="Print one row per this many samples."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the virtual rig."),
-    speed: float = typer.Option(1.0, "--speed", help="1 = real time, 0 = as fast as possible."),
+    output: Path | None = typer.Option(
+        None, "-o", "--output", help="New folder for everything the demo writes "
+        "(default: demo-output/<UTC timestamp>)."),
+    duration: float = typer.Option(100.0, "--duration", help="Length of each session, s."),
+    resolution: str = typer.Option(
+        "", "--resolution", help="Video size WxH (default 640x360; 1920x1080 with --full)."),
+    full: bool = typer.Option(False, "--full", help="Full HD 1920x1080 video, like the paper "
+                              "(takes about 10x longer)."),
+    seed: int = typer.Option(1, "--seed", help="Seed of the first session (the second: +1)."),
+    rig_seed: int = typer.Option(7, "--rig-seed", help="Seed of the virtual rig's FSR parts."),
+    live: bool = typer.Option(False, "--live", help="Only stream live samples from the virtual "
+                              "rig through the device API and print them."),
+    seconds: float = typer.Option(3.0, "--seconds", help="--live: how long to stream (s)."),
+    rate_hz: int = typer.Option(100, "--rate", help="--live: sample rate, 10..1000 Hz."),
+    every: int = typer.Option(10, "--every", help="--live: one row per this many samples."),
+    speed: float = typer.Option(1.0, "--speed", help="--live: 1 = real time, 0 = fast."),
 ) -> None:
-    """Run the virtual rig and print live samples (seq, MCU time, A0, A1, LED) as a table.
+    """Run the whole pipeline on the virtual rig: two synthetic 100 s sessions, calibration of
+    both sensors, dataset build, split, train, evaluate; prints the paper-style table.
 
-    Example: rig demo --seconds 5 --every 20
+    Example: rig demo            (about 5-10 minutes on 2 cores)
+    Example: rig demo --live --seconds 5 --every 20
     """
+    if live:
+        _live_table(seconds, rate_hz, every, seed, speed)
+        return
+    from rig.demo import DEMO_RESOLUTION, FULL_RESOLUTION, DemoConfig, default_out_dir, run_demo
+    from rig.sim.session import parse_resolution
+
+    size = parse_resolution(resolution) if resolution else (
+        FULL_RESOLUTION if full else DEMO_RESOLUTION)
+    config = DemoConfig(out_dir=output or default_out_dir(), duration_s=duration,
+                        resolution=size, session_seeds=(seed, seed + 1), rig_seed=rig_seed)
+    run_demo(config, say)
+
+
+def _live_table(seconds: float, rate_hz: int, every: int, seed: int, speed: float) -> None:
+    """Run the virtual rig and print live samples (seq, MCU time, A0, A1, LED) as a table."""
     from rig.device import Rig
     from rig.sim.firmware import VirtualFirmware
 
