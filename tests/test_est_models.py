@@ -51,14 +51,14 @@ def test_stream_model_fits_and_reports() -> None:
     y = _smooth_series(n, rng)
     X = np.column_stack([y + rng.normal(0, 0.3, n), y**2 / 10 + rng.normal(0, 0.3, n),
                          rng.normal(size=(n, 4))])
-    m = StreamModel(candidates=("ridge", "hist_gb"), n_folds=4, guard=20).fit(
+    m = StreamModel(candidates=("ridge", "knn"), n_folds=4, guard=20).fit(
         X[:1000], y[:1000], np.zeros(1000, int))
     pred = m.predict(X[1000:])
     r2 = 1 - np.mean((pred - y[1000:]) ** 2) / np.var(y[1000:])
     assert r2 > 0.9
     s = m.summary()
-    assert set(s["cv_mse"]) == {"ridge", "hist_gb", "ensemble"}
-    assert s["cv_mse"]["ensemble"] <= min(s["cv_mse"]["ridge"], s["cv_mse"]["hist_gb"]) + 1e-12
+    assert set(s["cv_mse"]) == {"ridge", "knn", "ensemble"}
+    assert s["cv_mse"]["ensemble"] <= min(s["cv_mse"]["ridge"], s["cv_mse"]["knn"]) + 1e-12
     assert np.isfinite(m.oof_).all()
     Xn = X[1000:1003].copy()
     Xn[1, 2] = np.nan
