@@ -164,6 +164,49 @@ def run_demo(config: DemoConfig, say: Callable[[str], None]) -> Path:
     say("[bold]6/6 evaluate[/]: test blocks only")
     report = out / "report"
     _cli(["evaluate", str(model), str(split), "-o", str(report)], say)
+    print_paper_table(report / "metrics.csv")
     say(f"[bold green]demo done[/] in {time.perf_counter() - t_start:.0f} s: report in "
         f"{report / 'report.md'}")
     return report
+
+
+#: Rows of the paper's table, in its order: (metrics.csv stream name, label).
+PAPER_ROWS = (
+    ("spatial", "Spatial"),
+    ("temporal_cumsum", "Temporal (cumulative sum)"),
+    ("fused", "Fused (Kalman, causal)"),
+    ("fused_smooth", "Fused (RTS smoother, offline)"),
+)
+
+
+def paper_table_rows(metrics_csv: Path) -> tuple[list[str], list[list[str]]]:
+    """The paper's table (MSE and r2 per episode, one row per stream) from ``metrics.csv``."""
+    import csv
+
+    with open(metrics_csv, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    episodes = list(dict.fromkeys(r["episode"] for r in rows))
+    by = {(r["episode"], r["stream"]): r for r in rows}
+    header = ["stream"]
+    for ep in episodes:
+        header += [f"{ep} MSE (N^2)", f"{ep} r2", f"{ep} RMSE (N)"]
+    table = []
+    for stream, label in PAPER_ROWS:
+        line = [label]
+        for ep in episodes:
+            r = by.get((ep, stream))
+            line += ([f"{float(r['mse_N2']):.3f}", f"{float(r['r2']):.3f}",
+                      f"{float(r['rmse_N']):.3f}"] if r else ["-", "-", "-"])
+        table.append(line)
+    return header, table
+
+
+def print_paper_table(metrics_csv: Path) -> None:
+    """Print the paper-style table to stdout as aligned text (it is the demo's result)."""
+    header, rows = paper_table_rows(metrics_csv)
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    lines = ["held-out test blocks (the paper's table layout):"]
+    for r in [header, *rows]:
+        lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                               for i, (c, w) in enumerate(zip(r, widths, strict=True))))
+    print("\n".join(lines), flush=True)

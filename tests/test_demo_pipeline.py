@@ -1,0 +1,64 @@
+"""`rig demo` end to end, small: every stage runs through the real components and leaves its
+artefacts (sessions, calibration, episodes, split, model, report) and the table on stdout."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import h5py
+import pytest
+
+from rig.cli._common import say
+from rig.demo import DemoConfig, paper_table_rows, run_demo
+
+
+@pytest.mark.slow
+def test_demo_runs_every_stage(tmp_path, capsys) -> None:
+    out = tmp_path / "demo"
+    cfg = DemoConfig(out_dir=out, duration_s=40.0, resolution=(320, 180), test_seconds=10.0)
+    report = run_demo(cfg, say)
+    stdout, stderr = capsys.readouterr()
+
+    for i in (1, 2):
+        for name in ("video.mov", "recording.h5", "truth.h5"):
+            assert (out / f"session{i}" / name).stat().st_size > 0
+        with h5py.File(out / f"episode{i}.h5", "r") as f:
+            assert f.attrs["schema"] == "gripforce.episode"
+    assert (out / "session1" / "contact-sheet.png").stat().st_size > 0
+    cal = json.loads((out / "cal.json").read_text())
+    assert cal["schema"] == "gripforce.calibration"
+    split = json.loads((out / "split.json").read_text())
+    assert split["schema"] == "gripforce.split" and len(split["episodes"]) == 2
+    assert (out / "model").is_dir() and any((out / "model").iterdir())
+
+    with open(report / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    streams = {(r["episode"], r["stream"]) for r in rows}
+    for ep in ("episode1", "episode2"):
+        for stream in ("spatial", "temporal_cumsum", "fused"):
+            assert (ep, stream) in streams
+    assert (report / "report.md").read_text().count("|") > 20
+
+    # the table goes to stdout (data), the stage talk to stderr
+    header, table = paper_table_rows(report / "metrics.csv")
+    assert "held-out test blocks" in stdout
+    assert all(row[0] in stdout for row in table)
+    for stage in ("1/6", "2/6", "3/6", "4/6", "5/6", "6/6", "demo done"):
+        assert stage in stderr
+
+
+def test_demo_refuses_a_used_folder(tmp_path) -> None:
+    from dataset.errors import UsageError
+
+    (tmp_path / "old.txt").write_text("keep me")
+    with pytest.raises(UsageError, match="not empty"):
+        run_demo(DemoConfig(out_dir=tmp_path, duration_s=40.0, test_seconds=10.0), say)
+    assert (tmp_path / "old.txt").read_text() == "keep me"
+
+
+def test_demo_config_refuses_too_short_sessions() -> None:
+    from dataset.errors import UsageError
+
+    with pytest.raises(UsageError, match="too short"):
+        DemoConfig(out_dir=".", duration_s=20.0)
