@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from dataset.errors import FormatError, UsageError
+from dataset.jsonutil import json_default
 
 SCHEMA = "gripforce.episode"
 SCHEMA_VERSION = 1
@@ -128,27 +129,19 @@ def write_episode(out: str | os.PathLike[str], data: EpisodeData) -> str:
         for name, arr in frames.items():
             g.create_dataset(name, data=arr, compression="gzip" if arr.size > 4096 else None)
         s = fh.create_group("sync")
-        s.attrs["json"] = json.dumps(data.sync, default=_json_default)
+        s.attrs["json"] = json.dumps(data.sync, default=json_default)
         for k, v in data.sync.items():
             if isinstance(v, (int, float, str, bool)):
                 s.attrs[k] = v
         led = fh.create_group("led")
-        led.attrs["json"] = json.dumps(data.led, default=_json_default)
+        led.attrs["json"] = json.dumps(data.led, default=json_default)
         cal = fh.create_group("calibration")
         cal.attrs["json"] = json.dumps(data.calibration) if data.calibration is not None else ""
         r = fh.create_group("raw")
         for name, arr in data.raw.items():
             r.create_dataset(name, data=np.asarray(arr), compression="gzip")
-        r.attrs["recording_attrs"] = json.dumps(data.raw_attrs, default=_json_default)
+        r.attrs["recording_attrs"] = json.dumps(data.raw_attrs, default=json_default)
     return digest
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 class Episode:

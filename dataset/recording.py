@@ -37,6 +37,7 @@ import h5py
 import numpy as np
 
 from dataset.errors import FormatError, GripforceError, UsageError
+from dataset.jsonutil import json_default
 
 SCHEMA = "gripforce.recording"
 SCHEMA_VERSION = 1
@@ -248,14 +249,6 @@ class Event:
 
 def _to_str(v: Any) -> str:
     return v.decode("utf-8") if isinstance(v, bytes) else str(v)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -680,7 +673,7 @@ class RecordingWriter:
                     ev.kind,
                     ev.t_host_ns,
                     ev.t_mcu_us,
-                    json.dumps(ev.detail, sort_keys=True, default=_json_default),
+                    json.dumps(ev.detail, sort_keys=True, default=json_default),
                 )
             m = self._events.shape[0]
             self._events.resize(m + rows.size, axis=0)
@@ -700,7 +693,7 @@ def _attr_value(value: Any) -> Any:
     if value is None:
         return ""
     if isinstance(value, Mapping | list | tuple):
-        return json.dumps(value, sort_keys=True, default=_json_default)
+        return json.dumps(value, sort_keys=True, default=json_default)
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, bool | int | float | str | np.ndarray):

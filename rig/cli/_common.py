@@ -9,6 +9,8 @@ from typing import Any
 
 from rich.console import Console
 
+from dataset.jsonutil import json_default
+
 
 @dataclass
 class _State:
@@ -33,18 +35,5 @@ def say(message: str) -> None:
 
 def print_json(obj: Any) -> None:
     """Write a JSON document to stdout (data, for scripts)."""
-    sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, default=_default) + "\n")
+    sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
     sys.stdout.flush()
-
-
-def _default(o: Any) -> Any:
-    try:
-        import numpy as np
-
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    return str(o)

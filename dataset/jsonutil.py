@@ -1,0 +1,16 @@
+"""JSON helpers shared by every format that stores metadata as JSON text."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps(..., default=json_default)``: numpy scalars and arrays as plain JSON."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
