@@ -75,6 +75,11 @@ class TrainConfig:
     # spatial lag compensation, offline only (not in the paper): frame k uses the spatial
     # features of frame k + lead (clamped at the run's end): skin colour lags force
     spatial_lead_frames: int = 18
+    # temporal -> spatial stacking (not in the paper): the spatial model also gets leaky
+    # integrals of the temporal stream's prediction (out-of-fold on training rows) with these
+    # time constants (s); the integral of the force difference carries the force itself,
+    # without the colour's lag and saturation. () disables
+    spatial_integral_tau_s: tuple[float, ...] = (0.1, 0.25, 0.5, 1.0)
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
     kalman_em_iter: int = 20
     # Kalman Q, R: "em" (the paper), "supervised" (against the labels) or "auto" (the one
@@ -96,6 +101,8 @@ class TrainConfig:
             raise UsageError(f"kalman_fit must be auto, em or supervised, got {self.kalman_fit!r}")
         if self.spatial_delta_frames < 0 or self.spatial_lead_frames < 0:
             raise UsageError("spatial_delta_frames and spatial_lead_frames must be >= 0")
+        if any(not (t > 0) for t in self.spatial_integral_tau_s):
+            raise UsageError("spatial_integral_tau_s must all be > 0 s")
         if self.kalman_em_iter < 0:
             raise UsageError(f"kalman_em_iter must be >= 0, got {self.kalman_em_iter}")
 
@@ -176,6 +183,24 @@ def _deltas(
             else:
                 lo, hi = np.maximum(i - k, s), np.minimum(i + k, e - 1)
             out[s:e] = x[hi] - x[lo]
+    return out
+
+
+def leaky_integrals(
+    d: np.ndarray, ranges: list[tuple[int, int]], fps: float, taus_s: tuple[float, ...]
+) -> np.ndarray:
+    """Leaky running sums (F, len(taus_s)) of ``d`` (F,), restarted at every run of finite
+    values inside each range: y[k] = lam * y[k-1] + d[k], lam = exp(-1 / (tau * fps))."""
+    from scipy.signal import lfilter
+
+    d = np.asarray(d, float)
+    out = np.full((d.shape[0], len(taus_s)), np.nan)
+    ok = np.isfinite(d)
+    for a, b in ranges:
+        for s, e in runs(ok, a, b):
+            for j, tau in enumerate(taus_s):
+                lam = float(np.exp(-1.0 / (tau * fps)))
+                out[s:e, j] = lfilter([1.0], [1.0, -lam], d[s:e])
     return out
 
 
@@ -295,8 +320,14 @@ class ForceModel:
             k: np.full(n, np.nan)
             for k in ("spatial_N", "temporal_dN", "fused_N", "fused_smooth_N", "fused_dN")
         }
-        out["spatial_N"] = self.spatial.predict(rows.X_s)
         out["temporal_dN"] = self.temporal.predict(rows.X_t)
+        X_s = rows.X_s
+        taus = self.config.spatial_integral_tau_s
+        if taus:
+            X_s = np.concatenate(
+                [X_s, leaky_integrals(out["temporal_dN"], ranges, ep.fps, taus)], axis=1
+            )
+        out["spatial_N"] = self.spatial.predict(X_s)
         for a, b in ranges:
             x = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b])
             xs = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b], smooth=True)
@@ -331,6 +362,7 @@ class ForceModel:
                 "spatial_delta_frames": self.config.spatial_delta_frames,
                 "kalman_fit": self.config.kalman_fit,
                 "spatial_lead_frames": self.config.spatial_lead_frames,
+                "spatial_integral_tau_s": list(self.config.spatial_integral_tau_s),
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
@@ -401,6 +433,7 @@ class ForceModel:
             spatial_delta_frames=tc.get("spatial_delta_frames", 0),
             kalman_fit=tc.get("kalman_fit", "auto"),
             spatial_lead_frames=tc.get("spatial_lead_frames", 0),
+            spatial_integral_tau_s=tuple(tc.get("spatial_integral_tau_s", ())),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )
@@ -440,31 +473,7 @@ def fit_force_model(
     """Fit the whole estimator on the training ranges of ``episodes`` (never their tests)."""
     say = on_progress or (lambda _m: None)
     limits = learn_limits(episodes, cfg)
-    Xs, Xt, ys, yt, bs, bt, where_s, where_t = [], [], [], [], [], [], [], []
-    block = 0
-    per_ep_rows = []
-    for ei, ep in enumerate(episodes):
-        rows = stream_rows(ep, ep.train, limits, cfg)
-        per_ep_rows.append(rows)
-        for a, b in ep.train:
-            idx = np.arange(a, b)
-            ms = np.isfinite(rows.y_s[a:b]) & np.isfinite(rows.X_s[a:b]).all(axis=1)
-            mt = np.isfinite(rows.y_t[a:b]) & np.isfinite(rows.X_t[a:b]).all(axis=1)
-            Xs.append(rows.X_s[a:b][ms])
-            ys.append(rows.y_s[a:b][ms])
-            Xt.append(rows.X_t[a:b][mt])
-            yt.append(rows.y_t[a:b][mt])
-            bs.append(np.full(ms.sum(), block))
-            bt.append(np.full(mt.sum(), block))
-            where_s.append((ei, idx[ms]))
-            where_t.append((ei, idx[mt]))
-            block += 1
-    Xs_, ys_, Xt_, yt_ = (np.concatenate(v) for v in (Xs, ys, Xt, yt))
-    if ys_.size < 100 or yt_.size < 100:
-        raise UsageError(
-            f"too few usable training frames ({ys_.size} spatial, {yt_.size} "
-            "temporal); record longer sessions or check the episode's valid mask"
-        )
+    per_ep_rows = [stream_rows(ep, ep.train, limits, cfg) for ep in episodes]
     common = {
         "candidates": cfg.candidates,
         "n_folds": cfg.n_folds,
@@ -472,24 +481,55 @@ def fit_force_model(
         "random_state": cfg.seed,
         "n_jobs": cfg.n_jobs,
     }
-    say(f"spatial stream: {ys_.size} frames x {Xs_.shape[1]} features")
-    sp = StreamModel(**common).fit(
-        Xs_, ys_, np.concatenate(bs), on_progress=lambda m: say(f"spatial {m}")
-    )
+
+    def gather(key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+        Xl, yl, bl, where = [], [], [], []
+        for ei, ep in enumerate(episodes):
+            rows = per_ep_rows[ei]
+            X = getattr(rows, "X_" + key)
+            y = getattr(rows, "y_" + key)
+            for a, b in ep.train:
+                m = np.isfinite(y[a:b]) & np.isfinite(X[a:b]).all(axis=1)
+                Xl.append(X[a:b][m])
+                yl.append(y[a:b][m])
+                bl.append(np.full(m.sum(), len(bl)))
+                where.append((ei, np.arange(a, b)[m]))
+        return np.concatenate(Xl), np.concatenate(yl), np.concatenate(bl), where
+
+    Xt_, yt_, bt_, where_t = gather("t")
+    if yt_.size < 100:
+        raise UsageError(
+            f"too few usable training frames ({yt_.size} temporal); record longer "
+            "sessions or check the episode's valid mask"
+        )
     say(f"temporal stream: {yt_.size} frames x {Xt_.shape[1]} features")
     tm = StreamModel(**common).fit(
-        Xt_, yt_, np.concatenate(bt), on_progress=lambda m: say(f"temporal {m}")
+        Xt_, yt_, bt_, on_progress=lambda m: say(f"temporal {m}")
     )
-    # out-of-fold predictions back on the frame axis, per training range
-    oof_s = [np.full(len(ep.raw), np.nan) for ep in episodes]
     oof_t = [np.full(len(ep.raw), np.nan) for ep in episodes]
-    pos = 0
-    for ei, idx in where_s:
-        oof_s[ei][idx] = sp.oof_[pos : pos + idx.size]
-        pos += idx.size
     pos = 0
     for ei, idx in where_t:
         oof_t[ei][idx] = tm.oof_[pos : pos + idx.size]
+        pos += idx.size
+    if cfg.spatial_integral_tau_s:
+        # stacking on the temporal stream's out-of-fold predictions (honest noise level)
+        for ei, ep in enumerate(episodes):
+            rows = per_ep_rows[ei]
+            li = leaky_integrals(oof_t[ei], ep.train, ep.fps, cfg.spatial_integral_tau_s)
+            rows.X_s = np.concatenate([rows.X_s, li], axis=1)
+    Xs_, ys_, bs_, where_s = gather("s")
+    if ys_.size < 100:
+        raise UsageError(
+            f"too few usable training frames ({ys_.size} spatial); record longer "
+            "sessions or check the episode's valid mask"
+        )
+    say(f"spatial stream: {ys_.size} frames x {Xs_.shape[1]} features")
+    sp = StreamModel(**common).fit(Xs_, ys_, bs_, on_progress=lambda m: say(f"spatial {m}"))
+    # out-of-fold spatial predictions back on the frame axis, per training range
+    oof_s = [np.full(len(ep.raw), np.nan) for ep in episodes]
+    pos = 0
+    for ei, idx in where_s:
+        oof_s[ei][idx] = sp.oof_[pos : pos + idx.size]
         pos += idx.size
     label_range = cfg.label_range_N
     if label_range is None:
