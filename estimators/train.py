@@ -65,7 +65,7 @@ class TrainConfig:
     cutoff_hz: float = 3.0
     filter_order: int = 1
     # model families searched for each stream
-    candidates: tuple[str, ...] = ("ridge", "knn", "extra_trees")
+    candidates: tuple[str, ...] = ("ridge", "knn", "extra_trees", "hist_gb")
     # time-blocked CV folds and guard rows removed around each held-out fold
     n_folds: int = 5
     cv_guard_frames: int = 60
