@@ -80,6 +80,9 @@ class TrainConfig:
     # time constants (s); the integral of the force difference carries the force itself,
     # without the colour's lag and saturation. () disables
     spatial_integral_tau_s: tuple[float, ...] = (0.1, 0.25, 0.5, 1.0)
+    # ... and the anti-causal integrals too (force now minus force later); zero_phase only
+    # (ignored with the causal filter)
+    spatial_integral_backward: bool = True
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
     kalman_em_iter: int = 20
     # Kalman Q, R: "em" (the paper), "supervised" (against the labels) or "auto" (the one
@@ -89,6 +92,11 @@ class TrainConfig:
     label_range_N: float | None = None
     seed: int = 0
     n_jobs: int = 2
+
+    @property
+    def integral_backward(self) -> bool:
+        """Anti-causal integrals in use (offline filter only)."""
+        return self.spatial_integral_backward and self.filter_mode == "zero_phase"
 
     def __post_init__(self) -> None:
         if self.spatial_lead_frames and self.filter_mode == "causal":
@@ -187,20 +195,33 @@ def _deltas(
 
 
 def leaky_integrals(
-    d: np.ndarray, ranges: list[tuple[int, int]], fps: float, taus_s: tuple[float, ...]
+    d: np.ndarray,
+    ranges: list[tuple[int, int]],
+    fps: float,
+    taus_s: tuple[float, ...],
+    *,
+    backward: bool = False,
 ) -> np.ndarray:
     """Leaky running sums (F, len(taus_s)) of ``d`` (F,), restarted at every run of finite
-    values inside each range: y[k] = lam * y[k-1] + d[k], lam = exp(-1 / (tau * fps))."""
+    values inside each range: y[k] = lam * y[k-1] + d[k], lam = exp(-1 / (tau * fps)).
+
+    ``backward`` (offline only) appends the anti-causal sums z[k] = lam * z[k+1] - d[k+1]
+    (force now minus force later), giving (F, 2 * len(taus_s)).
+    """
     from scipy.signal import lfilter
 
     d = np.asarray(d, float)
-    out = np.full((d.shape[0], len(taus_s)), np.nan)
+    nt = len(taus_s)
+    out = np.full((d.shape[0], 2 * nt if backward else nt), np.nan)
     ok = np.isfinite(d)
     for a, b in ranges:
         for s, e in runs(ok, a, b):
             for j, tau in enumerate(taus_s):
                 lam = float(np.exp(-1.0 / (tau * fps)))
                 out[s:e, j] = lfilter([1.0], [1.0, -lam], d[s:e])
+                if backward:
+                    nxt = np.concatenate([d[s + 1 : e], [0.0]])
+                    out[s:e, nt + j] = -lfilter([1.0], [1.0, -lam], nxt[::-1])[::-1]
     return out
 
 
@@ -324,9 +345,10 @@ class ForceModel:
         X_s = rows.X_s
         taus = self.config.spatial_integral_tau_s
         if taus:
-            X_s = np.concatenate(
-                [X_s, leaky_integrals(out["temporal_dN"], ranges, ep.fps, taus)], axis=1
+            li = leaky_integrals(
+                out["temporal_dN"], ranges, ep.fps, taus, backward=self.config.integral_backward
             )
+            X_s = np.concatenate([X_s, li], axis=1)
         out["spatial_N"] = self.spatial.predict(X_s)
         for a, b in ranges:
             x = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b])
@@ -363,6 +385,7 @@ class ForceModel:
                 "kalman_fit": self.config.kalman_fit,
                 "spatial_lead_frames": self.config.spatial_lead_frames,
                 "spatial_integral_tau_s": list(self.config.spatial_integral_tau_s),
+                "spatial_integral_backward": self.config.spatial_integral_backward,
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
@@ -434,6 +457,7 @@ class ForceModel:
             kalman_fit=tc.get("kalman_fit", "auto"),
             spatial_lead_frames=tc.get("spatial_lead_frames", 0),
             spatial_integral_tau_s=tuple(tc.get("spatial_integral_tau_s", ())),
+            spatial_integral_backward=tc.get("spatial_integral_backward", False),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )
@@ -515,7 +539,10 @@ def fit_force_model(
         # stacking on the temporal stream's out-of-fold predictions (honest noise level)
         for ei, ep in enumerate(episodes):
             rows = per_ep_rows[ei]
-            li = leaky_integrals(oof_t[ei], ep.train, ep.fps, cfg.spatial_integral_tau_s)
+            li = leaky_integrals(
+                oof_t[ei], ep.train, ep.fps, cfg.spatial_integral_tau_s,
+                backward=cfg.integral_backward,
+            )
             rows.X_s = np.concatenate([rows.X_s, li], axis=1)
     Xs_, ys_, bs_, where_s = gather("s")
     if ys_.size < 100:

@@ -27,3 +27,16 @@ def test_leaky_integral_matches_recursion_and_restarts_per_run() -> None:
 def test_integral_time_constants_must_be_positive() -> None:
     with pytest.raises(UsageError):
         TrainConfig(spatial_integral_tau_s=(0.5, 0.0))
+
+
+def test_backward_integral_is_force_now_minus_force_later() -> None:
+    fps = 100.0
+    f = np.sin(np.linspace(0, 6, 300)) * 5.0
+    d = np.diff(f, prepend=np.nan)  # d[k] = f[k] - f[k-1]
+    out = leaky_integrals(d, [(0, 300)], fps, (1e6,), backward=True)
+    assert out.shape == (300, 2)
+    # almost no leak: the backward sum telescopes to f[k] - f[end]
+    np.testing.assert_allclose(out[1:, 1], f[1:] - f[-1], atol=1e-3)
+    np.testing.assert_allclose(out[1:, 0], f[1:] - f[0], atol=1e-3)
+    assert TrainConfig(filter_mode="causal", spatial_lead_frames=0).integral_backward is False
+    assert TrainConfig().integral_backward is True
