@@ -79,7 +79,7 @@ class TrainConfig:
     # integrals of the temporal stream's prediction (out-of-fold on training rows) with these
     # time constants (s); the integral of the force difference carries the force itself,
     # without the colour's lag and saturation. () disables
-    spatial_integral_tau_s: tuple[float, ...] = (0.1, 0.25, 0.5, 1.0)
+    spatial_integral_tau_s: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5)
     # ... and the anti-causal integrals too (force now minus force later); zero_phase only
     # (ignored with the causal filter)
     spatial_integral_backward: bool = True
