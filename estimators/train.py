@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from dataset.errors import FormatError, UsageError
+from dataset.jsonutil import json_default
 from estimators.features import FeatureParams, RawFeatures
 from estimators.filtering import FILTER_MODES, lowpass
 from estimators.fusion import ADC_FULL_SCALE, KalmanFusion
@@ -415,7 +416,7 @@ class ForceModel:
         d.mkdir(parents=True, exist_ok=True)
         joblib.dump({"spatial": self.spatial, "temporal": self.temporal}, d / "estimators.joblib")
         (d / "manifest.json").write_text(
-            json.dumps(self.manifest(), indent=2, sort_keys=True, default=_json_default) + "\n"
+            json.dumps(self.manifest(), indent=2, sort_keys=True, default=json_default) + "\n"
         )
         return d
 
@@ -478,14 +479,6 @@ class ForceModel:
             if key in man
         }
         return cls(cfg, lim, est["spatial"], est["temporal"], fusion, info)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def fit_force_model(

@@ -48,7 +48,7 @@ def register(app: typer.Typer) -> None:
         flow: str = typer.Option("dis", "--flow", help="Optical flow: dis or farneback."),
         em_iter: int = typer.Option(20, "--em-iter", help="EM iterations for Kalman Q and R."),
         models: str = typer.Option(
-            "ridge,knn,extra_trees",
+            "ridge,knn,extra_trees,hist_gb",
             "--models",
             help="Comma-separated model families searched per stream.",
         ),
