@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from dataset.errors import CalibrationError, FormatError, UsageError
+from dataset.jsonutil import write_new_text
 
 SCHEMA = "gripforce.calibration"
 SCHEMA_VERSION = 1
@@ -1007,14 +1008,8 @@ class Calibration:
 
     def save(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
         """Write the JSON file; refuses to replace an existing file unless ``overwrite``."""
-        p = Path(path)
-        text = self.to_json() + "\n"
-        try:
-            with open(p, "w" if overwrite else "x", encoding="utf-8") as fh:
-                fh.write(text)
-        except FileExistsError as exc:
-            raise UsageError(f"{p} already exists; choose another name or pass --force") from exc
-        return p
+        return write_new_text(path, self.to_json() + "\n", overwrite=overwrite,
+                              hint="choose another name or pass --force")
 
     @classmethod
     def from_dict(cls, d: Any, *, where: str = "calibration") -> Calibration:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from dataset.errors import FormatError, UsageError
+from dataset.jsonutil import write_new_text
 
 SCHEMA = "gripforce.split"
 SCHEMA_VERSION = 1
@@ -116,12 +117,7 @@ class Split:
     def save(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
         p = Path(path)
         text = json.dumps(self.to_dict(p.resolve().parent), indent=2) + "\n"
-        try:
-            with open(p, "w" if overwrite else "x", encoding="utf-8") as fh:
-                fh.write(text)
-        except FileExistsError as exc:
-            raise UsageError(f"{p} already exists; choose another name or delete it") from exc
-        return p
+        return write_new_text(p, text, overwrite=overwrite, hint="choose another name or delete it")
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], verify: bool = True) -> Split:
