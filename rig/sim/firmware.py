@@ -198,16 +198,10 @@ class VirtualFirmware:
         # stream state
         self._streaming = False
         self._stream_index = -1
-        self._k = 0
-        self._seq = 0
         self._t0_mcu_us = 0.0
         self._period_us = 0.0
         self._led_off_mcu_us = 0.0
-        self._stream_sent = 0
-        self._stream_dropped = 0
-        self._drop_report = 0
-        self._overflow_flag = False
-        self._last_overflow_report_s = -1.0
+        self._reset_stream_counters()
         # output
         self._out: deque[tuple[bytes, bool]] = deque()
         self._out_head = b""
@@ -590,6 +584,10 @@ class VirtualFirmware:
         # the timer starts with the command; its first interrupt comes one period later
         self._t0_mcu_us = float(self.mcu_time_us(now)) + self._period_us
         self._led_off_mcu_us = self._t0_mcu_us + led_ms * 1000.0
+        self._reset_stream_counters()
+
+    def _reset_stream_counters(self) -> None:
+        """Per-stream counters, zero at boot and at every `start`."""
         self._k = 0
         self._seq = 0
         self._stream_sent = 0
