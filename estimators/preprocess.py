@@ -119,6 +119,8 @@ class FrameGeometry:
     angle_rad: float
     skin: np.ndarray | None
     work_scale: float
+    # radius of marker 1 in full-frame px (NaN when no marker was found)
+    marker_radius_px: float = float("nan")
 
     @property
     def c_px(self) -> np.ndarray:
@@ -135,9 +137,13 @@ class FrameGeometry:
         return similarity_to_norm(np.asarray(xy, float), self.m1_px, self.m2_px)
 
 
-def _failed(reason: str, work_scale: float = 1.0) -> FrameGeometry:
+def _failed(reason: str, work_scale: float = 1.0, marker: Marker | None = None) -> FrameGeometry:
+    """A failed frame; ``marker`` keeps marker 1 when it was found (the colour map needs only
+    it), the transform stays NaN."""
     nan2 = np.full(2, np.nan)
-    return FrameGeometry(False, reason, nan2, nan2, float("nan"), float("nan"), None, work_scale)
+    m1 = nan2 if marker is None else marker.center_px
+    r = float("nan") if marker is None else float(marker.radius_px)
+    return FrameGeometry(False, reason, m1, nan2, float("nan"), float("nan"), None, work_scale, r)
 
 
 def similarity_to_norm(xy: np.ndarray, m1: np.ndarray, m2: np.ndarray) -> np.ndarray:
@@ -418,7 +424,7 @@ class Preprocessor:
             m = base
         hand = self._hand(m, m1_c, r_w)
         if hand is None:
-            return _failed("no hand skin near the marker", ws)
+            return _failed("no hand skin near the marker", ws, marker)
         skin_c, c2_c = hand
         skin = np.zeros((hh, ww), np.uint8)
         skin[y0:y1, x0:x1] = skin_c
@@ -427,9 +433,10 @@ class Preprocessor:
         d = m2 - marker.center_px
         scale = 0.5 * float(np.hypot(*d))
         if scale < p.min_scale_px:
-            return _failed("markers 1 and 2 too close", ws)
+            return _failed("markers 1 and 2 too close", ws, marker)
         return FrameGeometry(
-            True, "", marker.center_px, m2, scale, float(np.arctan2(d[1], d[0])), skin, ws
+            True, "", marker.center_px, m2, scale, float(np.arctan2(d[1], d[0])), skin, ws,
+            float(marker.radius_px),
         )
 
 
