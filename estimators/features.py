@@ -8,7 +8,7 @@ training rows only and applied by ``spatial_features`` / ``temporal_features``.
 
 ``extract_episode(episode, params)`` streams the episode's video (decoded in a thread, bounded
 queue) through the featurizer and writes rows to the cache in blocks: memory stays constant
-whatever the video length (the frames are never held; only the fine rows, ~5 kB per frame,
+whatever the video length (the frames are never held; only the fine rows, ~15 kB per frame,
 sit in the cache file until they are read back).
 
 Cache: one HDF5 file *next to the episode*, ``<episode stem>.features-<key>.h5``, schema
@@ -33,11 +33,12 @@ from typing import Any
 import numpy as np
 
 from dataset.errors import FormatError, UsageError
+from estimators.colourmap import ColourMapExtractor, ColourMapParams
 from estimators.preprocess import Preprocessor, PreprocessParams
 from estimators.spatial import N_FINE_TOTAL, SpatialParams, spatial_fine
 from estimators.temporal import TemporalFineExtractor, TemporalParams
 
-FEATURE_CODE_VERSION = 1
+FEATURE_CODE_VERSION = 2
 CACHE_SCHEMA = "gripforce.features"
 CACHE_SCHEMA_VERSION = 1
 _BLOCK = 256
@@ -66,6 +67,7 @@ class FeatureParams:
     preprocess: PreprocessParams = field(default_factory=PreprocessParams)
     spatial: SpatialParams = field(default_factory=SpatialParams)
     temporal: TemporalParams = field(default_factory=TemporalParams)
+    colour: ColourMapParams = field(default_factory=ColourMapParams)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -73,6 +75,7 @@ class FeatureParams:
             "preprocess": self.preprocess.to_dict(),
             "spatial": self.spatial.to_dict(),
             "temporal": self.temporal.to_dict(),
+            "colour": self.colour.to_dict(),
         }
 
     @classmethod
@@ -88,6 +91,8 @@ class FeatureParams:
             preprocess=conv(PreprocessParams, d.get("preprocess", {})),
             spatial=conv(SpatialParams, d.get("spatial", {})),
             temporal=conv(TemporalParams, d.get("temporal", {})),
+            # a model from before the colour map had none
+            colour=conv(ColourMapParams, d.get("colour", {"enabled": False})),
         )
 
     def key(self) -> str:
@@ -103,7 +108,9 @@ class RawFeatures:
     ``spatial_fine`` (F, 692) H/S/V value counts; ``temporal_fine`` (F, n_fine) fine flow
     histograms; ``ok_spatial`` / ``ok_temporal`` (F,) bool (False: failed, the rows are zero);
     ``geometry`` (F, 6) float: m1 x, m1 y, m2 x, m2 y (px), scale (px), angle (rad), NaN
-    where preprocessing failed; ``reason`` (F,) uint8 failure code (see ``REASONS``).
+    where preprocessing failed; ``reason`` (F,) uint8 failure code (see ``REASONS``);
+    ``colour_map`` (F, n_raw) float32 cell means (NaN rows: no marker), or None when the
+    colour map is off (see colourmap.py).
     """
 
     spatial_fine: np.ndarray
@@ -112,6 +119,7 @@ class RawFeatures:
     ok_temporal: np.ndarray
     geometry: np.ndarray
     reason: np.ndarray
+    colour_map: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.ok_spatial.shape[0])
@@ -125,10 +133,11 @@ class FrameFeaturizer:
         self.pre = Preprocessor(params.preprocess)
         self.tex = TemporalFineExtractor(params.temporal)
         self.n_fine_t = params.temporal.n_fine
+        self.cmap = ColourMapExtractor(params.colour) if params.colour.enabled else None
 
     def push(
         self, frame_bgr: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, bool, bool, np.ndarray, int]:
+    ) -> tuple[np.ndarray, np.ndarray, bool, bool, np.ndarray, int, np.ndarray | None]:
         g = self.pre.process(frame_bgr)
         geom = np.full(6, np.nan)
         sp = np.zeros(N_FINE_TOTAL, np.int64)
@@ -141,7 +150,12 @@ class FrameFeaturizer:
         ok_t = tf is not None and bool(tf.sum() > 0)
         if tf is None:
             tf = np.zeros(self.n_fine_t, np.int64)
-        return sp, tf, ok_s, ok_t, geom, (0 if g.ok else _reason_code(g.reason))
+        cm = None
+        if self.cmap is not None:
+            cm = self.cmap.push(frame_bgr, g.m1_px, g.marker_radius_px)
+            if cm is None:
+                cm = np.full(self.params.colour.n_raw, np.nan, np.float32)
+        return sp, tf, ok_s, ok_t, geom, (0 if g.ok else _reason_code(g.reason)), cm
 
 
 def threaded(frames: Iterable[np.ndarray], maxsize: int = 8) -> Iterator[np.ndarray]:
@@ -187,12 +201,13 @@ def threaded(frames: Iterable[np.ndarray], maxsize: int = 8) -> Iterator[np.ndar
 class _Sink:
     """Collect rows in blocks, in memory or into an HDF5 file (constant memory)."""
 
-    def __init__(self, n_fine_t: int, h5: Any | None) -> None:
+    def __init__(self, n_fine_t: int, h5: Any | None, n_colour: int = 0) -> None:
         self.h5 = h5
         self.n_fine_t = n_fine_t
+        self.n_colour = n_colour
         self.rows: list[tuple] = []
         self.parts: dict[str, list[np.ndarray]] = {
-            k: [] for k in ("sf", "tf", "oks", "okt", "geom", "reason")
+            k: [] for k in ("sf", "tf", "oks", "okt", "geom", "reason", "cm")
         }
         self.n = 0
         if h5 is not None:
@@ -207,6 +222,10 @@ class _Sink:
             h5.create_dataset("ok_temporal", (0,), bool, maxshape=(None,), chunks=True)
             h5.create_dataset("geometry", (0, 6), np.float64, maxshape=(None, 6), chunks=True)
             h5.create_dataset("reason", (0,), np.uint8, maxshape=(None,), chunks=True)
+            if n_colour:
+                h5.create_dataset(
+                    "colour_map", (0, n_colour), np.float32, maxshape=(None, n_colour), **opts
+                )
 
     def add(self, row: tuple) -> None:
         self.rows.append(row)
@@ -222,19 +241,27 @@ class _Sink:
         okt = np.array([r[3] for r in self.rows], bool)
         geom = np.array([r[4] for r in self.rows], np.float64)
         reason = np.array([r[5] for r in self.rows], np.uint8)
+        cm = (
+            np.array([r[6] for r in self.rows], np.float32)
+            if self.n_colour
+            else np.zeros((len(self.rows), 0), np.float32)
+        )
         k = len(self.rows)
         if self.h5 is None:
-            for name, arr in zip(self.parts, (sf, tf, oks, okt, geom, reason), strict=True):
+            for name, arr in zip(self.parts, (sf, tf, oks, okt, geom, reason, cm), strict=True):
                 self.parts[name].append(arr)
         else:
-            for name, arr in (
+            named = [
                 ("spatial_fine", sf),
                 ("temporal_fine", tf),
                 ("ok_spatial", oks),
                 ("ok_temporal", okt),
                 ("geometry", geom),
                 ("reason", reason),
-            ):
+            ]
+            if self.n_colour:
+                named.append(("colour_map", cm))
+            for name, arr in named:
                 ds = self.h5[name]
                 ds.resize(self.n + k, axis=0)
                 ds[self.n : self.n + k] = arr
@@ -254,8 +281,12 @@ class _Sink:
                 np.zeros(0, bool),
                 np.zeros((0, 6)),
                 np.zeros(0, np.uint8),
+                np.zeros((0, self.n_colour), np.float32) if self.n_colour else None,
             )
-        return RawFeatures(cat["sf"], cat["tf"], cat["oks"], cat["okt"], cat["geom"], cat["reason"])
+        return RawFeatures(
+            cat["sf"], cat["tf"], cat["oks"], cat["okt"], cat["geom"], cat["reason"],
+            cat["cm"] if self.n_colour else None,
+        )
 
 
 def _read(h5: Any) -> RawFeatures:
@@ -266,6 +297,7 @@ def _read(h5: Any) -> RawFeatures:
         np.asarray(h5["ok_temporal"][()]),
         np.asarray(h5["geometry"][()]),
         np.asarray(h5["reason"][()]),
+        np.asarray(h5["colour_map"][()]) if "colour_map" in h5 else None,
     )
 
 
@@ -284,7 +316,7 @@ def extract_frames(
     the end; otherwise they are kept in memory (small clips, tests).
     """
     fz = FrameFeaturizer(params)
-    sink = _Sink(params.temporal.n_fine, h5)
+    sink = _Sink(params.temporal.n_fine, h5, params.colour.n_raw if params.colour.enabled else 0)
     it = threaded(frames) if decode_thread else iter(frames)
     for i, frame in enumerate(it):
         sink.add(fz.push(frame))

@@ -36,9 +36,32 @@ from sklearn.utils.validation import check_is_fitted
 from dataset.errors import UsageError
 
 
+class PLS1(RegressorMixin, BaseEstimator):
+    """Partial least squares with one target, predicting (n,) (for thousands of correlated
+    features, e.g. the colour map's cells: a few latent directions, fitted in one pass)."""
+
+    def __init__(self, n_components: int = 8) -> None:
+        self.n_components = n_components
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> PLS1:
+        from sklearn.cross_decomposition import PLSRegression
+
+        k = int(min(self.n_components, X.shape[1], max(1, X.shape[0] - 1)))
+        self.pls_ = PLSRegression(n_components=k, scale=False).fit(X, y)
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        check_is_fitted(self, "pls_")
+        return np.asarray(self.pls_.predict(X), float).reshape(-1)
+
+
 def candidate_models(random_state: int = 0, n_jobs: int = 2) -> dict[str, BaseEstimator]:
-    """The model families searched by default (name -> unfitted estimator)."""
+    """The model families searched (name -> unfitted estimator); ``pls8`` / ``pls16`` are
+    meant for very wide inputs (the colour map)."""
     return {
+        "pls8": make_pipeline(StandardScaler(), PLS1(8)),
+        "pls16": make_pipeline(StandardScaler(), PLS1(16)),
         "ridge": make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 4, 15))),
         "knn": make_pipeline(
             StandardScaler(), KNeighborsRegressor(n_neighbors=15, weights="distance")

@@ -39,6 +39,7 @@ import numpy as np
 
 from dataset.errors import FormatError, UsageError
 from dataset.jsonutil import json_default
+from estimators.colourmap import colour_features
 from estimators.features import FeatureParams, RawFeatures
 from estimators.filtering import FILTER_MODES, lowpass
 from estimators.fusion import ADC_FULL_SCALE, KalmanFusion
@@ -84,6 +85,13 @@ class TrainConfig:
     # ... and the anti-causal integrals too (force now minus force later); zero_phase only
     # (ignored with the causal filter)
     spatial_integral_backward: bool = True
+    # fingertip colour map (not in the paper; estimators/colourmap.py): a linear model on the
+    # tool-frame grid of cell colours and their changes over spatial_delta_frames; its
+    # prediction (out-of-fold on training rows) is one more spatial feature. Used when the
+    # features hold a colour map; False: ignored
+    colour_map: bool = True
+    # model families searched for the colour map (thousands of correlated inputs: PLS)
+    colour_candidates: tuple[str, ...] = ("pls8", "pls16")
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
     kalman_em_iter: int = 20
     # Kalman Q, R: "em" (the paper), "supervised" (against the labels) or "auto" (the one
@@ -260,6 +268,11 @@ class StreamRows:
     X_t: np.ndarray  # (F, 100)
     y_s: np.ndarray  # (F,) force, NaN where not usable
     y_t: np.ndarray  # (F,) filtered force difference, NaN where not usable
+    X_c: np.ndarray | None = None  # (F, colour map features) or None (no colour map)
+
+    @property
+    def y_c(self) -> np.ndarray:
+        return self.y_s  # the colour map's label is the force, like the spatial stream's
 
 
 def stream_rows(
@@ -288,6 +301,15 @@ def stream_rows(
     if cfg.spatial_delta_frames > 0:
         Xs = np.concatenate([Xs, _deltas(Xs, ok_s, ranges, cfg)], axis=1)
     Xt = _filtered(Xt, sel & ep.raw.ok_temporal & np.isfinite(Xt).all(axis=1), ranges, ep.fps, cfg)
+    Xc = None
+    if cfg.colour_map and ep.raw.colour_map is not None:
+        Xc = np.full((n, ep.raw.colour_map.shape[1]), np.nan)
+        if sel.any():
+            Xc[sel] = colour_features(ep.raw.colour_map[sel])
+        ok_c = sel & np.isfinite(Xc).all(axis=1)
+        Xc = _filtered(Xc, ok_c, ranges, ep.fps, cfg)
+        if cfg.spatial_delta_frames > 0:
+            Xc = np.concatenate([Xc, _deltas(Xc, ok_c, ranges, cfg)], axis=1)
     ys = np.full(n, np.nan)
     yt = np.full(n, np.nan)
     if labels:
@@ -296,7 +318,7 @@ def stream_rows(
         d = np.asarray(ep.dforce_raw_N, float)
         yt = _filtered(d, sel & np.isfinite(d), ranges, ep.fps, cfg)
         yt[~use] = np.nan
-    return StreamRows(Xs, Xt, ys, yt)
+    return StreamRows(Xs, Xt, ys, yt, Xc)
 
 
 def training_hash(episodes: list[EpisodeData]) -> str:
@@ -319,6 +341,7 @@ class ForceModel:
         temporal: StreamModel,
         fusion: KalmanFusion,
         info: dict[str, Any],
+        colour: StreamModel | None = None,
     ) -> None:
         self.config = config
         self.limits = limits
@@ -326,6 +349,7 @@ class ForceModel:
         self.temporal = temporal
         self.fusion = fusion
         self.info = info
+        self.colour = colour
 
     # -- prediction ------------------------------------------------------------------------
     def predict_episode(
@@ -334,13 +358,21 @@ class ForceModel:
         """Per-frame predictions (F,) over ``ranges`` (NaN elsewhere).
 
         Keys: ``spatial_N``, ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman filter),
-        ``fused_smooth_N`` (RTS), ``fused_dN``; each range is filtered independently.
+        ``fused_smooth_N`` (RTS), ``fused_dN``, ``colour_N`` (the colour-map model alone, NaN
+        without one); each range is filtered independently.
         """
+        if self.colour is not None and ep.raw.colour_map is None:
+            raise UsageError(
+                f"{ep.name}: this model uses the fingertip colour map but the features have "
+                "none; extract them with the model's feature parameters"
+            )
         rows = stream_rows(ep, ranges, self.limits, self.config, labels=False)
         n = len(ep.raw)
         out = {
             k: np.full(n, np.nan)
-            for k in ("spatial_N", "temporal_dN", "fused_N", "fused_smooth_N", "fused_dN")
+            for k in (
+                "spatial_N", "temporal_dN", "fused_N", "fused_smooth_N", "fused_dN", "colour_N"
+            )
         }
         out["temporal_dN"] = self.temporal.predict(rows.X_t)
         X_s = rows.X_s
@@ -350,6 +382,9 @@ class ForceModel:
                 out["temporal_dN"], ranges, ep.fps, taus, backward=self.config.integral_backward
             )
             X_s = np.concatenate([X_s, li], axis=1)
+        if self.colour is not None:
+            out["colour_N"] = self.colour.predict(rows.X_c)
+            X_s = np.concatenate([X_s, out["colour_N"][:, None]], axis=1)
         out["spatial_N"] = self.spatial.predict(X_s)
         for a, b in ranges:
             x = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b])
@@ -387,11 +422,17 @@ class ForceModel:
                 "spatial_lead_frames": self.config.spatial_lead_frames,
                 "spatial_integral_tau_s": list(self.config.spatial_integral_tau_s),
                 "spatial_integral_backward": self.config.spatial_integral_backward,
+                "colour_map": self.colour is not None,
+                "colour_candidates": list(self.config.colour_candidates),
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
             "limits": self.limits.to_dict(),
-            "models": {"spatial": self.spatial.summary(), "temporal": self.temporal.summary()},
+            "models": {
+                "spatial": self.spatial.summary(),
+                "temporal": self.temporal.summary(),
+                **({"colour": self.colour.summary()} if self.colour is not None else {}),
+            },
             "kalman": self.fusion.to_dict(),
             "versions": {
                 "python": platform.python_version(),
@@ -414,7 +455,10 @@ class ForceModel:
                 "choose another -o or remove it"
             )
         d.mkdir(parents=True, exist_ok=True)
-        joblib.dump({"spatial": self.spatial, "temporal": self.temporal}, d / "estimators.joblib")
+        joblib.dump(
+            {"spatial": self.spatial, "temporal": self.temporal, "colour": self.colour},
+            d / "estimators.joblib",
+        )
         (d / "manifest.json").write_text(
             json.dumps(self.manifest(), indent=2, sort_keys=True, default=json_default) + "\n"
         )
@@ -459,6 +503,8 @@ class ForceModel:
             spatial_lead_frames=tc.get("spatial_lead_frames", 0),
             spatial_integral_tau_s=tuple(tc.get("spatial_integral_tau_s", ())),
             spatial_integral_backward=tc.get("spatial_integral_backward", False),
+            colour_map=bool(tc.get("colour_map", False)),
+            colour_candidates=tuple(tc.get("colour_candidates", ("pls8", "pls16"))),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )
@@ -478,7 +524,7 @@ class ForceModel:
             for key in ("training_data_sha256", "training", "label_units")
             if key in man
         }
-        return cls(cfg, lim, est["spatial"], est["temporal"], fusion, info)
+        return cls(cfg, lim, est["spatial"], est["temporal"], fusion, info, est.get("colour"))
 
 
 def fit_force_model(
@@ -504,6 +550,8 @@ def fit_force_model(
         for ei, ep in enumerate(episodes):
             rows = per_ep_rows[ei]
             X = getattr(rows, "X_" + key)
+            if X is None:
+                continue
             y = getattr(rows, "y_" + key)
             for a, b in ep.train:
                 m = np.isfinite(y[a:b]) & np.isfinite(X[a:b]).all(axis=1)
@@ -537,6 +585,21 @@ def fit_force_model(
                 backward=cfg.integral_backward,
             )
             rows.X_s = np.concatenate([rows.X_s, li], axis=1)
+    cm = None
+    if cfg.colour_map and all(r.X_c is not None for r in per_ep_rows):
+        Xc_, yc_, bc_, where_c = gather("c")
+        say(f"colour map: {yc_.size} frames x {Xc_.shape[1]} features")
+        cm = StreamModel(**{**common, "candidates": cfg.colour_candidates}).fit(
+            Xc_, yc_, bc_, on_progress=lambda m: say(f"colour map {m}")
+        )
+        # stacking on the colour model's out-of-fold predictions (honest noise level)
+        pos = 0
+        oof_c = [np.full(len(ep.raw), np.nan) for ep in episodes]
+        for ei, idx in where_c:
+            oof_c[ei][idx] = cm.oof_[pos : pos + idx.size]
+            pos += idx.size
+        for ei, rows in enumerate(per_ep_rows):
+            rows.X_s = np.concatenate([rows.X_s, oof_c[ei][:, None]], axis=1)
     Xs_, ys_, bs_, where_s = gather("s")
     if ys_.size < 100:
         raise UsageError(
@@ -585,7 +648,7 @@ def fit_force_model(
         },
         "label_units": episodes[0].label_units,
     }
-    return ForceModel(cfg, limits, sp, tm, fusion, info)
+    return ForceModel(cfg, limits, sp, tm, fusion, info, cm)
 
 
 # ------------------------------------------------------------------------------------------

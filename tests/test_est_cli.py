@@ -54,7 +54,8 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     assert rc == 0, capsys.readouterr().err
     man = json.loads((model / "manifest.json").read_text())
     assert man["schema"] == "gripforce.model"
-    assert set(man["models"]) == {"spatial", "temporal"}
+    assert set(man["models"]) == {"spatial", "temporal", "colour"}
+    assert man["train_config"]["colour_map"] is True
     assert len(man["limits"]["spatial"]) == 3 and len(man["limits"]["temporal"]) == 2
     assert np.array(man["kalman"]["Q"]).shape == (2, 2)
     assert len(man["training_data_sha256"]) == 64

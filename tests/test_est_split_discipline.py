@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimators.colourmap import ColourMapParams
 from estimators.features import FeatureParams, RawFeatures
 from estimators.spatial import N_FINE_TOTAL
 from estimators.temporal import TemporalParams
@@ -33,7 +34,12 @@ def _episode(seed: int, n: int = 1400) -> EpisodeData:
     ok = np.ones(n, bool)
     ok_t = ok.copy()
     ok_t[0] = False
-    raw = RawFeatures(sf, tf.reshape(n, -1), ok, ok_t, np.zeros((n, 6)), np.zeros(n, np.uint8))
+    # colour map: a few cells redden with force, the rest is noise (mean B, G, R, 8-bit)
+    n_cells = ColourMapParams().n_raw // 3
+    cm = rng.normal(120, 3, (n, n_cells, 3))
+    cm[:, :40, 2] += 6 * force[:, None]
+    raw = RawFeatures(sf, tf.reshape(n, -1), ok, ok_t, np.zeros((n, 6)), np.zeros(n, np.uint8),
+                      cm.reshape(n, -1).astype(np.float32))
     return EpisodeData(
         name=f"ep{seed}", fps=59.94, raw=raw, force_mean_N=force, dforce_raw_N=d,
         usable=np.ones(n, bool), train=[(0, 700), (1060, n)], test=[(760, 1000)],
@@ -47,8 +53,10 @@ def _poison(ep: EpisodeData, rng: np.random.Generator) -> EpisodeData:
     tf = ep.raw.temporal_fine.copy()
     sf[a:b] = rng.integers(0, 1000, sf[a:b].shape)
     tf[a:b] = rng.integers(0, 1000, tf[a:b].shape)
+    cm = ep.raw.colour_map.copy()
+    cm[a:b] = rng.uniform(0, 255, cm[a:b].shape)
     raw = RawFeatures(sf, tf, ep.raw.ok_spatial, ep.raw.ok_temporal, ep.raw.geometry,
-                      ep.raw.reason)
+                      ep.raw.reason, cm)
     f = ep.force_mean_N.copy()
     d = ep.dforce_raw_N.copy()
     f[a:b] = 1e6
@@ -72,6 +80,8 @@ def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
     assert np.array_equal(clean.fusion.Q_, dirty.fusion.Q_)
     assert np.array_equal(clean.fusion.R_, dirty.fusion.R_)
     assert clean.spatial.weights_ == dirty.spatial.weights_
+    assert clean.colour is not None and dirty.colour is not None
+    assert np.array_equal(clean.colour.oof_, dirty.colour.oof_)
     # same predictions on the same (clean) inputs, train and test ranges alike
     for ep in eps:
         rngs = ep.train + ep.test
@@ -90,3 +100,4 @@ def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
     e2.force_mean_N[100:200] += 5.0
     moved = fit_force_model([e2, eps[1]], cfg)
     assert not np.array_equal(moved.spatial.oof_, clean.spatial.oof_)
+    assert not np.array_equal(moved.colour.oof_, clean.colour.oof_)

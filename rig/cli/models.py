@@ -67,6 +67,12 @@ def register(app: typer.Typer) -> None:
         kalman_fit: str = typer.Option(
             "auto", "--kalman-fit", help="Kalman Q, R: em (the paper), supervised, or auto."
         ),
+        colour_map: bool = typer.Option(
+            True,
+            "--colour-map/--no-colour-map",
+            help="Stack a PLS model of the fingertip colour map (tool-frame grid of cell "
+            "colours) into the spatial stream (not in the paper).",
+        ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
         json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
     ) -> None:
@@ -88,6 +94,7 @@ def register(app: typer.Typer) -> None:
                 spatial_delta_frames=spatial_delta,
                 spatial_lead_frames=0 if filter_mode == "causal" else spatial_lead,
                 kalman_fit=kalman_fit,
+                colour_map=colour_map,
             )
         except UsageError as exc:
             raise UsageError(f"bad option: {exc}") from exc
@@ -101,7 +108,9 @@ def register(app: typer.Typer) -> None:
                 cache=not no_cache,
             )
         man = model.manifest()
-        for s in ("spatial", "temporal"):
+        for s in ("colour", "spatial", "temporal"):
+            if s not in man["models"]:
+                continue
             m = man["models"][s]
             _common.say(
                 f"{s}: chose {m['chosen']} (weights {m['ensemble_weights']}), "
