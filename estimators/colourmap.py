@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from dataset.errors import UsageError
+from estimators.preprocess import Pyramid
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -96,9 +97,17 @@ class ColourMapExtractor:
             return px
         return self._px_per_mm
 
+    def box_px(self, center_px: np.ndarray, radius_px: float) -> tuple[float, float, float, float]:
+        """Full-frame bounding box of the grid (for a shared ``Pyramid``)."""
+        ppm = self._px_per_mm or float(radius_px) * 2 / self.params.marker_diameter_mm
+        r = float(np.hypot(*self.params.half_size_mm)) * ppm
+        return (center_px[0] - r, center_px[1] - r, center_px[0] + r, center_px[1] + r)
+
     def push(self, frame_bgr: np.ndarray, center_px: np.ndarray | None,
-             radius_px: float) -> np.ndarray | None:
-        """Mean B, G, R of every cell (row-major, channels last), or None without a marker."""
+             radius_px: float, pyramid: Pyramid | None = None) -> np.ndarray | None:
+        """Mean B, G, R of every cell (row-major, channels last), or None without a marker.
+
+        ``pyramid``: a ``Pyramid`` of this frame covering the grid (optional, faster)."""
         if center_px is None or not np.all(np.isfinite(center_px)) or not radius_px > 0:
             return None
         p = self.params
@@ -118,11 +127,21 @@ class ColourMapExtractor:
         A[0, 2] = center_px[0] + c * ox - s * oy
         A[1, 2] = center_px[1] + s * ox + c * oy
         src = frame_bgr
-        # pre-reduce so bilinear sampling does not alias (each pyrDown halves the step)
-        while step >= 2.0 and min(src.shape[:2]) >= 16:
-            src = cv2.pyrDown(src)
-            A *= 0.5  # pyrDown: output pixel i is centred on input pixel 2i
-            step /= 2
+        x0, y0, x1, y1 = self.box_px(center_px, radius_px)
+        if pyramid is not None and pyramid.covers(x0, y0, x1, y1):
+            A[:, 2] -= (pyramid.x0, pyramid.y0)
+            k = 0
+            while step >= 2.0 and min(pyramid.level(k).shape[:2]) >= 16:
+                k += 1
+                step /= 2
+            A *= 0.5**k  # pyrDown: output pixel i is centred on input pixel 2i
+            src = pyramid.level(k)
+        else:
+            # pre-reduce so bilinear sampling does not alias (each pyrDown halves the step)
+            while step >= 2.0 and min(src.shape[:2]) >= 16:
+                src = cv2.pyrDown(src)
+                A *= 0.5
+                step /= 2
         fine = cv2.warpAffine(
             src, A, (out_w, out_h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REPLICATE,

@@ -34,8 +34,15 @@ import numpy as np
 
 from dataset.errors import FormatError, UsageError
 from estimators.colourmap import ColourMapExtractor, ColourMapParams
-from estimators.preprocess import Preprocessor, PreprocessParams
-from estimators.spatial import N_FINE_TOTAL, SpatialParams, spatial_fine
+from estimators.preprocess import (
+    FrameGeometry,
+    Preprocessor,
+    PreprocessParams,
+    Pyramid,
+    norm_box,
+    pyramid_for,
+)
+from estimators.spatial import N_FINE_TOTAL, SpatialParams, roi_ranges, spatial_fine
 from estimators.temporal import TemporalFineExtractor, TemporalParams
 
 FEATURE_CODE_VERSION = 2
@@ -135,24 +142,40 @@ class FrameFeaturizer:
         self.n_fine_t = params.temporal.n_fine
         self.cmap = ColourMapExtractor(params.colour) if params.colour.enabled else None
 
+    def _pyramid(self, frame_bgr: np.ndarray, g: FrameGeometry) -> Pyramid | None:
+        """One shared pyramid over every region this frame is resampled from."""
+        tp = self.params.temporal
+        boxes = []
+        if g.ok:
+            boxes.append(norm_box(g, tp.u_range, tp.v_range))
+            prev = self.tex.prev_geometry
+            if prev is not None:
+                boxes.append(norm_box(prev, tp.u_range, tp.v_range))
+            sp = self.params.spatial
+            boxes.append(norm_box(g, *roi_ranges(sp)))
+        if self.cmap is not None and np.all(np.isfinite(g.m1_px)):
+            boxes.append(self.cmap.box_px(g.m1_px, g.marker_radius_px))
+        return pyramid_for(frame_bgr, boxes, pad_px=32.0) if boxes else None
+
     def push(
         self, frame_bgr: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, bool, bool, np.ndarray, int, np.ndarray | None]:
         g = self.pre.process(frame_bgr)
+        pyr = self._pyramid(frame_bgr, g)
         geom = np.full(6, np.nan)
         sp = np.zeros(N_FINE_TOTAL, np.int64)
         ok_s = False
         if g.ok:
             geom[:] = (*g.m1_px, *g.m2_px, g.scale_px, g.angle_rad)
-            sp = spatial_fine(frame_bgr, g, self.params.spatial)
+            sp = spatial_fine(frame_bgr, g, self.params.spatial, pyr)
             ok_s = bool(sp[:180].sum() > 0)
-        tf = self.tex.push(frame_bgr, g)
+        tf = self.tex.push(frame_bgr, g, pyr)
         ok_t = tf is not None and bool(tf.sum() > 0)
         if tf is None:
             tf = np.zeros(self.n_fine_t, np.int64)
         cm = None
         if self.cmap is not None:
-            cm = self.cmap.push(frame_bgr, g.m1_px, g.marker_radius_px)
+            cm = self.cmap.push(frame_bgr, g.m1_px, g.marker_radius_px, pyr)
             if cm is None:
                 cm = np.full(self.params.colour.n_raw, np.nan, np.float32)
         return sp, tf, ok_s, ok_t, geom, (0 if g.ok else _reason_code(g.reason)), cm

@@ -335,12 +335,19 @@ class SkinModel:
         self.cov = (1 - a) * self.cov + a * cov + a * (1 - a) * np.outer(d, d)
 
     def mask(self, ycrcb: np.ndarray, maha: float) -> np.ndarray:
-        """uint8 0/1 mask of pixels within ``maha`` Mahalanobis distance of the model."""
+        """uint8 0/1 mask of pixels within ``maha`` Mahalanobis distance of the model.
+
+        Evaluated once per call on the 256 x 256 (Cr, Cb) plane and looked up per pixel
+        (8-bit chroma: the same answer as per pixel, several times faster)."""
         assert self.mean is not None and self.cov is not None
-        x = ycrcb[..., 1:3].reshape(-1, 2).astype(np.float32) - self.mean.astype(np.float32)
+        v = np.arange(256, dtype=np.float32)
+        dcr = v[:, None] - np.float32(self.mean[0])
+        dcb = v[None, :] - np.float32(self.mean[1])
         inv = np.linalg.inv(self.cov).astype(np.float32)
-        d2 = (x @ inv * x).sum(axis=1)
-        return (d2 < maha**2).reshape(ycrcb.shape[:2]).astype(np.uint8)
+        d2 = inv[0, 0] * dcr * dcr + (inv[0, 1] + inv[1, 0]) * dcr * dcb + inv[1, 1] * dcb * dcb
+        table = (d2 < maha**2).astype(np.uint8).ravel()
+        idx = ycrcb[..., 1].astype(np.intp) * 256 + ycrcb[..., 2]
+        return table[idx]
 
 
 class Preprocessor:
@@ -440,6 +447,59 @@ class Preprocessor:
         )
 
 
+class Pyramid:
+    """Gaussian pyramid of one box of a frame, built lazily and shared by every resampling of
+    that frame (the streams' ROIs all lie in the hand region: one ``pyrDown`` chain instead of
+    one per ROI). Level ``k`` pixel (i, j) is centred on full-frame px
+    ``(x0 + 2**k * j, y0 + 2**k * i)`` (``pyrDown`` centres output pixel i on input 2i)."""
+
+    def __init__(self, frame: np.ndarray, box: tuple[int, int, int, int] | None = None) -> None:
+        h, w = frame.shape[:2]
+        x0, y0, x1, y1 = box if box is not None else (0, 0, w, h)
+        self.x0, self.y0 = min(max(int(x0), 0), w), min(max(int(y0), 0), h)
+        self.x1, self.y1 = max(min(int(x1), w), self.x0), max(min(int(y1), h), self.y0)
+        self._frame_wh = (w, h)
+        self._levels = [frame[self.y0 : self.y1, self.x0 : self.x1]]
+
+    def covers(self, x0: float, y0: float, x1: float, y1: float) -> bool:
+        """True if the full-frame box lies inside (an edge on the frame's border counts as
+        open: resampling beyond the frame gives the same zeros either way)."""
+        w, h = self._frame_wh
+        if self.x1 - self.x0 < 16 or self.y1 - self.y0 < 16:
+            return False
+        return (
+            (x0 >= self.x0 or self.x0 == 0)
+            and (y0 >= self.y0 or self.y0 == 0)
+            and (x1 <= self.x1 or self.x1 == w)
+            and (y1 <= self.y1 or self.y1 == h)
+        )
+
+    def level(self, k: int) -> np.ndarray:
+        while len(self._levels) <= k:
+            self._levels.append(cv2.pyrDown(self._levels[-1]))
+        return self._levels[k]
+
+
+def pyramid_for(frame: np.ndarray, boxes: list[tuple[float, float, float, float]],
+                pad_px: float = 16.0) -> Pyramid:
+    """A ``Pyramid`` over the union of ``boxes`` (full-frame px), grown by ``pad_px``."""
+    b = np.array(boxes, float)
+    box = (int(np.floor(b[:, 0].min() - pad_px)), int(np.floor(b[:, 1].min() - pad_px)),
+           int(np.ceil(b[:, 2].max() + pad_px)), int(np.ceil(b[:, 3].max() + pad_px)))
+    return Pyramid(frame, box)
+
+
+def norm_box(
+    geom: FrameGeometry, u_range: tuple[float, float], v_range: tuple[float, float]
+) -> tuple[float, float, float, float]:
+    """Full-frame bounding box (x0, y0, x1, y1) of a normalised rectangle."""
+    A = geom.norm_to_image()
+    uv = np.array([[u, v, 1.0] for u in u_range for v in v_range])
+    xy = uv @ A.T
+    return (float(xy[:, 0].min()), float(xy[:, 1].min()), float(xy[:, 0].max()),
+            float(xy[:, 1].max()))
+
+
 def warp_to_norm(
     image: np.ndarray,
     geom: FrameGeometry,
@@ -449,6 +509,7 @@ def warp_to_norm(
     px_per_unit: float,
     image_scale: float = 1.0,
     nearest: bool = False,
+    pyramid: Pyramid | None = None,
 ) -> np.ndarray:
     """Resample ``image`` onto a normalised-coordinate grid (the similarity transform).
 
@@ -469,6 +530,22 @@ def warp_to_norm(
     out_h = max(1, round((v_range[1] - v_range[0]) * px_per_unit))
     src = image
     ratio = geom.scale_px * image_scale / px_per_unit  # image px per output px
+    if pyramid is not None and not nearest and image_scale == 1.0:
+        corners = np.array([[0, 0, 1], [out_w, 0, 1], [0, out_h, 1], [out_w, out_h, 1]], float)
+        xy = corners @ A.T
+        pad = 4 * max(ratio, 1)
+        if pyramid.covers(xy[:, 0].min() - pad, xy[:, 1].min() - pad,
+                          xy[:, 0].max() + pad, xy[:, 1].max() + pad):
+            A[:, 2] -= [pyramid.x0, pyramid.y0]
+            k = 0
+            while ratio >= 2.0 and min(pyramid.level(k).shape[:2]) >= 16:
+                k += 1
+                ratio /= 2
+            A = A * 0.5**k
+            return cv2.warpAffine(
+                pyramid.level(k), A, (out_w, out_h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_CONSTANT,
+            )
     if not nearest:
         # crop the needed box first, then pyramid down
         corners = np.array([[0, 0, 1], [out_w, 0, 1], [0, out_h, 1], [out_w, out_h, 1]], float)

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from dataset.errors import UsageError
-from estimators.preprocess import FrameGeometry, warp_to_norm
+from estimators.preprocess import FrameGeometry, Pyramid, warp_to_norm
 
 N_FINE = (180, 256, 256)
 N_FINE_TOTAL = sum(N_FINE)
@@ -75,15 +75,24 @@ def roi_ranges(params: SpatialParams) -> tuple[tuple[float, float], tuple[float,
     )
 
 
-def spatial_fine(frame_bgr: np.ndarray, geom: FrameGeometry, params: SpatialParams) -> np.ndarray:
+def spatial_fine(
+    frame_bgr: np.ndarray,
+    geom: FrameGeometry,
+    params: SpatialParams,
+    pyramid: Pyramid | None = None,
+) -> np.ndarray:
     """Exact H/S/V value counts of the hand's skin pixels in the fingertip ROI -> (692,) int64.
 
-    ``geom`` must be an ``ok`` geometry from the same frame.
+    ``geom`` must be an ``ok`` geometry from the same frame; ``pyramid`` optionally a shared
+    ``Pyramid`` of the frame.
     """
     if not geom.ok or geom.skin is None:
         raise UsageError("spatial_fine needs a successfully preprocessed frame")
     u_r, v_r = roi_ranges(params)
-    roi = warp_to_norm(frame_bgr, geom, u_range=u_r, v_range=v_r, px_per_unit=params.px_per_unit)
+    roi = warp_to_norm(
+        frame_bgr, geom, u_range=u_r, v_range=v_r, px_per_unit=params.px_per_unit,
+        pyramid=pyramid,
+    )
     mask = warp_to_norm(
         geom.skin,
         geom,

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from dataset.errors import UsageError
-from estimators.preprocess import FrameGeometry, warp_to_norm
+from estimators.preprocess import FrameGeometry, Pyramid, warp_to_norm
 
 FLOW_METHODS = ("dis", "farneback")
 DIS_PRESETS = {
@@ -167,14 +167,25 @@ class TemporalFineExtractor:
     def reset(self) -> None:
         self._prev = None
 
-    def _warp(self, frame: np.ndarray, geom: FrameGeometry) -> np.ndarray:
+    def _warp(
+        self, frame: np.ndarray, geom: FrameGeometry, pyramid: Pyramid | None
+    ) -> np.ndarray:
         p = self.params
         img = warp_to_norm(
-            frame, geom, u_range=p.u_range, v_range=p.v_range, px_per_unit=p.px_per_unit
+            frame, geom, u_range=p.u_range, v_range=p.v_range, px_per_unit=p.px_per_unit,
+            pyramid=pyramid,
         )
         return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
 
-    def push(self, frame_bgr: np.ndarray, geom: FrameGeometry) -> np.ndarray | None:
+    @property
+    def prev_geometry(self) -> FrameGeometry | None:
+        """The previous frame's geometry (this frame is also resampled with it)."""
+        return None if self._prev is None else self._prev[2]
+
+    def push(
+        self, frame_bgr: np.ndarray, geom: FrameGeometry, pyramid: Pyramid | None = None
+    ) -> np.ndarray | None:
+        """``pyramid``: optionally a shared ``Pyramid`` of this frame."""
         p = self.params
         if not geom.ok:
             self._prev = None
@@ -182,7 +193,7 @@ class TemporalFineExtractor:
         out = None
         if self._prev is not None:
             prev_gray, prev_mask, prev_geom = self._prev
-            cur_gray = self._warp(frame_bgr, prev_geom)
+            cur_gray = self._warp(frame_bgr, prev_geom, pyramid)
             flow = self.flow(prev_gray, cur_gray) / p.px_per_unit
             out = flow_histogram_fine(flow, self._y, prev_mask, p)
         mask = (
@@ -197,7 +208,7 @@ class TemporalFineExtractor:
             )
             > 0
         )
-        self._prev = (self._warp(frame_bgr, geom), mask, geom)
+        self._prev = (self._warp(frame_bgr, geom, pyramid), mask, geom)
         return out
 
 

@@ -105,3 +105,45 @@ def test_warp_to_norm_puts_points_where_they_belong(ppu: float) -> None:
     v = -1 + (cv + 0.5) / ppu
     assert abs(u - 0.5) < 0.15 / ppu
     assert abs(v - 0.3) < 0.15 / ppu
+
+
+def test_shared_pyramid_resamples_like_the_per_roi_path() -> None:
+    from estimators.preprocess import Pyramid, norm_box, pyramid_for
+
+    rng = np.random.default_rng(5)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (1080, 1920, 3), dtype=np.uint8), (0, 0), 3)
+    g = Preprocessor(PreprocessParams()).process(draw_scene(0.5))
+    # a geometry scaled to the big frame: unit 260 px, turned by 0.1 rad
+    from dataclasses import replace
+
+    g = replace(g, m1_px=np.array([900.0, 520.0]), scale_px=260.0, angle_rad=0.1)
+    kw = {"u_range": (-0.6, 2.0), "v_range": (-1.1, 1.1), "px_per_unit": 80.0}
+    ref = warp_to_norm(img, g, **kw).astype(float)
+    pyr = pyramid_for(img, [norm_box(g, kw["u_range"], kw["v_range"])], pad_px=32)
+    assert pyr.covers(*norm_box(g, kw["u_range"], kw["v_range"]))
+    out = warp_to_norm(img, g, pyramid=pyr, **kw).astype(float)
+    # the same resampling up to 8-bit rounding of the pyramid levels (their sample grids
+    # may sit one full-frame px apart: both crops start where they like), borders aside
+    diff = np.abs(out - ref)[4:-4, 4:-4]
+    assert diff.max() <= 3.0 and diff.mean() < 0.3
+    # a pyramid that does not cover the ROI is not used (the result is still right)
+    small = Pyramid(img, (0, 0, 100, 100))
+    assert not small.covers(*norm_box(g, kw["u_range"], kw["v_range"]))
+    assert np.array_equal(warp_to_norm(img, g, pyramid=small, **kw), ref.astype(np.uint8))
+
+
+def test_skin_lookup_table_matches_the_per_pixel_distance() -> None:
+    from estimators.preprocess import SkinModel
+
+    rng = np.random.default_rng(6)
+    sm = SkinModel(60)
+    sm.update(np.column_stack([rng.normal(150, 6, 500), rng.normal(105, 4, 500)]))
+    ycrcb = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    ycrcb[30:90, 40:120, 1] = rng.integers(135, 165, (60, 80))
+    ycrcb[30:90, 40:120, 2] = rng.integers(95, 115, (60, 80))
+    m = sm.mask(ycrcb, 3.0)
+    x = ycrcb[..., 1:3].reshape(-1, 2).astype(np.float64) - sm.mean
+    d2 = np.einsum("ni,ij,nj->n", x, np.linalg.inv(sm.cov), x).reshape(120, 160)
+    clear = np.abs(d2 - 9.0) > 1e-3  # away from the boundary, float32 vs float64 agree
+    assert m.dtype == np.uint8 and 100 < m.sum() < m.size
+    assert np.array_equal(m[clear].astype(bool), (d2 < 9.0)[clear])
