@@ -25,7 +25,8 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from sklearn.base import BaseEstimator, RegressorMixin, clone
+from sklearn.base import BaseEstimator, RegressorMixin, TransformerMixin, clone
+from sklearn.compose import TransformedTargetRegressor
 from sklearn.ensemble import ExtraTreesRegressor, HistGradientBoostingRegressor
 from sklearn.linear_model import RidgeCV
 from sklearn.neighbors import KNeighborsRegressor
@@ -56,12 +57,42 @@ class PLS1(RegressorMixin, BaseEstimator):
         return np.asarray(self.pls_.predict(X), float).reshape(-1)
 
 
+class SaturatingTarget(TransformerMixin, BaseEstimator):
+    """Label transform ``g = 1 - exp(-f / f0)`` and its inverse (for a linear model of a cue
+    that saturates with force, like blanching: linear in ``g``, not in ``f``). Labels below 0
+    are treated as 0; the inverse is capped at ``10 * f0``."""
+
+    def __init__(self, f0: float = 8.0) -> None:
+        self.f0 = f0
+
+    def fit(self, y: np.ndarray, _y: Any = None) -> SaturatingTarget:
+        return self
+
+    def transform(self, y: np.ndarray) -> np.ndarray:
+        return 1.0 - np.exp(-np.maximum(np.asarray(y, float), 0.0) / self.f0)
+
+    def inverse_transform(self, g: np.ndarray) -> np.ndarray:
+        g = np.minimum(np.asarray(g, float), 1.0 - np.exp(-10.0))
+        return -self.f0 * np.log1p(-g)
+
+
+def _pls_saturating(n_components: int, f0: float) -> BaseEstimator:
+    return TransformedTargetRegressor(
+        regressor=make_pipeline(StandardScaler(), PLS1(n_components)),
+        transformer=SaturatingTarget(f0),
+        check_inverse=False,
+    )
+
+
 def candidate_models(random_state: int = 0, n_jobs: int = 2) -> dict[str, BaseEstimator]:
     """The model families searched (name -> unfitted estimator); ``pls8`` / ``pls16`` are
     meant for very wide inputs (the colour map)."""
     return {
         "pls8": make_pipeline(StandardScaler(), PLS1(8)),
         "pls16": make_pipeline(StandardScaler(), PLS1(16)),
+        # the same on the saturating label 1 - exp(-f / 8 N) (blanching-like cues)
+        "pls8_sat": _pls_saturating(8, 8.0),
+        "pls16_sat": _pls_saturating(16, 8.0),
         "ridge": make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 4, 15))),
         "knn": make_pipeline(
             StandardScaler(), KNeighborsRegressor(n_neighbors=15, weights="distance")

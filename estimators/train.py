@@ -91,7 +91,7 @@ class TrainConfig:
     # features hold a colour map; False: ignored
     colour_map: bool = True
     # model families searched for the colour map (thousands of correlated inputs: PLS)
-    colour_candidates: tuple[str, ...] = ("pls8", "pls16")
+    colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
     kalman_em_iter: int = 20
     # Kalman Q, R: "em" (the paper), "supervised" (against the labels) or "auto" (the one

@@ -63,3 +63,25 @@ def test_stream_model_fits_and_reports() -> None:
     Xn = X[1000:1003].copy()
     Xn[1, 2] = np.nan
     assert np.isnan(m.predict(Xn)[1]) and np.isfinite(m.predict(Xn)[[0, 2]]).all()
+
+
+def test_pls_on_the_saturating_label_fits_a_saturating_cue() -> None:
+    from sklearn.base import clone
+
+    from estimators.models import SaturatingTarget, candidate_models
+
+    rng = np.random.default_rng(0)
+    f = rng.uniform(0, 15, 2000)
+    cue = 1 - np.exp(-f / 8)  # e.g. blanching: saturates with force
+    X = np.column_stack([cue, rng.normal(size=(2000, 20))]) + rng.normal(0, 0.01, (2000, 21))
+    mse = {}
+    for name in ("pls8", "pls8_sat"):
+        m = clone(candidate_models()[name]).fit(X[:1500], f[:1500])
+        p = m.predict(X[1500:])
+        assert p.shape == (500,)
+        mse[name] = float(np.mean((p - f[1500:]) ** 2))
+    assert mse["pls8_sat"] < 0.2 * mse["pls8"]
+    t = SaturatingTarget(8.0)
+    y = np.array([[0.0], [1.0], [5.0], [14.0]])
+    assert np.allclose(t.inverse_transform(t.transform(y)), y)
+    assert np.isfinite(t.inverse_transform(np.array([[1.5]]))).all()  # capped, never inf
