@@ -206,7 +206,10 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
         "",
     ]
     lines += ["## Models", ""]
-    for s, m in (("spatial", model.spatial), ("temporal", model.temporal)):
+    streams = [("spatial", model.spatial), ("temporal", model.temporal)]
+    if model.colour is not None:
+        streams.insert(0, ("colour map (stacked into spatial)", model.colour))
+    for s, m in streams:
         sm = m.summary()
         cv = ", ".join(f"{k} {v:.4g}" for k, v in sorted(sm["cv_mse"].items()))
         wt = ", ".join(f"{k} {v:.2f}" for k, v in sm["ensemble_weights"].items())

@@ -76,6 +76,7 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
         assert set(m) == {"spatial", "temporal_cumsum", "fused", "fused_smooth"}
         assert m["fused"]["n_frames"] > 100
     text = (report / "report.md").read_text()
+    assert "colour map (stacked into spatial): ensemble weights" in text
     assert "Spatial stream" in text and "Temporal stream (cumulative sum)" in text
     rows = list(csv.DictReader((report / "metrics.csv").read_text().splitlines()))
     assert len(rows) == 8 and {"mse_N2", "r2", "rmse_N", "mse_adc"} <= set(rows[0])
