@@ -88,6 +88,16 @@ class ColourMapExtractor:
         self._radii = []
         self._px_per_mm = None
 
+    def fix_scale(self, px_per_mm: float) -> None:
+        """Use this mm scale from now on (a worker that starts mid-video gets the scale the
+        first frames gave)."""
+        self._px_per_mm = float(px_per_mm)
+
+    @property
+    def px_per_mm(self) -> float | None:
+        """The frozen scale (None until ``scale_frames`` markers were seen)."""
+        return self._px_per_mm
+
     def _scale(self, radius_px: float) -> float:
         if self._px_per_mm is None:
             self._radii.append(radius_px)

@@ -377,14 +377,206 @@ def _cache_ok(path: Path, params: FeatureParams, video_sha256: str, n_frames: in
         return False
 
 
+#: frames each worker after the first runs before its part starts (state warm-up: the skin
+#: model's 60-frame memory decays to < 1 %, the marker is tracked, the flow has its pair)
+WARMUP_FRAMES = 300
+#: a video is split only into parts of at least this many frames
+MIN_PART_FRAMES = 1200
+
+
+def default_workers() -> int:
+    """Worker processes for feature extraction: the usable cores, at most 4."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(n, 4))
+
+
+def split_parts(n_frames: int, workers: int) -> list[tuple[int, int]]:
+    """Contiguous [start, stop) parts for ``workers`` processes (one part if too short)."""
+    k = max(1, min(int(workers), n_frames // MIN_PART_FRAMES))
+    cuts = np.linspace(0, n_frames, k + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+
+
+def _colour_scale(episode: Any, params: FeatureParams, stop: int) -> float | None:
+    """The colour map's mm scale exactly as a sequential pass fixes it (first frames)."""
+    pre = Preprocessor(params.preprocess)
+    ex = ColourMapExtractor(params.colour)
+    for _, frame in episode.iter_frames(0, stop):
+        g = pre.process(frame)
+        if np.all(np.isfinite(g.m1_px)):
+            ex._scale(g.marker_radius_px)
+            if ex.px_per_mm is not None:
+                return ex.px_per_mm
+    return None
+
+
+def _extract_part(
+    episode_path: str,
+    params_json: str,
+    start: int,
+    stop: int,
+    px_per_mm: float | None,
+    out_path: str,
+    part: int,
+    messages: Any,
+    warmup: int = WARMUP_FRAMES,
+) -> None:
+    """Worker process: rows [start, stop) of an episode into ``out_path`` (HDF5)."""
+    try:
+        import cv2
+        import h5py
+
+        from dataset.episode import Episode
+
+        cv2.setNumThreads(1)  # one process per core; OpenCV's own threads only cost here
+        params = FeatureParams.from_dict(json.loads(params_json))
+        ep = Episode.open(episode_path)
+        fz = FrameFeaturizer(params)
+        if px_per_mm is not None and fz.cmap is not None:
+            fz.cmap.fix_scale(px_per_mm)
+        first = max(0, start - warmup)
+        n_colour = params.colour.n_raw if params.colour.enabled else 0
+        with h5py.File(out_path, "w-") as fh:
+            sink = _Sink(params.temporal.n_fine, fh, n_colour)
+            for i, frame in ep.iter_frames(first, stop):
+                row = fz.push(frame)
+                if i >= start:
+                    sink.add(row)
+                    if (i - start) % 32 == 31:
+                        messages.put(("progress", part, i - start + 1))
+            sink.flush()
+            fh.attrs["n_rows"] = sink.n
+        messages.put(("done", part, stop - start))
+    except BaseException as exc:  # reported by the parent, which removes the part files
+        messages.put(("error", part, f"{type(exc).__name__}: {exc}"))
+
+
+def _extract_parallel(
+    episode: Any,
+    params: FeatureParams,
+    parts: list[tuple[int, int]],
+    h5: Any,
+    progress: Callable[[int, int | None], None] | None,
+) -> RawFeatures | None:
+    """Extract ``parts`` in worker processes and append them, in order, to ``h5``.
+
+    Returns None (nothing written) when the colour map's scale cannot be fixed before the
+    second part starts; the caller then extracts sequentially.
+    """
+    import subprocess
+    import sys
+
+    import h5py
+
+    from dataset.errors import GripforceError
+
+    n = len(episode)
+    px = None
+    if params.colour.enabled:
+        px = _colour_scale(episode, params, parts[1][0])
+        if px is None:
+            return None
+    base = Path(h5.filename)
+    paths = [base.with_name(f"{base.name}.part{k}") for k in range(len(parts))]
+    for q in paths:
+        if q.exists():
+            q.unlink()
+    pj = json.dumps(params.to_dict(), sort_keys=True)
+    messages: queue.Queue = queue.Queue()
+    procs: list[subprocess.Popen] = []
+
+    def pump(k: int, proc: subprocess.Popen) -> None:
+        assert proc.stdout is not None
+        with proc.stdout:
+            for line in proc.stdout:
+                try:
+                    messages.put(tuple(json.loads(line)))
+                except ValueError:
+                    continue
+        messages.put(("exit", k, proc.wait()))
+
+    done = [0] * len(parts)
+    finished: set[int] = set()
+    try:
+        for k, (a, b) in enumerate(parts):
+            arg = {"episode": str(episode.path), "params": pj, "start": a, "stop": b,
+                   "px_per_mm": px if k > 0 else None, "out": str(paths[k]), "part": k,
+                   "warmup": WARMUP_FRAMES}
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "estimators._partworker", json.dumps(arg)],
+                stdout=subprocess.PIPE, text=True,
+            )
+            procs.append(proc)
+            threading.Thread(target=pump, args=(k, proc), daemon=True).start()
+        while len(finished) < len(parts):
+            kind, k, value = messages.get()
+            if kind == "error":
+                raise GripforceError(f"feature extraction failed in frames {parts[k]}: {value}")
+            if kind == "exit":
+                if k not in finished:
+                    raise GripforceError(
+                        f"feature worker for frames {parts[k]} stopped (exit code {value})"
+                    )
+                continue
+            done[k] = int(value)
+            if kind == "done":
+                finished.add(k)
+            if progress is not None:
+                progress(sum(done), n)
+        for proc in procs:
+            proc.wait()
+        n_colour = params.colour.n_raw if params.colour.enabled else 0
+        sink = _Sink(params.temporal.n_fine, h5, n_colour)
+        for (a, b), q in zip(parts, paths, strict=True):
+            with h5py.File(q, "r") as ph:
+                if int(ph.attrs.get("n_rows", -1)) != b - a:
+                    raise GripforceError(f"feature part {a}-{b} is incomplete")
+                _append(h5, ph, sink)
+        return _read(h5)
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        for q in paths:
+            if q.exists():
+                q.unlink()
+
+
+def _append(h5: Any, part: Any, sink: _Sink, block: int = 4096) -> None:
+    """Append every dataset of a part file to ``h5`` (created by ``sink``), in blocks."""
+    m = int(part["reason"].shape[0])
+    for name in list(part.keys()):
+        src, dst = part[name], h5[name]
+        n0 = dst.shape[0]
+        dst.resize(n0 + m, axis=0)
+        for i in range(0, m, block):
+            dst[n0 + i : n0 + min(m, i + block)] = src[i : i + block]
+    sink.n += m
+
+
 def extract_episode(
     episode: Any,
     params: FeatureParams,
     *,
     cache: bool = True,
     progress: Callable[[int, int | None], None] | None = None,
+    workers: int | None = None,
 ) -> RawFeatures:
-    """Fine statistics of every frame of a ``dataset.episode.Episode``, cached next to it."""
+    """Fine statistics of every frame of a ``dataset.episode.Episode``, cached next to it.
+
+    ``workers`` (default: ``default_workers()``) > 1 splits a long video into contiguous
+    parts extracted by that many processes (with the cache only); every part after the first
+    starts ``WARMUP_FRAMES`` early so its state (skin model, marker track, flow pair) is the
+    sequential one up to the skin model's decayed memory, and the colour map gets the scale
+    of the video's first frames.
+    """
     import h5py
 
     n = len(episode)
@@ -411,7 +603,13 @@ def extract_episode(
                 fh.attrs["video_sha256"] = episode.video_sha256
                 fh.attrs["episode_content_sha256"] = episode.content_sha256
                 fh.attrs["complete"] = False
-                res = extract_frames(frames, params, n_frames=n, progress=progress, h5=fh)
+                parts = split_parts(n, default_workers() if workers is None else workers)
+                res = None
+                if len(parts) > 1:
+                    res = _extract_parallel(episode, params, parts, fh, progress)
+                    fh.attrs["workers"] = len(parts) if res is not None else 1
+                if res is None:
+                    res = extract_frames(frames, params, n_frames=n, progress=progress, h5=fh)
                 fh.attrs["n_frames"] = len(res)
                 fh.attrs["complete"] = True
             os.replace(tmp, path)

@@ -685,8 +685,10 @@ def load_split_episodes(
     *,
     progress: ProgressFactory | None = None,
     cache: bool = True,
+    workers: int | None = None,
 ) -> list[EpisodeData]:
-    """Open every episode of a split (verified), extract or load cached features."""
+    """Open every episode of a split (verified), extract or load cached features
+    (``workers`` processes per video; default: the usable cores, at most 4)."""
     from dataset.episode import Episode
     from dataset.split import Split
     from estimators.features import extract_episode
@@ -698,7 +700,7 @@ def load_split_episodes(
         if len(ep) != es.n_frames:
             raise FormatError(f"{es.path}: {len(ep)} frames, the split says {es.n_frames}")
         cb = progress(Path(es.path).name, len(ep)) if progress else None
-        raw = extract_episode(ep, params, cache=cache, progress=cb)
+        raw = extract_episode(ep, params, cache=cache, progress=cb, workers=workers)
         out.append(episode_data(ep, raw, es.train, es.test))
     return out
 
@@ -711,6 +713,7 @@ def train_from_split(
     progress: ProgressFactory | None = None,
     on_message: Callable[[str], None] | None = None,
     cache: bool = True,
+    workers: int | None = None,
 ) -> tuple[ForceModel, Path]:
     """``rig train``: features for every episode of the split, fit, save the model dir."""
     cfg = cfg or TrainConfig()
@@ -719,7 +722,9 @@ def train_from_split(
         raise UsageError(
             f"model directory {str(out)!r} exists and is not empty; choose another -o or remove it"
         )
-    eps = load_split_episodes(split_path, cfg.features, progress=progress, cache=cache)
+    eps = load_split_episodes(
+        split_path, cfg.features, progress=progress, cache=cache, workers=workers
+    )
     model = fit_force_model(eps, cfg, on_progress=on_message)
     model.info["split"] = str(Path(split_path).resolve())
     return model, model.save(out)

@@ -95,3 +95,46 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
 def test_bad_model_dir_is_a_usage_error(tmp_path: Path, split_file: Path, capsys) -> None:
     assert run(["evaluate", str(tmp_path), str(split_file), "-o", str(tmp_path / "r")]) == 2
     assert "model directory" in capsys.readouterr().err
+
+
+def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Path,
+                                                 monkeypatch) -> None:
+    import h5py
+
+    from dataset.episode import Episode
+    from estimators import features as F
+
+    src = split_file.parent
+    dirs = []
+    for name in ("one", "two"):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "ep1.h5").write_bytes((src / "ep1.h5").read_bytes())
+        (d / "s1").symlink_to(src / "s1")
+        dirs.append(d)
+    monkeypatch.setattr(F, "MIN_PART_FRAMES", 200)
+    monkeypatch.setattr(F, "WARMUP_FRAMES", 150)
+    params = F.FeatureParams()
+    one = F.extract_episode(Episode.open(dirs[0] / "ep1.h5"), params, workers=1)
+    seen: list[int] = []
+    two = F.extract_episode(Episode.open(dirs[1] / "ep1.h5"), params, workers=2,
+                            progress=lambda done, n: seen.append(done))
+    n = len(one)
+    (_, cut), _ = F.split_parts(n, 2)
+    with h5py.File(F.cache_path(dirs[1] / "ep1.h5", params)) as fh:
+        assert fh.attrs["workers"] == 2 and fh.attrs["complete"]
+    assert not list(dirs[1].glob("*.part*")) and not list(dirs[1].glob("*.tmp-*"))
+    assert seen[-1] == n and len(two) == n
+    # the first part is the sequential pass itself
+    for name in ("spatial_fine", "temporal_fine", "colour_map", "geometry", "reason"):
+        a, b = getattr(one, name), getattr(two, name)
+        assert a.shape == b.shape
+        assert np.array_equal(a[:cut], b[:cut], equal_nan=True), name
+    # after the cut: the same up to the skin model's decayed memory; the colour map's scale
+    # is the one the first frames gave
+    assert np.allclose(one.colour_map[cut:], two.colour_map[cut:], atol=0.5, equal_nan=True)
+    assert np.array_equal(one.ok_spatial, two.ok_spatial)
+    ga, gb = one.geometry[cut:], two.geometry[cut:]
+    assert np.nanmax(np.abs(ga[:, :2] - gb[:, :2])) < 1e-9  # marker 1: no state involved
+    sa, sb = one.spatial_fine[cut:].astype(float), two.spatial_fine[cut:].astype(float)
+    assert np.abs(sa - sb).sum() <= 0.05 * sa.sum()  # (150 warm-up frames here, 300 by default)

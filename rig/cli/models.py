@@ -74,6 +74,10 @@ def register(app: typer.Typer) -> None:
             "colours) into the spatial stream (not in the paper).",
         ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
+        workers: int = typer.Option(
+            0, "--workers", help="Feature extraction processes per video (0: the usable "
+            "cores, at most 4; 1: one process).", min=0,
+        ),
         json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
     ) -> None:
         """Train the spatial and temporal models and the Kalman fusion on a split's train ranges.
@@ -106,6 +110,7 @@ def register(app: typer.Typer) -> None:
                 progress=factory,
                 on_message=_common.err,
                 cache=not no_cache,
+                workers=workers or None,
             )
         man = model.manifest()
         for s in ("colour", "spatial", "temporal"):
@@ -127,6 +132,10 @@ def register(app: typer.Typer) -> None:
         output: Path = typer.Option(..., "-o", "--output", help="Report directory."),
         no_plots: bool = typer.Option(False, "--no-plots", help="Skip the PNG plots."),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
+        workers: int = typer.Option(
+            0, "--workers", help="Feature extraction processes per video (0: the usable "
+            "cores, at most 4; 1: one process).", min=0,
+        ),
         json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
     ) -> None:
         """Score a model on the test ranges: report.md, metrics.csv, plots.
@@ -139,7 +148,8 @@ def register(app: typer.Typer) -> None:
         model = ForceModel.load(model_dir)
         with _progress() as factory:
             eps = load_split_episodes(
-                split, model.config.features, progress=factory, cache=not no_cache
+                split, model.config.features, progress=factory, cache=not no_cache,
+                workers=workers or None,
             )
         results = [evaluate_episode(model, ep) for ep in eps]
         summary = write_report(results, model, output, plots=not no_plots)
