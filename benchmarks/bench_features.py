@@ -7,6 +7,7 @@ temporal fine features) with DIS (default) and with Farneback, and reports frame
 real-time factor (1.0 = 59.94 frames/s), CPU time per frame and peak memory.
 
     .venv/bin/python benchmarks/bench_features.py [--frames 300] [--size 1920x1080]
+        [--episode demo-output/<run>/episode1.h5]
 """
 
 from __future__ import annotations
@@ -75,12 +76,37 @@ def time_extract(path: Path, params) -> tuple[int, float, float, float]:
     return len(raw), wall, cpu, peak / 1e6
 
 
+def time_episode(episode_path: Path, workers: int) -> tuple[int, float, float]:
+    """``extract_episode`` (the path `rig train` takes) on a copy of the episode in a
+    temporary folder (the video is linked), with ``workers`` processes; wall s, RSS MB of the
+    children (the workers) at their peak."""
+    import shutil as sh
+
+    from dataset.episode import Episode
+    from estimators.features import FeatureParams, extract_episode
+
+    with tempfile.TemporaryDirectory() as td:
+        ep = Episode.open(episode_path)
+        dst = Path(td) / episode_path.name
+        sh.copyfile(episode_path, dst)
+        rel = Path(str(ep.attrs["video_relpath"]))
+        (Path(td) / rel).parent.mkdir(parents=True, exist_ok=True)
+        (Path(td) / rel).symlink_to(ep.video_path.resolve())
+        t0 = time.perf_counter()
+        raw = extract_episode(Episode.open(dst), FeatureParams(), workers=workers)
+        wall = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return len(raw), wall, rss
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--size", default="1920x1080")
     ap.add_argument("--video", type=Path, help="use this video instead of rendering one")
     ap.add_argument("--no-farneback", action="store_true")
+    ap.add_argument("--episode", type=Path, help="also time `rig train`'s extraction of this "
+                    "episode (e.g. one of `rig demo --full`) with 1 and 2 worker processes")
     args = ap.parse_args()
     from estimators.features import FeatureParams
     from estimators.temporal import TemporalParams
@@ -111,6 +137,13 @@ def main() -> None:
                   f"time), {1e3 * cpu / n:.1f} CPU-ms/frame, Python heap peak {peak:.1f} MB")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"process max RSS {rss:.0f} MB (includes the renderer when it ran)")
+    if args.episode is not None:
+        for workers in (1, 2):
+            n, wall, crss = time_episode(args.episode, workers)
+            extra = f", worker max RSS {crss:.0f} MB" if workers > 1 else ""
+            print(f"episode, {workers} process{'es' if workers > 1 else ''}: {n} frames in "
+                  f"{wall:.1f} s = {n / wall:7.1f} frames/s ({n / wall / FPS:.2f}x real time)"
+                  f"{extra}")
 
 
 if __name__ == "__main__":

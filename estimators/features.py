@@ -11,6 +11,14 @@ queue) through the featurizer and writes rows to the cache in blocks: memory sta
 whatever the video length (the frames are never held; only the fine rows, ~15 kB per frame,
 sit in the cache file until they are read back).
 
+``extract_episode(..., workers=N)`` cuts a long video into N contiguous parts extracted by
+N processes (``python -m estimators._partworker``, fresh interpreters): every part after the
+first starts ``WARMUP_FRAMES`` (300) early and throws those rows away, so its adaptive state
+(the skin model's 60-frame memory, the marker track, the previous frame of the flow pair) is
+the sequential one (measured on a 100 s session: bit-identical rows), and the colour map gets
+the mm scale the video's first frames gave. The parts are then appended to the cache in
+order.
+
 Cache: one HDF5 file *next to the episode*, ``<episode stem>.features-<key>.h5``, schema
 ``gripforce.features`` v1, where ``key`` is a hash of the feature parameters and the feature
 code version. It is reused only if its parameters, the episode's ``video_sha256`` and frame
