@@ -90,6 +90,11 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     assert len(rows) > 550 and "fused_N" in rows[0]
     assert sum(1 for r in rows if r["fused_N"]) > 0.9 * len(rows)
     assert run(["predict", str(model), "--video", str(video), "-o", str(forces)]) == 2
+    capsys.readouterr()
+    missing = tmp_path / "nope.mov"
+    assert run(["predict", str(model), "--video", str(missing), "-o", str(tmp_path / "f.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "not found" in err and "frames" not in err  # no progress bar before the error
 
 
 def test_bad_model_dir_is_a_usage_error(tmp_path: Path, split_file: Path, capsys) -> None:

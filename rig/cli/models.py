@@ -181,6 +181,8 @@ def register(app: typer.Typer) -> None:
 
         if output.exists():
             raise UsageError(f"{str(output)!r} exists; choose another -o or remove it")
+        if not video.is_file():
+            raise UsageError(f"video {str(video)!r} not found; check the --video path")
         model = ForceModel.load(model_dir)
         with _progress() as factory:
             res = predict_video(model, video, progress=factory(video.name, 0))
