@@ -53,6 +53,8 @@ class PreprocessParams:
     skin_maha: float = 3.0
     # time constant of the running colour model, frames
     skin_adapt_frames: float = 60.0
+    # a seed more than this many times as spread (covariance trace) as the model is ignored
+    skin_max_var_ratio: float = 2.0
     # yellow marker: hue range (OpenCV 0..179), minimum saturation and value (0..255)
     marker_hue: tuple[int, int] = (18, 40)
     marker_s_min: int = 110
@@ -80,6 +82,8 @@ class PreprocessParams:
                 problems.append(f"{name} must be 0 <= lo <= hi <= 255, got {(lo, hi)}")
         if self.skin_maha <= 0:
             problems.append(f"skin_maha must be > 0, got {self.skin_maha}")
+        if not self.skin_max_var_ratio > 1:
+            problems.append(f"skin_max_var_ratio must be > 1, got {self.skin_max_var_ratio}")
         if self.skin_adapt_frames < 1:
             problems.append(f"skin_adapt_frames must be >= 1, got {self.skin_adapt_frames}")
         if not 0 < self.marker_min_roundness <= 1:
@@ -313,13 +317,24 @@ def robust_skin_gaussian(
 
 
 class SkinModel:
-    """Running Gaussian colour model in the (Cr, Cb) plane with exponential forgetting."""
+    """Running Gaussian colour model in the (Cr, Cb) plane with exponential forgetting.
 
-    def __init__(self, adapt_frames: float, split_sigma: float = 3.5) -> None:
+    A seed whose colour spread (trace of its covariance) exceeds ``max_var_ratio`` times the
+    model's is not blended in: it holds another material (a wooden desk the hand moved next
+    to) that the two-cluster split did not separate, and taking it in would widen the model,
+    admit more of that material next frame, and so on (seen at 1080p: within 10 frames the
+    hand mask doubled into the desk and marker 2 jumped 250 px). ``skipped`` counts them.
+    """
+
+    def __init__(
+        self, adapt_frames: float, split_sigma: float = 3.5, max_var_ratio: float = 2.0
+    ) -> None:
         self.alpha = 1.0 / adapt_frames
         self.split_sigma = split_sigma
+        self.max_var_ratio = max_var_ratio
         self.mean: np.ndarray | None = None
         self.cov: np.ndarray | None = None
+        self.skipped = 0
 
     def update(self, crcb: np.ndarray) -> None:
         """Blend in the statistics of seed pixels (N, 2) (Cr, Cb)."""
@@ -328,6 +343,9 @@ class SkinModel:
         mu, cov = robust_skin_gaussian(crcb, self.split_sigma)
         if self.mean is None:
             self.mean, self.cov = mu, cov
+            return
+        if np.trace(cov) > self.max_var_ratio * np.trace(self.cov):
+            self.skipped += 1
             return
         a = self.alpha
         d = mu - self.mean
@@ -358,11 +376,15 @@ class Preprocessor:
 
     def __init__(self, params: PreprocessParams | None = None) -> None:
         self.params = params or PreprocessParams()
-        self.skin_model = SkinModel(self.params.skin_adapt_frames)
+        self.skin_model = SkinModel(
+            self.params.skin_adapt_frames, max_var_ratio=self.params.skin_max_var_ratio
+        )
         self._last_marker: Marker | None = None
 
     def reset(self) -> None:
-        self.skin_model = SkinModel(self.params.skin_adapt_frames)
+        self.skin_model = SkinModel(
+            self.params.skin_adapt_frames, max_var_ratio=self.params.skin_max_var_ratio
+        )
         self._last_marker = None
 
     def _hand(

@@ -147,3 +147,31 @@ def test_skin_lookup_table_matches_the_per_pixel_distance() -> None:
     clear = np.abs(d2 - 9.0) > 1e-3  # away from the boundary, float32 vs float64 agree
     assert m.dtype == np.uint8 and 100 < m.sum() < m.size
     assert np.array_equal(m[clear].astype(bool), (d2 < 9.0)[clear])
+
+
+def test_skin_model_ignores_a_seed_spread_over_another_material() -> None:
+    from estimators.preprocess import SkinModel
+
+    rng = np.random.default_rng(7)
+
+    def skin(n: int, mu=(150.0, 105.0)) -> np.ndarray:
+        return np.column_stack([rng.normal(mu[0], 5, n), rng.normal(mu[1], 3, n)])
+
+    sm = SkinModel(20)
+    sm.update(skin(800))
+    var0 = np.trace(sm.cov)
+    # skin plus a wide, overlapping second material (a wooden desk)
+    desk = np.column_stack([rng.normal(145, 14, 800), rng.normal(110, 8, 800)])
+    for _ in range(30):
+        sm.update(np.concatenate([skin(800), desk]))
+    assert sm.skipped == 30 and np.trace(sm.cov) == pytest.approx(var0)
+    # a slow, genuine change of the skin colour (light) is still followed
+    for k in range(100):
+        sm.update(skin(800, (150.0 + 0.05 * k, 105.0)))
+    assert sm.skipped == 30 and sm.mean[0] > 152.5
+    # without the gate the model widens
+    wide = SkinModel(20, max_var_ratio=1e9)
+    wide.update(skin(800))
+    for _ in range(30):
+        wide.update(np.concatenate([skin(800), desk]))
+    assert np.trace(wide.cov) > 2 * var0
