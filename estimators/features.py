@@ -498,13 +498,15 @@ def _extract_parallel(
 
     def pump(k: int, proc: subprocess.Popen) -> None:
         assert proc.stdout is not None
-        with proc.stdout:
-            for line in proc.stdout:
-                try:
-                    messages.put(tuple(json.loads(line)))
-                except ValueError:
-                    continue
-        messages.put(("exit", k, proc.wait()))
+        try:
+            with proc.stdout:
+                for line in proc.stdout:
+                    try:
+                        messages.put(tuple(json.loads(line)))
+                    except ValueError:  # not one of our lines (a library printed something)
+                        continue
+        finally:  # the parent always hears of the worker's end, whatever happened here
+            messages.put(("exit", k, proc.wait()))
 
     done = [0] * len(parts)
     finished: set[int] = set()

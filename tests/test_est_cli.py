@@ -143,3 +143,22 @@ def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Pat
     assert np.nanmax(np.abs(ga[:, :2] - gb[:, :2])) < 1e-9  # marker 1: no state involved
     sa, sb = one.spatial_fine[cut:].astype(float), two.spatial_fine[cut:].astype(float)
     assert np.abs(sa - sb).sum() <= 0.05 * sa.sum()  # (150 warm-up frames here, 300 by default)
+
+
+def test_a_failing_worker_is_reported_and_leaves_no_files(split_file: Path, tmp_path: Path,
+                                                         monkeypatch) -> None:
+    from dataset.episode import Episode
+    from dataset.errors import GripforceError
+    from estimators import features as F
+
+    src = split_file.parent
+    (tmp_path / "ep1.h5").write_bytes((src / "ep1.h5").read_bytes())
+    (tmp_path / "s1").mkdir()
+    # the other session's video: the first frames decode, the second part cannot match
+    (tmp_path / "s1" / "video.mov").symlink_to(src / "s2" / "video.mov")
+    monkeypatch.setattr(F, "MIN_PART_FRAMES", 200)
+    monkeypatch.setattr(F, "WARMUP_FRAMES", 50)
+    with pytest.raises(GripforceError, match="feature extraction failed in frames"):
+        F.extract_episode(Episode.open(tmp_path / "ep1.h5"), F.FeatureParams(), workers=2)
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["ep1.h5", "s1"]  # no cache, no temporary or part files
