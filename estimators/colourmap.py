@@ -98,7 +98,9 @@ class ColourMapExtractor:
         """The frozen scale (None until ``scale_frames`` markers were seen)."""
         return self._px_per_mm
 
-    def _scale(self, radius_px: float) -> float:
+    def scale_for(self, radius_px: float) -> float:
+        """px per mm for a frame whose marker radius is ``radius_px`` (fixed after the first
+        ``scale_frames`` such frames: their median)."""
         if self._px_per_mm is None:
             self._radii.append(radius_px)
             px = float(np.median(self._radii)) * 2 / self.params.marker_diameter_mm
@@ -121,7 +123,7 @@ class ColourMapExtractor:
         if center_px is None or not np.all(np.isfinite(center_px)) or not radius_px > 0:
             return None
         p = self.params
-        ppm = self._scale(float(radius_px))
+        ppm = self.scale_for(float(radius_px))
         rows, cols = p.grid
         k = self.SUPER
         out_w, out_h = cols * k, rows * k

@@ -415,7 +415,7 @@ def _colour_scale(episode: Any, params: FeatureParams, stop: int) -> float | Non
     for _, frame in episode.iter_frames(0, stop):
         g = pre.process(frame)
         if np.all(np.isfinite(g.m1_px)):
-            ex._scale(g.marker_radius_px)
+            ex.scale_for(g.marker_radius_px)
             if ex.px_per_mm is not None:
                 return ex.px_per_mm
     return None
