@@ -527,6 +527,19 @@ class ForceModel:
         return cls(cfg, lim, est["spatial"], est["temporal"], fusion, info, est.get("colour"))
 
 
+def _on_frames(
+    values: np.ndarray, where: list[tuple[int, np.ndarray]], episodes: list[EpisodeData]
+) -> list[np.ndarray]:
+    """Rows gathered from the episodes (``where``: episode index, frame indices per block,
+    in gathering order) back on each episode's frame axis (F,), NaN elsewhere."""
+    out = [np.full(len(ep.raw), np.nan) for ep in episodes]
+    pos = 0
+    for ei, idx in where:
+        out[ei][idx] = values[pos : pos + idx.size]
+        pos += idx.size
+    return out
+
+
 def fit_force_model(
     episodes: list[EpisodeData],
     cfg: TrainConfig,
@@ -571,11 +584,7 @@ def fit_force_model(
     tm = StreamModel(**common).fit(
         Xt_, yt_, bt_, on_progress=lambda m: say(f"temporal {m}")
     )
-    oof_t = [np.full(len(ep.raw), np.nan) for ep in episodes]
-    pos = 0
-    for ei, idx in where_t:
-        oof_t[ei][idx] = tm.oof_[pos : pos + idx.size]
-        pos += idx.size
+    oof_t = _on_frames(tm.oof_, where_t, episodes)
     if cfg.spatial_integral_tau_s:
         # stacking on the temporal stream's out-of-fold predictions (honest noise level)
         for ei, ep in enumerate(episodes):
@@ -593,11 +602,7 @@ def fit_force_model(
             Xc_, yc_, bc_, on_progress=lambda m: say(f"colour map {m}")
         )
         # stacking on the colour model's out-of-fold predictions (honest noise level)
-        pos = 0
-        oof_c = [np.full(len(ep.raw), np.nan) for ep in episodes]
-        for ei, idx in where_c:
-            oof_c[ei][idx] = cm.oof_[pos : pos + idx.size]
-            pos += idx.size
+        oof_c = _on_frames(cm.oof_, where_c, episodes)
         for ei, rows in enumerate(per_ep_rows):
             rows.X_s = np.concatenate([rows.X_s, oof_c[ei][:, None]], axis=1)
     Xs_, ys_, bs_, where_s = gather("s")
@@ -609,11 +614,7 @@ def fit_force_model(
     say(f"spatial stream: {ys_.size} frames x {Xs_.shape[1]} features")
     sp = StreamModel(**common).fit(Xs_, ys_, bs_, on_progress=lambda m: say(f"spatial {m}"))
     # out-of-fold spatial predictions back on the frame axis, per training range
-    oof_s = [np.full(len(ep.raw), np.nan) for ep in episodes]
-    pos = 0
-    for ei, idx in where_s:
-        oof_s[ei][idx] = sp.oof_[pos : pos + idx.size]
-        pos += idx.size
+    oof_s = _on_frames(sp.oof_, where_s, episodes)
     label_range = cfg.label_range_N
     if label_range is None:
         label_range = float(np.ptp(ys_)) or 1.0
