@@ -11,6 +11,13 @@ import numpy as np
 from dataset.errors import UsageError
 
 
+def dataclass_dict(obj: Any) -> dict[str, Any]:
+    """A flat parameter dataclass as a JSON-ready dict (tuples become lists)."""
+    from dataclasses import asdict
+
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(obj).items()}
+
+
 def json_default(o: Any) -> Any:
     """``json.dumps(..., default=json_default)``: numpy scalars and arrays as plain JSON."""
     if isinstance(o, np.generic):

@@ -24,13 +24,14 @@ Two stages, like the other streams:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from dataset.errors import UsageError
-from estimators.preprocess import Pyramid
+from dataset.jsonutil import dataclass_dict
+from estimators.preprocess import Pyramid, pyramid_for
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -70,7 +71,7 @@ class ColourMapParams:
         return 3 * r * c
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return dataclass_dict(self)
 
 
 class ColourMapExtractor:
@@ -138,26 +139,12 @@ class ColourMapExtractor:
         ox, oy = 0.5 * step - hx * ppm, 0.5 * step - hy * ppm
         A[0, 2] = center_px[0] + c * ox - s * oy
         A[1, 2] = center_px[1] + s * ox + c * oy
-        src = frame_bgr
-        x0, y0, x1, y1 = self.box_px(center_px, radius_px)
-        if pyramid is not None and pyramid.covers(x0, y0, x1, y1):
-            A[:, 2] -= (pyramid.x0, pyramid.y0)
-            k = 0
-            while step >= 2.0 and min(pyramid.level(k).shape[:2]) >= 16:
-                k += 1
-                step /= 2
-            A *= 0.5**k  # pyrDown: output pixel i is centred on input pixel 2i
-            src = pyramid.level(k)
-        else:
-            # pre-reduce so bilinear sampling does not alias (each pyrDown halves the step)
-            while step >= 2.0 and min(src.shape[:2]) >= 16:
-                src = cv2.pyrDown(src)
-                A *= 0.5
-                step /= 2
-        fine = cv2.warpAffine(
-            src, A, (out_w, out_h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_REPLICATE,
-        ).astype(np.float32)
+        box = self.box_px(center_px, radius_px)
+        if pyramid is None or not pyramid.covers(*box):
+            pyramid = pyramid_for(frame_bgr, [box], pad_px=8.0)
+        fine = pyramid.warp(A, (out_w, out_h), step, border=cv2.BORDER_REPLICATE).astype(
+            np.float32
+        )
         cells = cv2.resize(fine, (cols, rows), interpolation=cv2.INTER_AREA)
         return cells.reshape(-1).astype(np.float32)
 

@@ -110,6 +110,11 @@ class FeatureParams:
             colour=conv(ColourMapParams, d.get("colour", {"enabled": False})),
         )
 
+    @property
+    def n_colour(self) -> int:
+        """Width of the cached colour map rows (0: the colour map is off)."""
+        return self.colour.n_raw if self.colour.enabled else 0
+
     def key(self) -> str:
         """16 hex digits identifying these parameters (and the feature code version)."""
         blob = json.dumps(self.to_dict(), sort_keys=True).encode()
@@ -347,7 +352,7 @@ def extract_frames(
     the end; otherwise they are kept in memory (small clips, tests).
     """
     fz = FrameFeaturizer(params)
-    sink = _Sink(params.temporal.n_fine, h5, params.colour.n_raw if params.colour.enabled else 0)
+    sink = _Sink(params.temporal.n_fine, h5, params.n_colour)
     it = threaded(frames) if decode_thread else iter(frames)
     for i, frame in enumerate(it):
         sink.add(fz.push(frame))
@@ -446,9 +451,8 @@ def _extract_part(
         if px_per_mm is not None and fz.cmap is not None:
             fz.cmap.fix_scale(px_per_mm)
         first = max(0, start - warmup)
-        n_colour = params.colour.n_raw if params.colour.enabled else 0
         with h5py.File(out_path, "w-") as fh:
-            sink = _Sink(params.temporal.n_fine, fh, n_colour)
+            sink = _Sink(params.temporal.n_fine, fh, params.n_colour)
             for i, frame in ep.iter_frames(first, stop):
                 row = fz.push(frame)
                 if i >= start:
@@ -538,8 +542,7 @@ def _extract_parallel(
                 progress(sum(done), n)
         for proc in procs:
             proc.wait()
-        n_colour = params.colour.n_raw if params.colour.enabled else 0
-        sink = _Sink(params.temporal.n_fine, h5, n_colour)
+        sink = _Sink(params.temporal.n_fine, h5, params.n_colour)
         for (a, b), q in zip(parts, paths, strict=True):
             with h5py.File(q, "r") as ph:
                 if int(ph.attrs.get("n_rows", -1)) != b - a:

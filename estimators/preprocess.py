@@ -26,12 +26,13 @@ in from neighbouring frames.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from dataset.errors import UsageError
+from dataset.jsonutil import dataclass_dict
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,7 +95,7 @@ class PreprocessParams:
             raise UsageError("; ".join(problems))
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return dataclass_dict(self)
 
 
 @dataclass(frozen=True)
@@ -376,10 +377,9 @@ class Preprocessor:
 
     def __init__(self, params: PreprocessParams | None = None) -> None:
         self.params = params or PreprocessParams()
-        self.skin_model = SkinModel(
-            self.params.skin_adapt_frames, max_var_ratio=self.params.skin_max_var_ratio
-        )
+        self.skin_model: SkinModel
         self._last_marker: Marker | None = None
+        self.reset()
 
     def reset(self) -> None:
         self.skin_model = SkinModel(
@@ -501,6 +501,23 @@ class Pyramid:
             self._levels.append(cv2.pyrDown(self._levels[-1]))
         return self._levels[k]
 
+    def warp(
+        self, A: np.ndarray, size: tuple[int, int], ratio: float, *, border: int
+    ) -> np.ndarray:
+        """Bilinear resampling: output pixel (j, i) samples full-frame px ``A @ (j, i, 1)``;
+        ``ratio`` is full-frame px per output px. Reads the pyramid level where that ratio
+        drops below 2 (no aliasing, no more blur than needed)."""
+        B = np.array(A, np.float64)
+        B[:, 2] -= (self.x0, self.y0)
+        k = 0
+        while ratio >= 2.0 and min(self.level(k).shape[:2]) >= 16:
+            k += 1
+            ratio /= 2
+        return cv2.warpAffine(
+            self.level(k), B * 0.5**k, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=border,
+        )
+
 
 def pyramid_for(frame: np.ndarray, boxes: list[tuple[float, float, float, float]],
                 pad_px: float = 16.0) -> Pyramid:
@@ -558,16 +575,7 @@ def warp_to_norm(
         pad = 4 * max(ratio, 1)
         if pyramid.covers(xy[:, 0].min() - pad, xy[:, 1].min() - pad,
                           xy[:, 0].max() + pad, xy[:, 1].max() + pad):
-            A[:, 2] -= [pyramid.x0, pyramid.y0]
-            k = 0
-            while ratio >= 2.0 and min(pyramid.level(k).shape[:2]) >= 16:
-                k += 1
-                ratio /= 2
-            A = A * 0.5**k
-            return cv2.warpAffine(
-                pyramid.level(k), A, (out_w, out_h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                borderMode=cv2.BORDER_CONSTANT,
-            )
+            return pyramid.warp(A, (out_w, out_h), ratio, border=cv2.BORDER_CONSTANT)
     if not nearest:
         # crop the needed box first, then pyramid down
         corners = np.array([[0, 0, 1], [out_w, 0, 1], [0, out_h, 1], [out_w, out_h, 1]], float)

@@ -18,12 +18,13 @@ The ROI is the rectangle ``roi_w x roi_h`` (0.68 x 0.82 normalised units) centre
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from dataset.errors import UsageError
+from dataset.jsonutil import dataclass_dict
 from estimators.preprocess import FrameGeometry, Pyramid, warp_to_norm
 
 N_FINE = (180, 256, 256)
@@ -63,7 +64,7 @@ class SpatialParams:
         return 3 * self.bins
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return dataclass_dict(self)
 
 
 def roi_ranges(params: SpatialParams) -> tuple[tuple[float, float], tuple[float, float]]:

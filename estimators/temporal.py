@@ -24,12 +24,13 @@ Frame k's features describe the motion from k-1 to k, so its label is f_k - f_{k
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from dataset.errors import UsageError
+from dataset.jsonutil import dataclass_dict
 from estimators.preprocess import FrameGeometry, Pyramid, warp_to_norm
 
 FLOW_METHODS = ("dis", "farneback")
@@ -98,7 +99,7 @@ class TemporalParams:
         return self.dir_bins * (2 * self.fine_half_bins + 1)
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return dataclass_dict(self)
 
 
 def sign_rule(

@@ -66,9 +66,9 @@ def test_scale_is_frozen_from_the_first_frames() -> None:
     frame = np.zeros((200, 200, 3), np.uint8)
     for r in (10.0, 12.0, 11.0):
         ex.push(frame, np.array([100.0, 100.0]), r)
-    assert ex._px_per_mm == pytest.approx(11.0 * 2 / 10)
+    assert ex.px_per_mm == pytest.approx(11.0 * 2 / 10)
     ex.push(frame, np.array([100.0, 100.0]), 30.0)  # a bad radius later changes nothing
-    assert ex._px_per_mm == pytest.approx(2.2)
+    assert ex.px_per_mm == pytest.approx(2.2)
 
 
 def test_no_marker_gives_nan_rows() -> None:
