@@ -22,7 +22,7 @@ def main() -> None:
     from estimators.features import _extract_part
 
     a = json.loads(sys.argv[1])
-    _extract_part(a["episode"], a["params"], a["start"], a["stop"], a["px_per_mm"], a["out"],
+    _extract_part(a["episode"], a["params"], a["start"], a["stop"], a["colour_start"], a["out"],
                   a["part"], _Lines(), a["warmup"])
 
 

@@ -12,6 +12,17 @@ camera does not move relative to the tool). Unlike the paper's normalised frame 
 depend on the hand mask (whose centroid, marker 2, wanders by tens of pixels as the skin
 model adapts), so a cell always looks at the same place on the tool.
 
+Hand stabilisation (``stabilise``, on by default): the hand drifts and turns by a few pixels
+while it holds the tool, which slides skin texture, creases and shading across the cells and
+buries the blanching that changes a cell by a level or two. So the grid follows the hand's
+rigid motion: the back of the hand (``track_box_mm``, well behind the fingertips, where force
+neither blanches nor compresses the skin) is aligned to the same box in a reference frame by
+OpenCV's ECC (``findTransformECC``, Euclidean: shift + rotation; started from a phase
+correlation shift, so a frame's result does not depend on the frames before it), and the
+grid, laid out around marker 1 in the reference frame, is carried by that motion. The
+reference is the frame at which the mm scale is fixed; rows before it, and frames whose
+alignment fails, are NaN (marked, never filled).
+
 Two stages, like the other streams:
 
 1. ``ColourMapExtractor.push(frame, marker)`` -> (n_cells * 3,) float32 mean B, G, R per cell
@@ -50,6 +61,13 @@ class ColourMapParams:
     angle_deg: float = 0.0
     # the mm scale is the median marker radius over this many first frames with a marker
     scale_frames: int = 30
+    # follow the hand's rigid motion (tracked on the back of the hand), see the module doc
+    stabilise: bool = True
+    # tracking box on the back of the hand: x0, y0, x1, y1 in mm from marker 1 in the tool
+    # frame (x towards the tool's tip and the hand, y across the tool, image-down positive)
+    track_box_mm: tuple[float, float, float, float] = (55.0, -35.0, 125.0, 40.0)
+    # resolution the tracking runs at, px per mm (coarser images are left as they are)
+    track_px_per_mm: float = 2.0
 
     def __post_init__(self) -> None:
         if not (self.cell_mm > 0 and min(self.half_size_mm) > 0):
@@ -58,6 +76,12 @@ class ColourMapParams:
             )
         if self.marker_diameter_mm <= 0 or self.scale_frames < 1:
             raise UsageError("marker_diameter_mm must be > 0 and scale_frames >= 1")
+        x0, y0, x1, y1 = self.track_box_mm
+        if not (x1 > x0 and y1 > y0 and self.track_px_per_mm > 0):
+            raise UsageError(
+                f"track_box_mm must be x0 < x1, y0 < y1 and track_px_per_mm > 0, got "
+                f"{self.track_box_mm}, {self.track_px_per_mm}"
+            )
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -80,14 +104,26 @@ class ColourMapExtractor:
     #: samples per cell along each axis before averaging
     SUPER = 3
 
+    #: ECC: at most this many iterations, stop when the warp changes by less than this
+    ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-4)
+    #: the smallest tracking image side (px at the tracking resolution) worth aligning
+    MIN_TRACK_PX = 24
+
     def __init__(self, params: ColourMapParams) -> None:
         self.params = params
-        self._radii: list[float] = []
-        self._px_per_mm: float | None = None
+        self.reset()
 
     def reset(self) -> None:
-        self._radii = []
-        self._px_per_mm = None
+        self._radii: list[float] = []
+        self._px_per_mm: float | None = None
+        self._ref: _Reference | None = None
+
+    @property
+    def reference(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(marker 1 of the reference frame, the hand's last tracked 2x3 motion from it)."""
+        if self._ref is None:
+            return None
+        return self._ref.center.copy(), self._ref.last.copy()
 
     def fix_scale(self, px_per_mm: float) -> None:
         """Use this mm scale from now on (a worker that starts mid-video gets the scale the
@@ -110,6 +146,65 @@ class ColourMapExtractor:
             return px
         return self._px_per_mm
 
+    def set_reference(self, frame_bgr: np.ndarray, center_px: np.ndarray) -> None:
+        """Make ``frame_bgr`` (marker 1 at ``center_px``) the hand-tracking reference. Needs
+        the mm scale (``fix_scale``, or ``scale_frames`` markers pushed)."""
+        if self._px_per_mm is None:
+            raise UsageError("the colour map's reference needs its mm scale first")
+        p = self.params
+        ppm = self._px_per_mm
+        th = np.radians(p.angle_deg)
+        c, s = np.cos(th), np.sin(th)
+        x0, y0, x1, y1 = p.track_box_mm
+        corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]) * ppm
+        pts = corners @ np.array([[c, s], [-s, c]]) + np.asarray(center_px, float)
+        h, w = frame_bgr.shape[:2]
+        lo, hi = np.floor(pts.min(0)), np.ceil(pts.max(0))
+        bx0, bx1 = (int(np.clip(v, 0, w)) for v in (lo[0], hi[0]))
+        by0, by1 = (int(np.clip(v, 0, h)) for v in (lo[1], hi[1]))
+        f = min(1.0, p.track_px_per_mm / ppm)
+        ref = _Reference(np.asarray(center_px, np.float64).copy(), (bx0, by0, bx1, by1), f)
+        if min(bx1 - bx0, by1 - by0) * f < self.MIN_TRACK_PX:
+            ref.template = None  # the box is (mostly) outside the picture: no tracking
+        else:
+            ref.template = ref.cut(frame_bgr)
+            ref.window = cv2.createHanningWindow(ref.template.shape[::-1], cv2.CV_32F)
+        self._ref = ref
+
+    def track(self, frame_bgr: np.ndarray) -> np.ndarray | None:
+        """The hand's rigid motion from the reference frame as a 2x3 affine on frame pixels
+        (reference -> this frame), or None when the alignment fails."""
+        ref = self._ref
+        assert ref is not None
+        if ref.template is None:
+            return None
+        img = ref.cut(frame_bgr)
+        # start from the whole-pixel phase correlation shift (ECC refines it), else from rest
+        (dx, dy), _ = cv2.phaseCorrelate(ref.template, img, ref.window)
+        warp = None
+        for sx, sy in ((round(dx), round(dy)), (0, 0)):
+            start = np.array([[1, 0, sx], [0, 1, sy]], np.float32)
+            try:
+                _, warp = cv2.findTransformECC(
+                    ref.template, img, start, cv2.MOTION_EUCLIDEAN, self.ECC_CRITERIA, None, 3
+                )
+                break
+            except cv2.error:  # did not converge
+                continue
+        if warp is None:
+            return None
+        # tracking-image coords -> frame px: x = o + u / f
+        f = ref.scale
+        o = np.array(ref.box[:2], np.float64)
+        rot = warp[:, :2].astype(np.float64)
+        motion = np.empty((2, 3))
+        motion[:, :2] = rot
+        motion[:, 2] = warp[:, 2] / f + o - rot @ o
+        if not np.all(np.isfinite(motion)):
+            return None
+        ref.last = motion
+        return motion
+
     def box_px(self, center_px: np.ndarray, radius_px: float) -> tuple[float, float, float, float]:
         """Full-frame bounding box of the grid (for a shared ``Pyramid``)."""
         ppm = self._px_per_mm or float(radius_px) * 2 / self.params.marker_diameter_mm
@@ -125,6 +220,17 @@ class ColourMapExtractor:
             return None
         p = self.params
         ppm = self.scale_for(float(radius_px))
+        motion = None
+        if p.stabilise:
+            if self._px_per_mm is None:
+                return None  # before the reference frame
+            if self._ref is None:
+                self.set_reference(frame_bgr, center_px)
+            if self._ref is not None and self._ref.template is not None:
+                motion = self.track(frame_bgr)
+                if motion is None:
+                    return None
+                center_px = self._ref.center
         rows, cols = p.grid
         k = self.SUPER
         out_w, out_h = cols * k, rows * k
@@ -139,6 +245,10 @@ class ColourMapExtractor:
         ox, oy = 0.5 * step - hx * ppm, 0.5 * step - hy * ppm
         A[0, 2] = center_px[0] + c * ox - s * oy
         A[1, 2] = center_px[1] + s * ox + c * oy
+        if motion is not None:  # grid laid out in the reference frame, carried by the hand
+            A = np.concatenate([motion[:, :2] @ A[:, :2], (motion[:, :2] @ A[:, 2:]
+                                                           + motion[:, 2:])], axis=1)
+            center_px = motion[:, :2] @ np.asarray(center_px) + motion[:, 2]
         box = self.box_px(center_px, radius_px)
         if pyramid is None or not pyramid.covers(*box):
             pyramid = pyramid_for(frame_bgr, [box], pad_px=8.0)
@@ -147,6 +257,26 @@ class ColourMapExtractor:
         )
         cells = cv2.resize(fine, (cols, rows), interpolation=cv2.INTER_AREA)
         return cells.reshape(-1).astype(np.float32)
+
+
+class _Reference:
+    """The hand-tracking reference: marker 1, the box (frame px) and its template."""
+
+    def __init__(self, center: np.ndarray, box: tuple[int, int, int, int], scale: float):
+        self.center = center
+        self.box = box
+        self.scale = scale
+        self.template: np.ndarray | None = None
+        self.window: np.ndarray | None = None
+        self.last = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+    def cut(self, frame_bgr: np.ndarray) -> np.ndarray:
+        """The box of a frame as float32 grey at the tracking resolution."""
+        x0, y0, x1, y1 = self.box
+        g = cv2.cvtColor(frame_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32)
+        if self.scale < 1.0:
+            g = cv2.resize(g, None, fx=self.scale, fy=self.scale, interpolation=cv2.INTER_AREA)
+        return g
 
 
 def colour_features(raw_rows: np.ndarray) -> np.ndarray:

@@ -16,8 +16,8 @@ N processes (``python -m estimators._partworker``, fresh interpreters): every pa
 first starts ``WARMUP_FRAMES`` (300) early and throws those rows away, so its adaptive state
 (the skin model's 60-frame memory, the marker track, the previous frame of the flow pair) is
 the sequential one (measured on a 100 s session: bit-identical rows), and the colour map gets
-the mm scale the video's first frames gave. The parts are then appended to the cache in
-order.
+the mm scale and the hand-tracking reference frame the video's first frames gave. The parts
+are then appended to the cache in order.
 
 Cache: one HDF5 file *next to the episode*, ``<episode stem>.features-<key>.h5``, schema
 ``gripforce.features`` v1, where ``key`` is a hash of the feature parameters and the feature
@@ -34,7 +34,7 @@ import os
 import queue
 import threading
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +53,7 @@ from estimators.preprocess import (
 from estimators.spatial import N_FINE_TOTAL, SpatialParams, roi_ranges, spatial_fine
 from estimators.temporal import TemporalFineExtractor, TemporalParams
 
-FEATURE_CODE_VERSION = 4
+FEATURE_CODE_VERSION = 5
 CACHE_SCHEMA = "gripforce.features"
 CACHE_SCHEMA_VERSION = 1
 _BLOCK = 256
@@ -106,8 +106,11 @@ class FeatureParams:
             preprocess=conv(PreprocessParams, d.get("preprocess", {})),
             spatial=conv(SpatialParams, d.get("spatial", {})),
             temporal=conv(TemporalParams, d.get("temporal", {})),
-            # a model from before the colour map had none
-            colour=conv(ColourMapParams, d.get("colour", {"enabled": False})),
+            # a model from before the colour map had none, and one from before the hand
+            # stabilisation a tool-frame grid
+            colour=conv(
+                ColourMapParams, {"stabilise": False, **d.get("colour", {"enabled": False})}
+            ),
         )
 
     @property
@@ -413,16 +416,26 @@ def split_parts(n_frames: int, workers: int) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
 
 
-def _colour_scale(episode: Any, params: FeatureParams, stop: int) -> float | None:
-    """The colour map's mm scale exactly as a sequential pass fixes it (first frames)."""
+@dataclass(frozen=True)
+class ColourStart:
+    """What a colour map worker needs from the video's first frames: the mm scale and the
+    reference frame of the hand tracking (its index and marker 1)."""
+
+    px_per_mm: float
+    ref_index: int
+    ref_center: tuple[float, float]
+
+
+def _colour_start(episode: Any, params: FeatureParams, stop: int) -> ColourStart | None:
+    """The colour map's scale and reference exactly as a sequential pass fixes them."""
     pre = Preprocessor(params.preprocess)
     ex = ColourMapExtractor(params.colour)
-    for _, frame in episode.iter_frames(0, stop):
+    for i, frame in episode.iter_frames(0, stop):
         g = pre.process(frame)
         if np.all(np.isfinite(g.m1_px)):
             ex.scale_for(g.marker_radius_px)
             if ex.px_per_mm is not None:
-                return ex.px_per_mm
+                return ColourStart(ex.px_per_mm, int(i), (float(g.m1_px[0]), float(g.m1_px[1])))
     return None
 
 
@@ -431,7 +444,7 @@ def _extract_part(
     params_json: str,
     start: int,
     stop: int,
-    px_per_mm: float | None,
+    colour_start: dict | None,
     out_path: str,
     part: int,
     messages: Any,
@@ -448,8 +461,12 @@ def _extract_part(
         params = FeatureParams.from_dict(json.loads(params_json))
         ep = Episode.open(episode_path)
         fz = FrameFeaturizer(params)
-        if px_per_mm is not None and fz.cmap is not None:
-            fz.cmap.fix_scale(px_per_mm)
+        if colour_start is not None and fz.cmap is not None:
+            cs = ColourStart(**colour_start)
+            fz.cmap.fix_scale(cs.px_per_mm)
+            if params.colour.stabilise:
+                for _, ref_frame in ep.iter_frames(cs.ref_index, cs.ref_index + 1):
+                    fz.cmap.set_reference(ref_frame, np.array(cs.ref_center))
         first = max(0, start - warmup)
         with h5py.File(out_path, "w-") as fh:
             sink = _Sink(params.temporal.n_fine, fh, params.n_colour)
@@ -475,8 +492,8 @@ def _extract_parallel(
 ) -> RawFeatures | None:
     """Extract ``parts`` in worker processes and append them, in order, to ``h5``.
 
-    Returns None (nothing written) when the colour map's scale cannot be fixed before the
-    second part starts; the caller then extracts sequentially.
+    Returns None (nothing written) when the colour map's scale and reference cannot be fixed
+    before the second part starts; the caller then extracts sequentially.
     """
     import subprocess
     import sys
@@ -486,10 +503,10 @@ def _extract_parallel(
     from dataset.errors import GripforceError
 
     n = len(episode)
-    px = None
+    start = None
     if params.colour.enabled:
-        px = _colour_scale(episode, params, parts[1][0])
-        if px is None:
+        start = _colour_start(episode, params, parts[1][0])
+        if start is None:
             return None
     base = Path(h5.filename)
     paths = [base.with_name(f"{base.name}.part{k}") for k in range(len(parts))]
@@ -517,7 +534,8 @@ def _extract_parallel(
     try:
         for k, (a, b) in enumerate(parts):
             arg = {"episode": str(episode.path), "params": pj, "start": a, "stop": b,
-                   "px_per_mm": px if k > 0 else None, "out": str(paths[k]), "part": k,
+                   "colour_start": asdict(start) if (k > 0 and start) else None,
+                   "out": str(paths[k]), "part": k,
                    "warmup": WARMUP_FRAMES}
             proc = subprocess.Popen(
                 [sys.executable, "-m", "estimators._partworker", json.dumps(arg)],

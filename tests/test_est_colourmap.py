@@ -1,4 +1,5 @@
-"""Fingertip colour map: cells land where they should, light gains cancel, no marker = NaN."""
+"""Fingertip colour map: cells land where they should, light gains cancel, no marker = NaN,
+the grid follows the hand's rigid motion."""
 
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def _frame(h: int, w: int, ppm: float, patch_mm: tuple[float, float] | None,
 @pytest.mark.parametrize("ppm", [2.33, 7.0])
 def test_a_patch_lands_in_its_cell_at_any_resolution(ppm: float) -> None:
     rng = np.random.default_rng(1)
-    p = ColourMapParams(half_size_mm=(20.0, 20.0), cell_mm=2.0)
+    p = ColourMapParams(half_size_mm=(20.0, 20.0), cell_mm=2.0, stabilise=False)
     rows, cols = p.grid
     assert (rows, cols) == (20, 20)
     h, w = int(60 * ppm), int(80 * ppm)
@@ -49,7 +50,7 @@ def test_a_patch_lands_in_its_cell_at_any_resolution(ppm: float) -> None:
 
 def test_light_gains_cancel_in_the_features() -> None:
     rng = np.random.default_rng(2)
-    p = ColourMapParams(half_size_mm=(20.0, 20.0), cell_mm=2.0)
+    p = ColourMapParams(half_size_mm=(20.0, 20.0), cell_mm=2.0, stabilise=False)
     img, c, r = _frame(300, 400, 5.0, (8.0, -6.0), rng)
     gain = np.array([0.9, 1.05, 1.08])  # light level and colour temperature
     dim = np.clip(img.astype(np.float64) * gain, 0, 255).round().astype(np.uint8)
@@ -75,7 +76,10 @@ def test_no_marker_gives_nan_rows() -> None:
     rng = np.random.default_rng(3)
     img, _, _ = _frame(180, 320, 2.33, None, rng)
     blank = np.full_like(img, 100)
-    res = extract_frames([img, blank, img], FeatureParams(), decode_thread=False)
+    # scale_frames=1: the first frame fixes the scale and is the hand-tracking reference
+    # (the tracking box lies outside this small picture: the grid stays in the tool frame)
+    params = FeatureParams(colour=ColourMapParams(scale_frames=1))
+    res = extract_frames([img, blank, img], params, decode_thread=False)
     assert res.colour_map is not None
     assert res.colour_map.shape == (3, ColourMapParams().n_raw)
     assert np.isfinite(res.colour_map[0]).all() and np.isfinite(res.colour_map[2]).all()
@@ -90,3 +94,80 @@ def test_bad_parameters_are_refused() -> None:
         ColourMapParams(cell_mm=0)
     with pytest.raises(UsageError):
         colour_features(np.zeros((2, 5)))
+
+
+def _hand_scene(ppm: float, rng: np.random.Generator):
+    """A textured 'hand' layer over a static desk, a fixed marker (the tool) and a red patch
+    on the hand at (10, 6) mm from the marker. ``render(dx, dy, deg)`` moves the hand
+    rigidly about the marker (px, degrees)."""
+    h, w = int(130 * ppm), int(200 * ppm)
+    c = np.array([45 * ppm, h / 2])
+    desk = np.full((h, w, 3), (70, 80, 90), np.float32)
+    tex = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 1.2 * ppm)
+    tex = (tex - tex.mean()) / tex.std()
+    hand = np.dstack([120 + 18 * tex, 140 + 18 * tex, 190 + 15 * tex]).astype(np.float32)
+    alpha = np.zeros((h, w), np.float32)
+    cv2.rectangle(alpha, (int(c[0] - 15 * ppm), int(c[1] - 50 * ppm)), (w, int(c[1] + 55 * ppm)),
+                  1.0, -1)
+    x0, y0 = c[0] + 8 * ppm, c[1] + 4 * ppm
+    cv2.rectangle(hand, (int(x0), int(y0)), (int(x0 + 4 * ppm), int(y0 + 4 * ppm)),
+                  (40, 40, 220), -1)
+
+    def render(dx: float, dy: float, deg: float) -> np.ndarray:
+        m = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), -deg, 1.0)
+        m[:, 2] += (dx, dy)
+        hw = cv2.warpAffine(hand, m, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        aw = cv2.warpAffine(alpha, m, (w, h), flags=cv2.INTER_LINEAR)[..., None]
+        img = desk * (1 - aw) + hw * aw
+        cv2.circle(img, (int(round(c[0])), int(round(c[1]))), int(round(5 * ppm)),
+                   (30, 220, 235), -1)
+        return np.clip(img + rng.normal(0, 1.0, img.shape), 0, 255).astype(np.uint8)
+
+    return render, c, 5.0 * ppm
+
+
+@pytest.mark.parametrize("stabilise", [True, False])
+def test_the_grid_follows_the_hand(stabilise: bool) -> None:
+    ppm = 3.0
+    render, c, r = _hand_scene(ppm, np.random.default_rng(4))
+    p = ColourMapParams(half_size_mm=(20.0, 20.0), cell_mm=2.0, scale_frames=1,
+                        stabilise=stabilise)
+    ex = ColourMapExtractor(p)
+    rows, cols = p.grid
+    moves = [(0.0, 0.0, 0.0), (4.0, -3.0, 0.0), (-3.5, 2.5, 2.0), (2.0, 4.0, -2.5)]
+    peaks = []
+    for dx, dy, deg in moves:
+        cells = ex.push(render(dx, dy, deg), c, r).reshape(rows, cols, 3)
+        red = cells[..., 2] - cells[..., 1]
+        peaks.append(red[np.unravel_index(np.argmax(red), red.shape)])
+        if stabilise:
+            motion = ex.reference[1]
+            want = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), -deg, 1.0)
+            want[:, 2] += (dx, dy)
+            # where the motion takes a point on the patch (px): within 0.15 px
+            q = np.array([c[0] + 10 * ppm, c[1] + 6 * ppm, 1.0])
+            assert np.abs(motion @ q - want @ q).max() < 0.15
+        if len(peaks) == 1:
+            first = cells
+    drift = [np.abs(ex.push(render(*m), c, r).reshape(rows, cols, 3) - first)[..., 2].mean()
+             for m in moves[1:]]
+    if stabilise:
+        # the patch keeps its cell and the cells keep their colour
+        assert min(peaks) > 0.8 * max(peaks)
+        assert max(drift) < 2.0
+    else:  # a tool-frame grid sees the hand slide under it
+        assert max(drift) > 4.0
+
+
+def test_frames_before_the_reference_are_nan() -> None:
+    render, c, r = _hand_scene(3.0, np.random.default_rng(5))
+    ex = ColourMapExtractor(ColourMapParams(scale_frames=3))
+    rows = [ex.push(render(0.0, 0.0, 0.0), c, r) for _ in range(4)]
+    assert rows[0] is None and rows[1] is None  # the scale is not fixed yet
+    assert rows[2] is not None and rows[3] is not None  # frame 2 is the reference
+    assert ex.reference is not None
+    np.testing.assert_allclose(ex.reference[0], c)
+    with pytest.raises(UsageError):
+        ColourMapExtractor(ColourMapParams()).set_reference(render(0, 0, 0), c)
+    with pytest.raises(UsageError):
+        ColourMapParams(track_box_mm=(50.0, 0.0, 40.0, 10.0))
