@@ -105,7 +105,7 @@ class ColourMapExtractor:
     SUPER = 3
 
     #: ECC: at most this many iterations, stop when the warp changes by less than this
-    ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-4)
+    ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 1e-3)
     #: the smallest tracking image side (px at the tracking resolution) worth aligning
     MIN_TRACK_PX = 24
 

@@ -86,10 +86,13 @@ class TrainConfig:
     # (ignored with the causal filter)
     spatial_integral_backward: bool = True
     # fingertip colour map (not in the paper; estimators/colourmap.py): a linear model on the
-    # tool-frame grid of cell colours and their changes over spatial_delta_frames; its
+    # hand-stabilised grid of cell colours around the fingertips; its
     # prediction (out-of-fold on training rows) is one more spatial feature. Used when the
     # features hold a colour map; False: ignored
     colour_map: bool = True
+    # also give the colour model the cells' changes over spatial_delta_frames (off: the
+    # time-blocked CV of the hand-stabilised map is better without them, 1.67 vs 2.2 N^2)
+    colour_deltas: bool = False
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
@@ -308,7 +311,7 @@ def stream_rows(
             Xc[sel] = colour_features(ep.raw.colour_map[sel])
         ok_c = sel & np.isfinite(Xc).all(axis=1)
         Xc = _filtered(Xc, ok_c, ranges, ep.fps, cfg)
-        if cfg.spatial_delta_frames > 0:
+        if cfg.colour_deltas and cfg.spatial_delta_frames > 0:
             Xc = np.concatenate([Xc, _deltas(Xc, ok_c, ranges, cfg)], axis=1)
     ys = np.full(n, np.nan)
     yt = np.full(n, np.nan)
@@ -424,6 +427,7 @@ class ForceModel:
                 "spatial_integral_backward": self.config.spatial_integral_backward,
                 "colour_map": self.colour is not None,
                 "colour_candidates": list(self.config.colour_candidates),
+                "colour_deltas": self.config.colour_deltas,
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
@@ -505,6 +509,8 @@ class ForceModel:
             spatial_integral_backward=tc.get("spatial_integral_backward", False),
             colour_map=bool(tc.get("colour_map", False)),
             colour_candidates=tuple(tc.get("colour_candidates", ("pls8", "pls16"))),
+            # models from before this option always had the deltas
+            colour_deltas=bool(tc.get("colour_deltas", True)),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )

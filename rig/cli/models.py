@@ -70,8 +70,8 @@ def register(app: typer.Typer) -> None:
         colour_map: bool = typer.Option(
             True,
             "--colour-map/--no-colour-map",
-            help="Stack a PLS model of the fingertip colour map (tool-frame grid of cell "
-            "colours) into the spatial stream (not in the paper).",
+            help="Stack a PLS model of the fingertip colour map (a grid of cell colours that "
+            "follows the hand) into the spatial stream (not in the paper).",
         ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
         workers: int = typer.Option(
