@@ -171,3 +171,14 @@ def test_frames_before_the_reference_are_nan() -> None:
         ColourMapExtractor(ColourMapParams()).set_reference(render(0, 0, 0), c)
     with pytest.raises(UsageError):
         ColourMapParams(track_box_mm=(50.0, 0.0, 40.0, 10.0))
+
+
+def test_models_from_before_the_stabilisation_keep_their_grid() -> None:
+    new = FeatureParams()
+    assert new.colour.stabilise
+    d = new.to_dict()
+    assert FeatureParams.from_dict(d).colour.stabilise  # round trip
+    del d["colour"]["stabilise"]  # a manifest written before the option existed
+    old = FeatureParams.from_dict(d)
+    assert not old.colour.stabilise and old.colour.enabled
+    assert old.key() != new.key()  # and its cache is a different one

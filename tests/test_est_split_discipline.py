@@ -101,3 +101,23 @@ def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
     moved = fit_force_model([e2, eps[1]], cfg)
     assert not np.array_equal(moved.spatial.oof_, clean.spatial.oof_)
     assert not np.array_equal(moved.colour.oof_, clean.colour.oof_)
+
+
+def test_colour_deltas_option_widens_the_colour_inputs_and_is_saved(tmp_path) -> None:
+    from estimators.train import ForceModel
+
+    eps = [_episode(1, 900), _episode(2, 900)]
+    for ep in eps:
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+    n_cells = ColourMapParams().n_raw
+    for deltas in (False, True):
+        cfg = TrainConfig(candidates=("ridge",), n_folds=3, kalman_em_iter=2,
+                          colour_candidates=("pls8",), colour_deltas=deltas)
+        model = fit_force_model(eps, cfg)
+        assert model.colour is not None
+        assert model.colour.n_features_in_ == n_cells * (2 if deltas else 1)
+        model.save(tmp_path / f"m{int(deltas)}")
+        back = ForceModel.load(tmp_path / f"m{int(deltas)}")
+        assert back.config.colour_deltas is deltas
+        p, q = model.predict_episode(eps[0], eps[0].test), back.predict_episode(eps[0], eps[0].test)
+        assert np.array_equal(p["colour_N"], q["colour_N"], equal_nan=True)
