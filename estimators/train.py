@@ -93,6 +93,10 @@ class TrainConfig:
     # also give the colour model the cells' changes over spatial_delta_frames (off: the
     # time-blocked CV of the hand-stabilised map is better without them, 1.67 vs 2.2 N^2)
     colour_deltas: bool = False
+    # the spatial models learn the colour model's error (force - its out-of-fold prediction)
+    # and the spatial estimate is the colour model's plus theirs, so the trees' bounded
+    # output does not cap what the linear colour model reads at high force
+    spatial_on_colour_residual: bool = False
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
@@ -272,10 +276,15 @@ class StreamRows:
     y_s: np.ndarray  # (F,) force, NaN where not usable
     y_t: np.ndarray  # (F,) filtered force difference, NaN where not usable
     X_c: np.ndarray | None = None  # (F, colour map features) or None (no colour map)
+    y_force: np.ndarray | None = None  # (F,) the force (y_s may become a residual)
+
+    def __post_init__(self) -> None:
+        if self.y_force is None:
+            self.y_force = self.y_s.copy()
 
     @property
     def y_c(self) -> np.ndarray:
-        return self.y_s  # the colour map's label is the force, like the spatial stream's
+        return self.y_force  # the colour map's label is the force
 
 
 def stream_rows(
@@ -389,6 +398,8 @@ class ForceModel:
             out["colour_N"] = self.colour.predict(rows.X_c)
             X_s = np.concatenate([X_s, out["colour_N"][:, None]], axis=1)
         out["spatial_N"] = self.spatial.predict(X_s)
+        if self.colour is not None and self.config.spatial_on_colour_residual:
+            out["spatial_N"] = out["spatial_N"] + out["colour_N"]
         for a, b in ranges:
             x = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b])
             xs = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b], smooth=True)
@@ -428,6 +439,7 @@ class ForceModel:
                 "colour_map": self.colour is not None,
                 "colour_candidates": list(self.config.colour_candidates),
                 "colour_deltas": self.config.colour_deltas,
+                "spatial_on_colour_residual": self.config.spatial_on_colour_residual,
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
@@ -511,6 +523,7 @@ class ForceModel:
             colour_candidates=tuple(tc.get("colour_candidates", ("pls8", "pls16"))),
             # models from before this option always had the deltas
             colour_deltas=bool(tc.get("colour_deltas", True)),
+            spatial_on_colour_residual=bool(tc.get("spatial_on_colour_residual", False)),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )
@@ -611,6 +624,8 @@ def fit_force_model(
         oof_c = _on_frames(cm.oof_, where_c, episodes)
         for ei, rows in enumerate(per_ep_rows):
             rows.X_s = np.concatenate([rows.X_s, oof_c[ei][:, None]], axis=1)
+            if cfg.spatial_on_colour_residual:
+                rows.y_s = rows.y_s - oof_c[ei]  # (rows.y_force keeps the force)
     Xs_, ys_, bs_, where_s = gather("s")
     if ys_.size < 100:
         raise UsageError(
@@ -621,9 +636,12 @@ def fit_force_model(
     sp = StreamModel(**common).fit(Xs_, ys_, bs_, on_progress=lambda m: say(f"spatial {m}"))
     # out-of-fold spatial predictions back on the frame axis, per training range
     oof_s = _on_frames(sp.oof_, where_s, episodes)
+    if cm is not None and cfg.spatial_on_colour_residual:
+        oof_s = [s + c for s, c in zip(oof_s, oof_c, strict=True)]
     label_range = cfg.label_range_N
     if label_range is None:
-        label_range = float(np.ptp(ys_)) or 1.0
+        forces = np.concatenate([per_ep_rows[ei].y_force[idx] for ei, idx in where_s])
+        label_range = float(np.ptp(forces)) or 1.0
     scale = (label_range / ADC_FULL_SCALE) ** 2
     say("Kalman fusion: EM on out-of-fold training predictions")
     fusion = KalmanFusion(
@@ -636,7 +654,7 @@ def fit_force_model(
     )
     ei, a, b = best
     rows = per_ep_rows[ei]
-    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_s[a:b], rows.y_t[a:b])
+    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_force[a:b], rows.y_t[a:b])
     info = {
         "training_data_sha256": training_hash(episodes),
         "training": {

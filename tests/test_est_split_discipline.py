@@ -121,3 +121,26 @@ def test_colour_deltas_option_widens_the_colour_inputs_and_is_saved(tmp_path) ->
         assert back.config.colour_deltas is deltas
         p, q = model.predict_episode(eps[0], eps[0].test), back.predict_episode(eps[0], eps[0].test)
         assert np.array_equal(p["colour_N"], q["colour_N"], equal_nan=True)
+
+
+def test_spatial_on_colour_residual_adds_the_colour_estimate(tmp_path) -> None:
+    from estimators.train import ForceModel
+
+    eps = [_episode(1, 900), _episode(2, 900)]
+    for ep in eps:
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+    cfg = TrainConfig(candidates=("ridge",), n_folds=3, kalman_em_iter=2,
+                      colour_candidates=("pls8",), spatial_on_colour_residual=True)
+    model = fit_force_model(eps, cfg)
+    # the spatial models were fitted on force - colour OOF: their training labels are small
+    assert abs(model.spatial.y_range_[1]) < 0.5 * np.nanmax(eps[0].force_mean_N)
+    model.save(tmp_path / "m")
+    back = ForceModel.load(tmp_path / "m")
+    assert back.config.spatial_on_colour_residual
+    ep = eps[0]
+    (a, b), = ep.test
+    p, q = model.predict_episode(ep, ep.test), back.predict_episode(ep, ep.test)
+    assert np.array_equal(p["spatial_N"], q["spatial_N"], equal_nan=True)
+    f = ep.force_mean_N[a:b]
+    r2 = 1 - np.mean((p["spatial_N"][a:b] - f) ** 2) / np.var(f)
+    assert r2 > 0.6  # the sum is a force estimate, not a residual
