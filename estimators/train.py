@@ -559,6 +559,27 @@ def _on_frames(
     return out
 
 
+def _colour_gaps(episodes: list[EpisodeData]) -> tuple[int, int]:
+    """(preprocessed training frames without a colour row, preprocessed training frames),
+    from the first colour row on (the frames before the hand-tracking reference have none,
+    by design)."""
+    missing = marked = 0
+    for ep in episodes:
+        cm, geom = ep.raw.colour_map, ep.raw.geometry
+        if cm is None:
+            continue
+        have = np.flatnonzero(np.isfinite(cm[:, 0]))
+        first = int(have[0]) if have.size else len(cm)
+        for a, b in ep.train:
+            a = max(a, first)
+            if a >= b:
+                continue
+            has_marker = np.isfinite(geom[a:b, 0])
+            marked += int(has_marker.sum())
+            missing += int((has_marker & ~np.isfinite(cm[a:b, 0])).sum())
+    return missing, marked
+
+
 def fit_force_model(
     episodes: list[EpisodeData],
     cfg: TrainConfig,
@@ -617,6 +638,17 @@ def fit_force_model(
     if cfg.colour_map and all(r.X_c is not None for r in per_ep_rows):
         Xc_, yc_, bc_, where_c = gather("c")
         say(f"colour map: {yc_.size} frames x {Xc_.shape[1]} features")
+        missing, marked = _colour_gaps(episodes)
+        if missing:
+            say(
+                f"colour map: {missing} of {marked} preprocessed training frames have no "
+                "colour row (the back of the hand was not tracked)"
+                + (
+                    "; keep the back of the hand in view behind the fingertips"
+                    if missing > 0.2 * marked
+                    else ""
+                )
+            )
         cm = StreamModel(**{**common, "candidates": cfg.colour_candidates}).fit(
             Xc_, yc_, bc_, on_progress=lambda m: say(f"colour map {m}")
         )

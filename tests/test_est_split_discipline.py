@@ -144,3 +144,21 @@ def test_spatial_on_colour_residual_adds_the_colour_estimate(tmp_path) -> None:
     f = ep.force_mean_N[a:b]
     r2 = 1 - np.mean((p["spatial_N"][a:b] - f) ** 2) / np.var(f)
     assert r2 > 0.6  # the sum is a force estimate, not a residual
+
+
+def test_training_says_how_many_frames_lack_a_colour_row() -> None:
+    eps = [_episode(1, 900), _episode(2, 900)]
+    for ep in eps:
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+    eps[0].raw.colour_map[100:400] = np.nan  # e.g. the hand's back left the picture
+    cfg = TrainConfig(candidates=("ridge",), n_folds=3, kalman_em_iter=2,
+                      colour_candidates=("pls8",))
+    said: list[str] = []
+    fit_force_model(eps, cfg, on_progress=said.append)
+    gap = [m for m in said if "have no colour row" in m]
+    assert len(gap) == 1 and gap[0].startswith("colour map: 300 of 1400 ")
+    assert "keep the back of the hand in view" in gap[0]  # 21 % of the frames: a hint
+    eps[0].raw.colour_map[:] = _episode(1, 900).raw.colour_map
+    said.clear()
+    fit_force_model(eps, cfg, on_progress=said.append)
+    assert not [m for m in said if "have no colour row" in m]
