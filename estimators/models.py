@@ -76,6 +76,20 @@ class SaturatingTarget(TransformerMixin, BaseEstimator):
         return -self.f0 * np.log1p(-g)
 
 
+class LastColumn(RegressorMixin, BaseEstimator):
+    """The last input column as the prediction, nothing fitted: a stacked model's own input
+    offered to the ensemble selection (the colour model's out-of-fold estimate, so the
+    ensemble can keep some of the linear colour model where trees saturate)."""
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> LastColumn:
+        self.n_features_in_ = np.asarray(X).shape[1]
+        return self
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        check_is_fitted(self, "n_features_in_")
+        return np.asarray(X, float)[:, -1].copy()
+
+
 def _pls_saturating(n_components: int, f0: float) -> BaseEstimator:
     return TransformedTargetRegressor(
         regressor=make_pipeline(StandardScaler(), PLS1(n_components)),
@@ -93,6 +107,8 @@ def candidate_models(random_state: int = 0, n_jobs: int = 2) -> dict[str, BaseEs
         # the same on the saturating label 1 - exp(-f / 8 N) (blanching-like cues)
         "pls8_sat": _pls_saturating(8, 8.0),
         "pls16_sat": _pls_saturating(16, 8.0),
+        # the spatial stream's last input, the colour model's estimate, as it is
+        "colour_estimate": LastColumn(),
         "ridge": make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 4, 15))),
         "knn": make_pipeline(
             StandardScaler(), KNeighborsRegressor(n_neighbors=15, weights="distance")

@@ -97,6 +97,9 @@ class TrainConfig:
     # and the spatial estimate is the colour model's plus theirs, so the trees' bounded
     # output does not cap what the linear colour model reads at high force
     spatial_on_colour_residual: bool = False
+    # the spatial ensemble may also take the colour model's estimate as it is (ensemble
+    # selection weighs it against the fitted families by the same CV)
+    spatial_colour_estimate: bool = True
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
@@ -440,6 +443,7 @@ class ForceModel:
                 "colour_candidates": list(self.config.colour_candidates),
                 "colour_deltas": self.config.colour_deltas,
                 "spatial_on_colour_residual": self.config.spatial_on_colour_residual,
+                "spatial_colour_estimate": self.config.spatial_colour_estimate,
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
@@ -524,6 +528,7 @@ class ForceModel:
             # models from before this option always had the deltas
             colour_deltas=bool(tc.get("colour_deltas", True)),
             spatial_on_colour_residual=bool(tc.get("spatial_on_colour_residual", False)),
+            spatial_colour_estimate=bool(tc.get("spatial_colour_estimate", False)),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )
@@ -665,7 +670,13 @@ def fit_force_model(
             "sessions or check the episode's valid mask"
         )
     say(f"spatial stream: {ys_.size} frames x {Xs_.shape[1]} features")
-    sp = StreamModel(**common).fit(Xs_, ys_, bs_, on_progress=lambda m: say(f"spatial {m}"))
+    spatial_common = common
+    if cm is not None and cfg.spatial_colour_estimate:
+        # the colour estimate (the last spatial input) is one more ensemble candidate
+        spatial_common = {**common, "candidates": (*cfg.candidates, "colour_estimate")}
+    sp = StreamModel(**spatial_common).fit(
+        Xs_, ys_, bs_, on_progress=lambda m: say(f"spatial {m}")
+    )
     # out-of-fold spatial predictions back on the frame axis, per training range
     oof_s = _on_frames(sp.oof_, where_s, episodes)
     if cm is not None and cfg.spatial_on_colour_residual:

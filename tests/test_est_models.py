@@ -85,3 +85,19 @@ def test_pls_on_the_saturating_label_fits_a_saturating_cue() -> None:
     y = np.array([[0.0], [1.0], [5.0], [14.0]])
     assert np.allclose(t.inverse_transform(t.transform(y)), y)
     assert np.isfinite(t.inverse_transform(np.array([[1.5]]))).all()  # capped, never inf
+
+
+def test_last_column_is_the_stacked_input_as_it_is() -> None:
+    from estimators.models import LastColumn, StreamModel
+
+    rng = np.random.default_rng(0)
+    y = rng.normal(5, 2, 600)
+    good = y + rng.normal(0, 0.3, 600)  # a good stacked estimate in the last column
+    X = np.column_stack([rng.normal(size=(600, 3)), good])
+    np.testing.assert_array_equal(LastColumn().fit(X, y).predict(X), good)
+    sm = StreamModel(candidates=("ridge", "colour_estimate"), n_folds=3, guard=5).fit(X, y)
+    assert sm.weights_.get("colour_estimate", 0) > 0  # the CV keeps it...
+    assert sm.cv_mse_["colour_estimate"] == pytest.approx(np.mean((good - y) ** 2), rel=0.05)
+    X[:, -1] = rng.normal(5, 2, 600)  # ...and drops it when it is noise
+    sm = StreamModel(candidates=("ridge", "colour_estimate"), n_folds=3, guard=5).fit(X, y)
+    assert "colour_estimate" not in sm.weights_

@@ -119,6 +119,9 @@ def test_colour_deltas_option_widens_the_colour_inputs_and_is_saved(tmp_path) ->
         model.save(tmp_path / f"m{int(deltas)}")
         back = ForceModel.load(tmp_path / f"m{int(deltas)}")
         assert back.config.colour_deltas is deltas
+        # the spatial ensemble was offered the colour estimate itself
+        assert "colour_estimate" in model.spatial.candidates
+        assert back.config.spatial_colour_estimate
         p, q = model.predict_episode(eps[0], eps[0].test), back.predict_episode(eps[0], eps[0].test)
         assert np.array_equal(p["colour_N"], q["colour_N"], equal_nan=True)
 
