@@ -213,7 +213,8 @@ class ColourMapExtractor:
 
     def push(self, frame_bgr: np.ndarray, center_px: np.ndarray | None,
              radius_px: float, pyramid: Pyramid | None = None) -> np.ndarray | None:
-        """Mean B, G, R of every cell (row-major, channels last), or None without a marker.
+        """Mean B, G, R of every cell (row-major, channels last), or None without a marker,
+        before the hand-tracking reference (``stabilise``) or when the hand's alignment fails.
 
         ``pyramid``: a ``Pyramid`` of this frame covering the grid (optional, faster)."""
         if center_px is None or not np.all(np.isfinite(center_px)) or not radius_px > 0:

@@ -132,7 +132,8 @@ class RawFeatures:
     histograms; ``ok_spatial`` / ``ok_temporal`` (F,) bool (False: failed, the rows are zero);
     ``geometry`` (F, 6) float: m1 x, m1 y, m2 x, m2 y (px), scale (px), angle (rad), NaN
     where preprocessing failed; ``reason`` (F,) uint8 failure code (see ``REASONS``);
-    ``colour_map`` (F, n_raw) float32 cell means (NaN rows: no marker), or None when the
+    ``colour_map`` (F, n_raw) float32 cell means (NaN rows: no marker, before the hand-tracking
+    reference, or the hand not tracked), or None when the
     colour map is off (see colourmap.py).
     """
 

@@ -98,7 +98,8 @@ class TrainConfig:
     # output does not cap what the linear colour model reads at high force
     spatial_on_colour_residual: bool = False
     # the spatial ensemble may also take the colour model's estimate as it is (ensemble
-    # selection weighs it against the fitted families by the same CV)
+    # selection weighs it against the fitted families by the same CV; not with
+    # spatial_on_colour_residual, whose label is the colour model's error)
     spatial_colour_estimate: bool = True
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
@@ -671,7 +672,7 @@ def fit_force_model(
         )
     say(f"spatial stream: {ys_.size} frames x {Xs_.shape[1]} features")
     spatial_common = common
-    if cm is not None and cfg.spatial_colour_estimate:
+    if cm is not None and cfg.spatial_colour_estimate and not cfg.spatial_on_colour_residual:
         # the colour estimate (the last spatial input) is one more ensemble candidate
         spatial_common = {**common, "candidates": (*cfg.candidates, "colour_estimate")}
     sp = StreamModel(**spatial_common).fit(
