@@ -144,12 +144,12 @@ def simulate(
                          faults=FaultConfig(corrupt_rate=corrupt_rate), keep_truth=False)
     port = fw.start()
     try:
-        typer.echo(port)
-        say(f"virtual rig on [bold]{port}[/] (speed {speed:g}, clock {ppm:+g} ppm, seed {seed}"
-            f"{', corrupting bytes' if corrupt_rate else ''}); "
-            + ("Ctrl-C to stop" if duration_s is None else f"for {duration_s:g} s"))
-        end = None if duration_s is None else time.monotonic() + duration_s
-        try:
+        try:  # Ctrl-C at any moment from here on (even while the banner prints) ends cleanly
+            typer.echo(port)
+            say(f"virtual rig on [bold]{port}[/] (speed {speed:g}, clock {ppm:+g} ppm, seed "
+                f"{seed}{', corrupting bytes' if corrupt_rate else ''}); "
+                + ("Ctrl-C to stop" if duration_s is None else f"for {duration_s:g} s"))
+            end = None if duration_s is None else time.monotonic() + duration_s
             while end is None or time.monotonic() < end:
                 time.sleep(0.05 if end is None else min(0.05, max(end - time.monotonic(), 0)))
                 if fw.error is not None:
