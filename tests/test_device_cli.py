@@ -115,8 +115,12 @@ def test_simulate_subprocess_until_ctrl_c(tmp_path) -> None:
     """The real console script: prints the port, serves a Rig, exits 0 on SIGINT."""
     profile = tmp_path / "p.csv"
     profile.write_text("t_s,left_N,right_N\n0,0,0\n1,10,5\n2,0,0\n")
+    # SIGINT as at a terminal: a shell starts background jobs with SIGINT ignored, and the
+    # child would inherit that (e.g. `make test &`)
     with subprocess.Popen([str(RIG), "simulate", "--speed", "0", "--profile", str(profile)],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)
+                          ) as proc:
         try:
             port = proc.stdout.readline().strip()  # type: ignore[union-attr]
             assert port.startswith("/dev/")
