@@ -93,13 +93,9 @@ class TrainConfig:
     # also give the colour model the cells' changes over spatial_delta_frames (off: the
     # time-blocked CV of the hand-stabilised map is better without them, 1.67 vs 2.2 N^2)
     colour_deltas: bool = False
-    # the spatial models learn the colour model's error (force - its out-of-fold prediction)
-    # and the spatial estimate is the colour model's plus theirs, so the trees' bounded
-    # output does not cap what the linear colour model reads at high force
-    spatial_on_colour_residual: bool = False
     # the spatial ensemble may also take the colour model's estimate as it is (ensemble
-    # selection weighs it against the fitted families by the same CV; not with
-    # spatial_on_colour_residual, whose label is the colour model's error)
+    # selection weighs it against the fitted families by the same CV): trees cannot read
+    # above the forces of their leaves, the linear colour model extrapolates further
     spatial_colour_estimate: bool = True
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
@@ -131,6 +127,11 @@ class TrainConfig:
             raise UsageError("spatial_delta_frames and spatial_lead_frames must be >= 0")
         if any(not (t > 0) for t in self.spatial_integral_tau_s):
             raise UsageError("spatial_integral_tau_s must all be > 0 s")
+        if "colour_estimate" in (*self.candidates, *self.colour_candidates):
+            raise UsageError(
+                "colour_estimate is not a model family to search (the spatial stream adds "
+                "it when it has a colour map); leave it out of the model lists"
+            )
         if self.kalman_em_iter < 0:
             raise UsageError(f"kalman_em_iter must be >= 0, got {self.kalman_em_iter}")
 
@@ -280,15 +281,10 @@ class StreamRows:
     y_s: np.ndarray  # (F,) force, NaN where not usable
     y_t: np.ndarray  # (F,) filtered force difference, NaN where not usable
     X_c: np.ndarray | None = None  # (F, colour map features) or None (no colour map)
-    y_force: np.ndarray | None = None  # (F,) the force (y_s may become a residual)
-
-    def __post_init__(self) -> None:
-        if self.y_force is None:
-            self.y_force = self.y_s.copy()
 
     @property
     def y_c(self) -> np.ndarray:
-        return self.y_force  # the colour map's label is the force
+        return self.y_s  # the colour map's label is the force, like the spatial stream's
 
 
 def stream_rows(
@@ -402,8 +398,6 @@ class ForceModel:
             out["colour_N"] = self.colour.predict(rows.X_c)
             X_s = np.concatenate([X_s, out["colour_N"][:, None]], axis=1)
         out["spatial_N"] = self.spatial.predict(X_s)
-        if self.colour is not None and self.config.spatial_on_colour_residual:
-            out["spatial_N"] = out["spatial_N"] + out["colour_N"]
         for a, b in ranges:
             x = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b])
             xs = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b], smooth=True)
@@ -443,7 +437,6 @@ class ForceModel:
                 "colour_map": self.colour is not None,
                 "colour_candidates": list(self.config.colour_candidates),
                 "colour_deltas": self.config.colour_deltas,
-                "spatial_on_colour_residual": self.config.spatial_on_colour_residual,
                 "spatial_colour_estimate": self.config.spatial_colour_estimate,
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
@@ -528,7 +521,6 @@ class ForceModel:
             colour_candidates=tuple(tc.get("colour_candidates", ("pls8", "pls16"))),
             # models from before this option always had the deltas
             colour_deltas=bool(tc.get("colour_deltas", True)),
-            spatial_on_colour_residual=bool(tc.get("spatial_on_colour_residual", False)),
             spatial_colour_estimate=bool(tc.get("spatial_colour_estimate", False)),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
@@ -662,8 +654,6 @@ def fit_force_model(
         oof_c = _on_frames(cm.oof_, where_c, episodes)
         for ei, rows in enumerate(per_ep_rows):
             rows.X_s = np.concatenate([rows.X_s, oof_c[ei][:, None]], axis=1)
-            if cfg.spatial_on_colour_residual:
-                rows.y_s = rows.y_s - oof_c[ei]  # (rows.y_force keeps the force)
     Xs_, ys_, bs_, where_s = gather("s")
     if ys_.size < 100:
         raise UsageError(
@@ -672,7 +662,7 @@ def fit_force_model(
         )
     say(f"spatial stream: {ys_.size} frames x {Xs_.shape[1]} features")
     spatial_common = common
-    if cm is not None and cfg.spatial_colour_estimate and not cfg.spatial_on_colour_residual:
+    if cm is not None and cfg.spatial_colour_estimate:
         # the colour estimate (the last spatial input) is one more ensemble candidate
         spatial_common = {**common, "candidates": (*cfg.candidates, "colour_estimate")}
     sp = StreamModel(**spatial_common).fit(
@@ -680,12 +670,9 @@ def fit_force_model(
     )
     # out-of-fold spatial predictions back on the frame axis, per training range
     oof_s = _on_frames(sp.oof_, where_s, episodes)
-    if cm is not None and cfg.spatial_on_colour_residual:
-        oof_s = [s + c for s, c in zip(oof_s, oof_c, strict=True)]
     label_range = cfg.label_range_N
     if label_range is None:
-        forces = np.concatenate([per_ep_rows[ei].y_force[idx] for ei, idx in where_s])
-        label_range = float(np.ptp(forces)) or 1.0
+        label_range = float(np.ptp(ys_)) or 1.0
     scale = (label_range / ADC_FULL_SCALE) ** 2
     say("Kalman fusion: EM on out-of-fold training predictions")
     fusion = KalmanFusion(
@@ -698,7 +685,7 @@ def fit_force_model(
     )
     ei, a, b = best
     rows = per_ep_rows[ei]
-    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_force[a:b], rows.y_t[a:b])
+    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_s[a:b], rows.y_t[a:b])
     info = {
         "training_data_sha256": training_hash(episodes),
         "training": {

@@ -126,29 +126,6 @@ def test_colour_deltas_option_widens_the_colour_inputs_and_is_saved(tmp_path) ->
         assert np.array_equal(p["colour_N"], q["colour_N"], equal_nan=True)
 
 
-def test_spatial_on_colour_residual_adds_the_colour_estimate(tmp_path) -> None:
-    from estimators.train import ForceModel
-
-    eps = [_episode(1, 900), _episode(2, 900)]
-    for ep in eps:
-        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
-    cfg = TrainConfig(candidates=("ridge",), n_folds=3, kalman_em_iter=2,
-                      colour_candidates=("pls8",), spatial_on_colour_residual=True)
-    model = fit_force_model(eps, cfg)
-    # the spatial models were fitted on force - colour OOF: their training labels are small
-    assert abs(model.spatial.y_range_[1]) < 0.5 * np.nanmax(eps[0].force_mean_N)
-    model.save(tmp_path / "m")
-    back = ForceModel.load(tmp_path / "m")
-    assert back.config.spatial_on_colour_residual
-    ep = eps[0]
-    (a, b), = ep.test
-    p, q = model.predict_episode(ep, ep.test), back.predict_episode(ep, ep.test)
-    assert np.array_equal(p["spatial_N"], q["spatial_N"], equal_nan=True)
-    f = ep.force_mean_N[a:b]
-    r2 = 1 - np.mean((p["spatial_N"][a:b] - f) ** 2) / np.var(f)
-    assert r2 > 0.6  # the sum is a force estimate, not a residual
-
-
 def test_training_says_how_many_frames_lack_a_colour_row() -> None:
     eps = [_episode(1, 900), _episode(2, 900)]
     for ep in eps:
@@ -165,3 +142,14 @@ def test_training_says_how_many_frames_lack_a_colour_row() -> None:
     said.clear()
     fit_force_model(eps, cfg, on_progress=said.append)
     assert not [m for m in said if "have no colour row" in m]
+
+
+def test_colour_estimate_is_not_a_family_a_user_can_list() -> None:
+    import pytest
+
+    from dataset.errors import UsageError
+
+    with pytest.raises(UsageError, match="colour_estimate"):
+        TrainConfig(candidates=("ridge", "colour_estimate"))
+    with pytest.raises(UsageError, match="colour_estimate"):
+        TrainConfig(colour_candidates=("colour_estimate",))
