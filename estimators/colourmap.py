@@ -16,7 +16,7 @@ Hand stabilisation (``stabilise``, on by default): the hand drifts and turns by 
 while it holds the tool, which slides skin texture, creases and shading across the cells and
 buries the blanching that changes a cell by a level or two. So the grid follows the hand's
 rigid motion: the back of the hand (``track_box_mm``, well behind the fingertips, where force
-neither blanches nor compresses the skin) is aligned to the same box in a reference frame by
+hardly blanches or compresses the skin) is aligned to the same box in a reference frame by
 OpenCV's ECC (``findTransformECC``, Euclidean: shift + rotation; started from a phase
 correlation shift, so a frame's result does not depend on the frames before it), and the
 grid, laid out around marker 1 in the reference frame, is carried by that motion. The
@@ -119,11 +119,9 @@ class ColourMapExtractor:
         self._ref: _Reference | None = None
 
     @property
-    def reference(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(marker 1 of the reference frame, the hand's last tracked 2x3 motion from it)."""
-        if self._ref is None:
-            return None
-        return self._ref.center.copy(), self._ref.last.copy()
+    def reference_center(self) -> np.ndarray | None:
+        """Marker 1 in the hand-tracking reference frame (None before the reference)."""
+        return None if self._ref is None else self._ref.center.copy()
 
     def fix_scale(self, px_per_mm: float) -> None:
         """Use this mm scale from now on (a worker that starts mid-video gets the scale the
@@ -200,10 +198,7 @@ class ColourMapExtractor:
         motion = np.empty((2, 3))
         motion[:, :2] = rot
         motion[:, 2] = warp[:, 2] / f + o - rot @ o
-        if not np.all(np.isfinite(motion)):
-            return None
-        ref.last = motion
-        return motion
+        return motion if np.all(np.isfinite(motion)) else None
 
     def box_px(self, center_px: np.ndarray, radius_px: float) -> tuple[float, float, float, float]:
         """Full-frame bounding box of the grid (for a shared ``Pyramid``)."""
@@ -227,7 +222,8 @@ class ColourMapExtractor:
                 return None  # before the reference frame
             if self._ref is None:
                 self.set_reference(frame_bgr, center_px)
-            if self._ref is not None and self._ref.template is not None:
+            assert self._ref is not None
+            if self._ref.template is not None:
                 motion = self.track(frame_bgr)
                 if motion is None:
                     return None
@@ -269,7 +265,6 @@ class _Reference:
         self.scale = scale
         self.template: np.ndarray | None = None
         self.window: np.ndarray | None = None
-        self.last = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
     def cut(self, frame_bgr: np.ndarray) -> np.ndarray:
         """The box of a frame as float32 grey at the tracking resolution."""

@@ -468,6 +468,8 @@ def _extract_part(
             if params.colour.stabilise:
                 for _, ref_frame in ep.iter_frames(cs.ref_index, cs.ref_index + 1):
                     fz.cmap.set_reference(ref_frame, np.array(cs.ref_center))
+                if fz.cmap.reference_center is None:  # else its rows would not match
+                    raise FormatError(f"cannot decode the reference frame {cs.ref_index}")
         first = max(0, start - warmup)
         with h5py.File(out_path, "w-") as fh:
             sink = _Sink(params.temporal.n_fine, fh, params.n_colour)

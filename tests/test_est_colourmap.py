@@ -137,11 +137,13 @@ def test_the_grid_follows_the_hand(stabilise: bool) -> None:
     moves = [(0.0, 0.0, 0.0), (4.0, -3.0, 0.0), (-3.5, 2.5, 2.0), (2.0, 4.0, -2.5)]
     peaks = []
     for dx, dy, deg in moves:
-        cells = ex.push(render(dx, dy, deg), c, r).reshape(rows, cols, 3)
+        frame = render(dx, dy, deg)
+        cells = ex.push(frame, c, r).reshape(rows, cols, 3)
         red = cells[..., 2] - cells[..., 1]
         peaks.append(red[np.unravel_index(np.argmax(red), red.shape)])
         if stabilise:
-            motion = ex.reference[1]
+            motion = ex.track(frame)
+            assert motion is not None
             want = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), -deg, 1.0)
             want[:, 2] += (dx, dy)
             # where the motion takes a point on the patch (px): within 0.15 px
@@ -165,8 +167,7 @@ def test_frames_before_the_reference_are_nan() -> None:
     rows = [ex.push(render(0.0, 0.0, 0.0), c, r) for _ in range(4)]
     assert rows[0] is None and rows[1] is None  # the scale is not fixed yet
     assert rows[2] is not None and rows[3] is not None  # frame 2 is the reference
-    assert ex.reference is not None
-    np.testing.assert_allclose(ex.reference[0], c)
+    np.testing.assert_allclose(ex.reference_center, c)
     with pytest.raises(UsageError):
         ColourMapExtractor(ColourMapParams()).set_reference(render(0, 0, 0), c)
     with pytest.raises(UsageError):
