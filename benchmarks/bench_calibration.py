@@ -25,14 +25,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dataset.calibration import (  # noqa: E402
-    LoadPoint,
     SettleCriterion,
     counts_to_newtons,
-    find_settled_window,
     fit_sensor,
     hobbyist_counts_to_newtons,
 )
-from rig.sim.fsr import FSRParams, FSRSensor  # noqa: E402
+from rig.sim.fsr import FSRParams, FSRSensor, settled_load_points  # noqa: E402
 
 LOADS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 15.0)
 TEST_LOADS = (0.7, 1.5, 3.0, 4.0, 7.0, 8.5, 12.0, 13.5)
@@ -42,26 +40,14 @@ CONDITIONS = {
 }
 
 
-def _measure(sensor, steps, t0, crit, dur_s=6.0):
-    pts, t = [], t0
-    for load, direction in steps:
-        ts = t + np.arange(0.0, dur_s, 0.01)
-        cs = np.array([sensor.counts(load, x) for x in ts], dtype=float)
-        i0, i1, ok = find_settled_window(ts, cs, crit)
-        keep = cs[i0:i1]
-        pts.append(LoadPoint(load_N=load, direction=direction, counts_mean=float(keep.mean()),
-                             counts_std=float(keep.std()), n_samples=i1 - i0, settled=ok))
-        t = ts[-1] + 1.0
-    return pts, t
-
-
 def run_memory(params: FSRParams, seed: int):
     sensor = FSRSensor(params, seed=seed)
     crit = SettleCriterion(window_s=2.0)
     steps = [(v, "up") for v in LOADS] + [(v, "down") for v in reversed(LOADS[:-1])]
-    pts, t = _measure(sensor, steps, 0.0, crit)
+    pts, t = settled_load_points(sensor, steps, dur_s=6.0, gap_s=1.0, criterion=crit)
     curve = fit_sensor(pts, sensor="left")
-    test, _ = _measure(sensor, [(0.0, "up")] + [(v, "up") for v in TEST_LOADS], t, crit)
+    test, _ = settled_load_points(sensor, [(0.0, "up")] + [(v, "up") for v in TEST_LOADS],
+                                  t0_s=t, dur_s=6.0, gap_s=1.0, criterion=crit)
     return curve, np.array([p.counts_mean for p in test[1:]])
 
 

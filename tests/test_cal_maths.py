@@ -32,7 +32,13 @@ from dataset.calibration import (
     reference_points,
 )
 from dataset.errors import CalibrationError, FormatError, UsageError
-from rig.sim.fsr import FSRParams, FSRSensor, divider_counts, make_sensor_pair
+from rig.sim.fsr import (
+    FSRParams,
+    FSRSensor,
+    divider_counts,
+    make_sensor_pair,
+    settled_load_points,
+)
 
 LOADS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 15.0)
 TEST_LOADS = (0.7, 1.5, 3.0, 4.0, 7.0, 8.5, 12.0, 13.5)  # never used in a fit
@@ -43,19 +49,9 @@ def _steps(loads=LOADS, down=True):
     return up + ([(v, "down") for v in reversed(loads[:-1])] if down else [])
 
 
-def _measure(sensor, steps, t0=0.0, dur_s=4.0, crit=None):
-    """Sample a sensor at 100 Hz for dur_s per step and keep the settled window."""
-    crit = crit or SettleCriterion(window_s=2.0)
-    pts, t = [], t0
-    for load, direction in steps:
-        ts = t + np.arange(0.0, dur_s, 0.01)
-        cs = np.array([sensor.counts(load, x) for x in ts], dtype=float)
-        i0, i1, ok = find_settled_window(ts, cs, crit)
-        keep = cs[i0:i1]
-        pts.append(LoadPoint(load_N=load, direction=direction, counts_mean=float(keep.mean()),
-                             counts_std=float(keep.std()), n_samples=i1 - i0, settled=ok))
-        t = ts[-1] + 0.01
-    return pts, t
+def _measure(sensor, steps, t0=0.0):
+    """Sample a sensor at 100 Hz for 4 s per step and keep the settled window."""
+    return settled_load_points(sensor, steps, t0_s=t0)
 
 
 # -- divider ----------------------------------------------------------------------------------

@@ -229,3 +229,25 @@ def make_sensor_pair(seed: int = 0, params: FSRParams | None = None,
     if overrides:
         base = replace(base, **overrides)
     return FSRSensor(base, seed=2 * int(seed) + 1), FSRSensor(base, seed=2 * int(seed) + 2)
+
+
+def settled_load_points(sensor: FSRSensor, steps: Any, *, t0_s: float = 0.0,
+                        dur_s: float = 4.0, gap_s: float = 0.01,
+                        criterion: Any = None) -> tuple[list, float]:
+    """Hold each ``(load_N, direction)`` of ``steps`` on ``sensor`` for ``dur_s``, sampled at
+    100 Hz, and keep its settled window (``dataset.calibration.find_settled_window``), as a
+    calibration session does: the ``LoadPoint`` list and the time after the last step (plus
+    ``gap_s``). For benchmarks and tests of the calibration maths without a port."""
+    from dataset.calibration import LoadPoint, SettleCriterion, find_settled_window
+
+    crit = criterion if criterion is not None else SettleCriterion(window_s=2.0)
+    pts, t = [], float(t0_s)
+    for load, direction in steps:
+        ts = t + np.arange(0.0, dur_s, 0.01)
+        cs = np.array([sensor.counts(load, x) for x in ts], dtype=float)
+        i0, i1, ok = find_settled_window(ts, cs, crit)
+        keep = cs[i0:i1]
+        pts.append(LoadPoint(load_N=load, direction=direction, counts_mean=float(keep.mean()),
+                             counts_std=float(keep.std()), n_samples=i1 - i0, settled=ok))
+        t = float(ts[-1]) + gap_s
+    return pts, t
