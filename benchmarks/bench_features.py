@@ -63,16 +63,22 @@ def time_decode(path: Path) -> tuple[int, float, float]:
     return n, time.perf_counter() - t0, time.process_time() - c0
 
 
-def time_extract(path: Path, params) -> tuple[int, float, float, float]:
+def time_extract(path: Path, params, *, heap: bool = False) -> tuple[int, float, float, float]:
+    """Frames, wall s, CPU s and (with ``heap``) the Python heap peak in MB of one streaming
+    extraction. ``tracemalloc`` slows Python down, so the heap is measured in a pass of its
+    own and that pass's times are not reported."""
     from estimators.features import extract_frames, read_video_frames
 
     frames, _, _ = read_video_frames(path)
-    tracemalloc.start()
+    if heap:
+        tracemalloc.start()
     c0, t0 = time.process_time(), time.perf_counter()
     raw = extract_frames(frames, params)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
+    peak = 0.0
+    if heap:
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
     return len(raw), wall, cpu, peak / 1e6
 
 
@@ -132,9 +138,11 @@ def main() -> None:
             variants.append(("Farneback", replace(base, temporal=TemporalParams(
                 method="farneback", px_per_unit=base.temporal.px_per_unit))))
         for name, params in variants:
-            n, wall, cpu, peak = time_extract(path, params)
+            n, wall, cpu, _ = time_extract(path, params)
             print(f"features {name:<10}: {n / wall:7.1f} frames/s  ({n / wall / FPS:.2f}x real "
-                  f"time), {1e3 * cpu / n:.1f} CPU-ms/frame, Python heap peak {peak:.1f} MB")
+                  f"time), {1e3 * cpu / n:.1f} CPU-ms/frame")
+        *_, peak = time_extract(path, base, heap=True)
+        print(f"Python heap peak (DIS {base.temporal.dis_preset}, separate pass): {peak:.1f} MB")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"process max RSS {rss:.0f} MB (includes the renderer when it ran)")
     if args.episode is not None:
