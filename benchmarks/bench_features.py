@@ -117,6 +117,15 @@ def main() -> None:
     from estimators.features import FeatureParams
     from estimators.temporal import TemporalParams
 
+    if args.episode is not None:
+        # first, while the only child processes are the extraction workers (the clip's ffmpeg
+        # encoder would otherwise count in RUSAGE_CHILDREN's peak)
+        for workers in (1, 2):
+            n, wall, crss = time_episode(args.episode, workers)
+            extra = f", worker max RSS {crss:.0f} MB" if workers > 1 else ""
+            print(f"episode, {workers} process{'es' if workers > 1 else ''}: {n} frames in "
+                  f"{wall:.1f} s = {n / wall:7.1f} frames/s ({n / wall / FPS:.2f}x real time)"
+                  f"{extra}")
     w, h = (int(v) for v in args.size.split("x"))
     with tempfile.TemporaryDirectory() as td:
         path = args.video
@@ -145,13 +154,6 @@ def main() -> None:
         print(f"Python heap peak (DIS {base.temporal.dis_preset}, separate pass): {peak:.1f} MB")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"process max RSS {rss:.0f} MB (includes the renderer when it ran)")
-    if args.episode is not None:
-        for workers in (1, 2):
-            n, wall, crss = time_episode(args.episode, workers)
-            extra = f", worker max RSS {crss:.0f} MB" if workers > 1 else ""
-            print(f"episode, {workers} process{'es' if workers > 1 else ''}: {n} frames in "
-                  f"{wall:.1f} s = {n / wall:7.1f} frames/s ({n / wall / FPS:.2f}x real time)"
-                  f"{extra}")
 
 
 if __name__ == "__main__":
