@@ -50,6 +50,7 @@ def predict_video(
         "fused_N": pred["fused_N"],
         "fused_smooth_N": pred["fused_smooth_N"],
         "ok_spatial": raw.ok_spatial,
+        "spatial_colour_only": pred["spatial_colour_only"],
         "ok_temporal": raw.ok_temporal,
     }
 

@@ -97,6 +97,9 @@ class TrainConfig:
     # selection weighs it against the fitted families by the same CV): trees cannot read
     # above the forces of their leaves, the linear colour model extrapolates further
     spatial_colour_estimate: bool = True
+    # where the fingertip ROI has no skin (the HSV features failed) but the colour map has a
+    # row (it does not use the skin mask), the spatial estimate is the colour model's alone
+    spatial_colour_fallback: bool = True
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
@@ -371,7 +374,8 @@ class ForceModel:
 
         Keys: ``spatial_N``, ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman filter),
         ``fused_smooth_N`` (RTS), ``fused_dN``, ``colour_N`` (the colour-map model alone, NaN
-        without one); each range is filtered independently.
+        without one), ``spatial_colour_only`` (bool: the frame's spatial estimate is the colour
+        model's, because the fingertip ROI had no skin); each range is filtered independently.
         """
         if self.colour is not None and ep.raw.colour_map is None:
             raise UsageError(
@@ -398,6 +402,14 @@ class ForceModel:
             out["colour_N"] = self.colour.predict(rows.X_c)
             X_s = np.concatenate([X_s, out["colour_N"][:, None]], axis=1)
         out["spatial_N"] = self.spatial.predict(X_s)
+        out["spatial_colour_only"] = np.zeros(n, bool)
+        if self.colour is not None and self.config.spatial_colour_fallback:
+            # no skin in the fingertip ROI, but a colour-map row: the colour model's estimate
+            fb = np.isnan(out["spatial_N"]) & np.isfinite(out["colour_N"]) & ~np.isfinite(
+                rows.X_s
+            ).all(axis=1)
+            out["spatial_N"][fb] = np.clip(out["colour_N"][fb], *self.spatial.y_range_)
+            out["spatial_colour_only"] = fb
         for a, b in ranges:
             x = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b])
             xs = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b], smooth=True)
@@ -438,6 +450,7 @@ class ForceModel:
                 "colour_candidates": list(self.config.colour_candidates),
                 "colour_deltas": self.config.colour_deltas,
                 "spatial_colour_estimate": self.config.spatial_colour_estimate,
+                "spatial_colour_fallback": self.config.spatial_colour_fallback,
                 "label_range_N": self.config.label_range_N,
                 "seed": self.config.seed,
             },
@@ -522,6 +535,7 @@ class ForceModel:
             # models from before this option always had the deltas
             colour_deltas=bool(tc.get("colour_deltas", True)),
             spatial_colour_estimate=bool(tc.get("spatial_colour_estimate", False)),
+            spatial_colour_fallback=bool(tc.get("spatial_colour_fallback", False)),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )
@@ -576,6 +590,16 @@ def _colour_gaps(episodes: list[EpisodeData]) -> tuple[int, int]:
             marked += int(has_marker.sum())
             missing += int((has_marker & ~np.isfinite(cm[a:b, 0])).sum())
     return missing, marked
+
+
+def _spatial_coverage(ep: EpisodeData) -> tuple[int, int]:
+    """(training frames with skin in the fingertip ROI, training frames with a marker)."""
+    n_roi = n_marked = 0
+    for a, b in ep.train:
+        marked = np.isfinite(ep.raw.geometry[a:b, 0])
+        n_marked += int(marked.sum())
+        n_roi += int((marked & ep.raw.ok_spatial[a:b]).sum())
+    return n_roi, n_marked
 
 
 def fit_force_model(
@@ -654,6 +678,15 @@ def fit_force_model(
         oof_c = _on_frames(cm.oof_, where_c, episodes)
         for ei, rows in enumerate(per_ep_rows):
             rows.X_s = np.concatenate([rows.X_s, oof_c[ei][:, None]], axis=1)
+    for ep in episodes:
+        n_roi, n_marked = _spatial_coverage(ep)
+        if n_marked and n_roi < 0.5 * n_marked:
+            say(
+                f"{ep.name}: only {n_roi} of {n_marked} training frames with a marker have skin "
+                "in the fingertip ROI, so the spatial stream learns little from this episode "
+                "(the skin model may have taken the desk or another skin-coloured surface for "
+                "skin); keep skin-coloured surfaces away from the hand or cover them"
+            )
     Xs_, ys_, bs_, where_s = gather("s")
     if ys_.size < 100:
         raise UsageError(
@@ -678,11 +711,19 @@ def fit_force_model(
     fusion = KalmanFusion(
         scale=scale, n_iter=cfg.kalman_em_iter, use_em=cfg.kalman_em_iter > 0, method=cfg.kalman_fit
     )
-    # EM on the longest training range (the filter must not integrate across range gaps)
-    best = max(
-        ((ei, a, b) for ei, ep in enumerate(episodes) for a, b in ep.train),
-        key=lambda r: r[2] - r[1],
-    )
+    # EM on the training range with the most frames where both streams have an out-of-fold
+    # estimate (the filter must not integrate across range gaps)
+    def both(r: tuple[int, int, int]) -> int:
+        ei, a, b = r
+        return int((np.isfinite(oof_s[ei][a:b]) & np.isfinite(oof_t[ei][a:b])).sum())
+
+    ranges = [(ei, a, b) for ei, ep in enumerate(episodes) for a, b in ep.train]
+    best = max(ranges, key=lambda r: (both(r), r[2] - r[1]))
+    if both(best) < 3:
+        raise UsageError(
+            "no training range has frames with both a spatial and a temporal estimate, so the "
+            "Kalman fusion cannot be fitted; check the messages above about the fingertip ROI"
+        )
     ei, a, b = best
     rows = per_ep_rows[ei]
     fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_s[a:b], rows.y_t[a:b])

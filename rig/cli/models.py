@@ -175,6 +175,8 @@ def register(app: typer.Typer) -> None:
 
         Example: rig predict model/ --video MVI_0001.MOV -o forces.csv
         """
+        import numpy as np
+
         from dataset.errors import UsageError
         from estimators.predict import predict_video, write_forces_csv
         from estimators.train import ForceModel
@@ -187,8 +189,14 @@ def register(app: typer.Typer) -> None:
         with _progress() as factory:
             res = predict_video(model, video, progress=factory(video.name, 0))
         write_forces_csv(res, output)
-        ok = float(res["ok_spatial"].mean()) if res["frame"].size else 0.0
+        n = res["frame"].size
+        ok = float(np.isfinite(res["spatial_N"]).mean()) if n else 0.0
+        only = int(res["spatial_colour_only"].sum())
+        note = (
+            f"; {only} of them from the colour map alone (no skin found in the fingertip ROI)"
+            if only
+            else ""
+        )
         _common.say(
-            f"{res['frame'].size} frames ({100 * ok:.1f}% with a spatial estimate) "
-            f"written to {output}"
+            f"{n} frames ({100 * ok:.1f}% with a spatial estimate{note}) written to {output}"
         )

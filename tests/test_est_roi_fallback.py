@@ -1,0 +1,114 @@
+"""An episode whose fingertip ROI holds no skin (the skin model took a wooden desk for skin,
+rig demo --seed 3): training says so, the Kalman fit uses a range where both streams exist,
+and the spatial estimate falls back to the colour model's where the colour map has rows."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_est_split_discipline import _episode
+
+from dataset.errors import UsageError
+from estimators.features import RawFeatures
+from estimators.train import EpisodeData, ForceModel, TrainConfig, fit_force_model
+
+CFG = TrainConfig(candidates=("ridge",), n_folds=3, kalman_em_iter=2, colour_candidates=("pls8",))
+
+
+def _no_roi_skin(ep: EpisodeData, a: int = 0, b: int | None = None) -> EpisodeData:
+    """The same episode with empty fingertip-ROI histograms in frames [a, b)."""
+    b = len(ep.raw) if b is None else b
+    ok = ep.raw.ok_spatial.copy()
+    sf = ep.raw.spatial_fine.copy()
+    ok[a:b] = False
+    sf[a:b] = 0
+    r = ep.raw
+    raw = RawFeatures(sf, r.temporal_fine, ok, r.ok_temporal, r.geometry, r.reason, r.colour_map)
+    return EpisodeData(name=ep.name, fps=ep.fps, raw=raw, force_mean_N=ep.force_mean_N,
+                       dforce_raw_N=ep.dforce_raw_N, usable=ep.usable, train=ep.train,
+                       test=ep.test, content_sha256=ep.content_sha256)
+
+
+def test_an_episode_without_roi_skin_is_named_and_the_kalman_fit_avoids_it() -> None:
+    big = _episode(1, 1400)
+    big.train, big.test = [(0, 1000), (1200, 1400)], [(1060, 1140)]
+    eps = [_no_roi_skin(big), _episode(2, 900)]
+    eps[1].train, eps[1].test = [(0, 500), (700, 900)], [(540, 660)]
+    said: list[str] = []
+    model = fit_force_model(eps, CFG, on_progress=said.append)
+    warn = [m for m in said if "fingertip ROI" in m]
+    assert len(warn) == 1 and warn[0].startswith("ep1: only 0 of 1200 training frames")
+    # the longest range (ep1 0..1000) has no spatial estimate: EM ran on ep2's 0..500
+    assert model.info["training"]["kalman_em_range"] == [1, 0, 500]
+    # an episode with skin in the ROI gets no message
+    said.clear()
+    fit_force_model([_episode(1, 1400), eps[1]], CFG, on_progress=said.append)
+    assert not [m for m in said if "fingertip ROI" in m]
+
+
+def test_no_roi_skin_anywhere_is_a_usage_error() -> None:
+    eps = [_episode(1, 900), _episode(2, 900)]
+    for ep in eps:
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+    with pytest.raises(UsageError, match="no skin pixels in the fingertip ROI"):
+        fit_force_model([_no_roi_skin(ep) for ep in eps], CFG)
+
+
+def test_no_range_with_both_streams_is_a_usage_error() -> None:
+    from dataclasses import replace
+
+    eps = []
+    for seed in (1, 2):
+        ep = _no_roi_skin(_episode(seed, 900), 250)  # ROI skin only in frames 0..250
+        ep.raw.ok_temporal[:250] = False  # ... where the flow failed
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+        eps.append(ep)
+    cfg = replace(CFG, spatial_integral_tau_s=())  # no temporal inputs to the spatial stream
+    with pytest.raises(UsageError, match="both a spatial and a temporal estimate"):
+        fit_force_model(eps, cfg)
+
+
+@pytest.mark.parametrize("fallback", [True, False])
+def test_spatial_estimate_falls_back_to_the_colour_model_without_roi_skin(
+    fallback: bool, tmp_path
+) -> None:
+    eps = [_episode(1, 900), _episode(2, 900)]
+    for ep in eps:
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+    from dataclasses import replace
+
+    model = fit_force_model(eps, replace(CFG, spatial_colour_fallback=fallback))
+    back = ForceModel.load(model.save(tmp_path / "m"))
+    assert back.config.spatial_colour_fallback is fallback
+    test = _no_roi_skin(eps[0], 580, 620)
+    for m in (model, back):
+        p = m.predict_episode(test, test.test)
+        hole = np.zeros(len(test.raw), bool)
+        hole[580:620] = True
+        inside = slice(540, 660)
+        assert np.isfinite(p["colour_N"][inside]).all()
+        if fallback:
+            assert np.array_equal(p["spatial_colour_only"], hole)
+            assert np.allclose(p["spatial_N"][hole], p["colour_N"][hole])
+            assert np.isfinite(p["fused_N"][inside]).all()
+        else:
+            assert not p["spatial_colour_only"].any()
+            assert np.isnan(p["spatial_N"][hole]).all()
+        # frames with skin in the ROI keep the full spatial model (finite, not flagged)
+        rest = np.zeros(len(test.raw), bool)
+        rest[inside] = True
+        rest &= ~hole
+        assert np.isfinite(p["spatial_N"][rest]).all() and not p["spatial_colour_only"][rest].any()
+
+
+def test_models_saved_before_the_fallback_keep_nan(tmp_path) -> None:
+    import json
+
+    eps = [_episode(1, 900), _episode(2, 900)]
+    for ep in eps:
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+    d = fit_force_model(eps, CFG).save(tmp_path / "m")
+    man = json.loads((d / "manifest.json").read_text())
+    del man["train_config"]["spatial_colour_fallback"]
+    (d / "manifest.json").write_text(json.dumps(man))
+    assert ForceModel.load(d).config.spatial_colour_fallback is False
