@@ -84,6 +84,8 @@ class EpisodeResult:
     usable: np.ndarray
     estimates: dict[str, np.ndarray]
     metrics: dict[str, dict[str, float]]
+    # scored test frames whose spatial estimate is the colour model's alone (no ROI skin)
+    spatial_colour_only: int = 0
 
 
 def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
@@ -131,7 +133,8 @@ def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
             "mse_adc": mse_adc,
         }
     t = np.arange(n) / ep.fps
-    return EpisodeResult(ep.name, t, y, use, est, metrics)
+    only = int((use & np.isfinite(pred["spatial_N"]) & pred["spatial_colour_only"]).sum())
+    return EpisodeResult(ep.name, t, y, use, est, metrics, only)
 
 
 def write_report(
@@ -187,6 +190,14 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
             f" {_fmt(r.metrics[k]['mse_N2'], 4)} | {_fmt(r.metrics[k]['r2'])} " for r in results
         )
         lines.append(f"| {STREAM_TITLES[k]} |{cells}|")
+    for r in results:
+        if r.spatial_colour_only:
+            lines += [
+                "",
+                f"{r.name}: the spatial estimate of {r.spatial_colour_only} of "
+                f"{r.metrics['spatial']['n_frames']} scored frames is the colour model's alone "
+                "(no skin was found in the fingertip ROI there).",
+            ]
     lines += ["", "## RMSE and the paper's units", ""]
     lines += [
         "| episode | stream | frames | RMSE (N) | RMSE (% of range) | MSE (ADC counts^2) |",

@@ -112,3 +112,18 @@ def test_models_saved_before_the_fallback_keep_nan(tmp_path) -> None:
     del man["train_config"]["spatial_colour_fallback"]
     (d / "manifest.json").write_text(json.dumps(man))
     assert ForceModel.load(d).config.spatial_colour_fallback is False
+
+
+def test_the_report_says_how_many_scored_frames_used_the_fallback(tmp_path) -> None:
+    from estimators.evaluate import evaluate_episode, write_report
+
+    eps = [_episode(1, 900), _episode(2, 900)]
+    for ep in eps:
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+    model = fit_force_model(eps, CFG)
+    res = [evaluate_episode(model, _no_roi_skin(eps[0], 580, 620)), evaluate_episode(model, eps[1])]
+    assert [r.spatial_colour_only for r in res] == [40, 0]
+    write_report(res, model, tmp_path / "rep")
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "ep1: the spatial estimate of 40 of 120 scored frames is the colour model's" in md
+    assert "ep2: the spatial estimate" not in md
