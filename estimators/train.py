@@ -30,7 +30,7 @@ import json
 import os
 import platform
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -93,6 +93,12 @@ class TrainConfig:
     # also give the colour model the cells' changes over spatial_delta_frames (off: the
     # time-blocked CV of the hand-stabilised map is better without them, 1.67 vs 2.2 N^2)
     colour_deltas: bool = False
+    # the colour model's inputs: frame k uses the cells of frame k + lead (offline only, like
+    # spatial_lead_frames: the fingertip outline follows force through the tissue's lag). The
+    # lead is chosen among colour_lead_candidates by the colour model's time-blocked CV
+    # (ignored with the causal filter: 0); colour_lead_frames is the one a fitted model uses
+    colour_lead_candidates: tuple[int, ...] = (0, 1, 2)
+    colour_lead_frames: int = 0
     # the spatial ensemble may also take the colour model's estimate as it is (ensemble
     # selection weighs it against the fitted families by the same CV): trees cannot read
     # above the forces of their leaves, the linear colour model extrapolates further
@@ -111,6 +117,13 @@ class TrainConfig:
     label_range_N: float | None = None
     seed: int = 0
     n_jobs: int = 2
+
+    @property
+    def colour_leads(self) -> tuple[int, ...]:
+        """Colour-model leads to choose from (only 0 with the causal filter)."""
+        if self.filter_mode == "causal":
+            return (0,)
+        return tuple(dict.fromkeys(self.colour_lead_candidates)) or (0,)
 
     @property
     def integral_backward(self) -> bool:
@@ -135,6 +148,10 @@ class TrainConfig:
                 "colour_estimate is not a model family to search (the spatial stream adds "
                 "it when it has a colour map); leave it out of the model lists"
             )
+        if any(k < 0 for k in self.colour_lead_candidates) or self.colour_lead_frames < 0:
+            raise UsageError("colour_lead_candidates and colour_lead_frames must be >= 0")
+        if self.colour_lead_frames and self.filter_mode == "causal":
+            raise UsageError("colour_lead_frames looks into the future; it needs zero_phase")
         if self.kalman_em_iter < 0:
             raise UsageError(f"kalman_em_iter must be >= 0, got {self.kalman_em_iter}")
 
@@ -325,6 +342,8 @@ def stream_rows(
         Xc = _filtered(Xc, ok_c, ranges, ep.fps, cfg)
         if cfg.colour_deltas and cfg.spatial_delta_frames > 0:
             Xc = np.concatenate([Xc, _deltas(Xc, ok_c, ranges, cfg)], axis=1)
+        if cfg.colour_lead_frames > 0:
+            Xc = _lead(Xc, ok_c, ranges, cfg.colour_lead_frames)
     ys = np.full(n, np.nan)
     yt = np.full(n, np.nan)
     if labels:
@@ -449,6 +468,8 @@ class ForceModel:
                 "colour_map": self.colour is not None,
                 "colour_candidates": list(self.config.colour_candidates),
                 "colour_deltas": self.config.colour_deltas,
+                "colour_lead_candidates": list(self.config.colour_lead_candidates),
+                "colour_lead_frames": self.config.colour_lead_frames,
                 "spatial_colour_estimate": self.config.spatial_colour_estimate,
                 "spatial_colour_fallback": self.config.spatial_colour_fallback,
                 "label_range_N": self.config.label_range_N,
@@ -534,6 +555,8 @@ class ForceModel:
             colour_candidates=tuple(tc.get("colour_candidates", ("pls8", "pls16"))),
             # models from before this option always had the deltas
             colour_deltas=bool(tc.get("colour_deltas", True)),
+            colour_lead_candidates=tuple(tc.get("colour_lead_candidates", (0,))),
+            colour_lead_frames=int(tc.get("colour_lead_frames", 0)),
             spatial_colour_estimate=bool(tc.get("spatial_colour_estimate", False)),
             spatial_colour_fallback=bool(tc.get("spatial_colour_fallback", False)),
             label_range_N=tc["label_range_N"],
@@ -658,8 +681,9 @@ def fit_force_model(
             rows.X_s = np.concatenate([rows.X_s, li], axis=1)
     cm = None
     if cfg.colour_map and all(r.X_c is not None for r in per_ep_rows):
-        Xc_, yc_, bc_, where_c = gather("c")
+        Xc_, yc_, _, _ = gather("c")
         say(f"colour map: {yc_.size} frames x {Xc_.shape[1]} features")
+        del Xc_
         missing, marked = _colour_gaps(episodes)
         if missing:
             say(
@@ -671,9 +695,37 @@ def fit_force_model(
                     else ""
                 )
             )
-        cm = StreamModel(**{**common, "candidates": cfg.colour_candidates}).fit(
-            Xc_, yc_, bc_, on_progress=lambda m: say(f"colour map {m}")
-        )
+        # the lead by the colour model's CV (the same rows for every lead: it shifts within runs)
+        unled = [r.X_c for r in per_ep_rows]
+        lead_cv: dict[str, float] = {}
+        cm, best_lead = None, 0
+        for lead in cfg.colour_leads:
+            for ei, ep in enumerate(episodes):
+                X = unled[ei]
+                per_ep_rows[ei].X_c = (
+                    _lead(X, np.isfinite(X).all(axis=1), ep.train, lead) if lead else X
+                )
+            Xc_, yc_, bc_, where_c = gather("c")
+            tag = f"colour map (lead {lead}) " if len(cfg.colour_leads) > 1 else "colour map "
+            m = StreamModel(**{**common, "candidates": cfg.colour_candidates}).fit(
+                Xc_, yc_, bc_, on_progress=lambda msg, tag=tag: say(tag + msg)
+            )
+            lead_cv[str(lead)] = m.cv_mse_["ensemble"]
+            if cm is None or m.cv_mse_["ensemble"] < cm.cv_mse_["ensemble"]:
+                cm, best_lead, best_where = m, lead, where_c
+        where_c = best_where
+        for ei, ep in enumerate(episodes):
+            X = unled[ei]
+            per_ep_rows[ei].X_c = (
+                _lead(X, np.isfinite(X).all(axis=1), ep.train, best_lead) if best_lead else X
+            )
+        cfg = replace(cfg, colour_lead_frames=best_lead)
+        if len(lead_cv) > 1:
+            say(
+                f"colour map: lead {best_lead} frames (CV MSE by lead: "
+                + ", ".join(f"{k}: {v:.3f}" for k, v in lead_cv.items())
+                + ")"
+            )
         # stacking on the colour model's out-of-fold predictions (honest noise level)
         oof_c = _on_frames(cm.oof_, where_c, episodes)
         for ei, rows in enumerate(per_ep_rows):
@@ -745,6 +797,8 @@ def fit_force_model(
         },
         "label_units": episodes[0].label_units,
     }
+    if cm is not None:
+        info["colour_lead_cv_mse"] = lead_cv
     return ForceModel(cfg, limits, sp, tm, fusion, info, cm)
 
 
