@@ -681,9 +681,6 @@ def fit_force_model(
             rows.X_s = np.concatenate([rows.X_s, li], axis=1)
     cm = None
     if cfg.colour_map and all(r.X_c is not None for r in per_ep_rows):
-        Xc_, yc_, _, _ = gather("c")
-        say(f"colour map: {yc_.size} frames x {Xc_.shape[1]} features")
-        del Xc_
         missing, marked = _colour_gaps(episodes)
         if missing:
             say(
@@ -699,26 +696,29 @@ def fit_force_model(
         unled = [r.X_c for r in per_ep_rows]
         lead_cv: dict[str, float] = {}
         cm, best_lead = None, 0
-        for lead in cfg.colour_leads:
+
+        def set_colour_lead(lead: int) -> None:
             for ei, ep in enumerate(episodes):
                 X = unled[ei]
                 per_ep_rows[ei].X_c = (
                     _lead(X, np.isfinite(X).all(axis=1), ep.train, lead) if lead else X
                 )
+
+        for lead in cfg.colour_leads:
+            set_colour_lead(lead)
             Xc_, yc_, bc_, where_c = gather("c")
+            if cm is None:
+                say(f"colour map: {yc_.size} frames x {Xc_.shape[1]} features")
             tag = f"colour map (lead {lead}) " if len(cfg.colour_leads) > 1 else "colour map "
             m = StreamModel(**{**common, "candidates": cfg.colour_candidates}).fit(
                 Xc_, yc_, bc_, on_progress=lambda msg, tag=tag: say(tag + msg)
             )
+            del Xc_, yc_, bc_  # one copy of the colour rows at a time
             lead_cv[str(lead)] = m.cv_mse_["ensemble"]
             if cm is None or m.cv_mse_["ensemble"] < cm.cv_mse_["ensemble"]:
                 cm, best_lead, best_where = m, lead, where_c
         where_c = best_where
-        for ei, ep in enumerate(episodes):
-            X = unled[ei]
-            per_ep_rows[ei].X_c = (
-                _lead(X, np.isfinite(X).all(axis=1), ep.train, best_lead) if best_lead else X
-            )
+        set_colour_lead(best_lead)
         cfg = replace(cfg, colour_lead_frames=best_lead)
         if len(lead_cv) > 1:
             say(
