@@ -633,6 +633,9 @@ def fit_force_model(
 ) -> ForceModel:
     """Fit the whole estimator on the training ranges of ``episodes`` (never their tests)."""
     say = on_progress or (lambda _m: None)
+    # the colour lead is chosen below among colour_lead_candidates; rows are built without
+    # one (a config passed back in from a fitted model must not add its lead twice)
+    cfg = replace(cfg, colour_lead_frames=0)
     limits = learn_limits(episodes, cfg)
     per_ep_rows = [stream_rows(ep, ep.train, limits, cfg) for ep in episodes]
     common = {

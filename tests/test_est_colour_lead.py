@@ -78,3 +78,11 @@ def test_models_saved_before_the_colour_lead_use_none(tmp_path) -> None:
     (d / "manifest.json").write_text(json.dumps(man))
     cfg = ForceModel.load(d).config
     assert cfg.colour_lead_frames == 0 and cfg.colour_leads == (0,)
+
+
+def test_a_fitted_models_config_passed_back_in_does_not_lead_twice() -> None:
+    first = fit_force_model(_eps(2), CFG)
+    assert first.config.colour_lead_frames == 2
+    again = fit_force_model(_eps(2), first.config)  # e.g. retraining with a loaded config
+    assert again.config.colour_lead_frames == 2
+    assert again.info["colour_lead_cv_mse"] == first.info["colour_lead_cv_mse"]
