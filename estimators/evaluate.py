@@ -133,7 +133,7 @@ def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
             "mse_adc": mse_adc,
         }
     t = np.arange(n) / ep.fps
-    only = int((use & np.isfinite(pred["spatial_N"]) & pred["spatial_colour_only"]).sum())
+    only = int((use & pred["spatial_colour_only"]).sum())
     return EpisodeResult(ep.name, t, y, use, est, metrics, only)
 
 
