@@ -43,6 +43,7 @@ import numpy as np
 from dataset.errors import FormatError, UsageError
 from estimators.colourmap import ColourMapExtractor, ColourMapParams
 from estimators.preprocess import (
+    HAND_IMPLAUSIBLE,
     FrameGeometry,
     Preprocessor,
     PreprocessParams,
@@ -64,6 +65,7 @@ REASONS = {
     1: "marker not found",
     2: "no hand skin near the marker",
     3: "markers 1 and 2 too close",
+    4: HAND_IMPLAUSIBLE,
     9: "other",
 }
 
@@ -103,7 +105,11 @@ class FeatureParams:
             return klass(**kw)
 
         return cls(
-            preprocess=conv(PreprocessParams, d.get("preprocess", {})),
+            # a model from before the hand check and its table preprocesses as it did
+            preprocess=conv(
+                PreprocessParams,
+                {"hand_check": False, "hand_table": False, **d.get("preprocess", {})},
+            ),
             spatial=conv(SpatialParams, d.get("spatial", {})),
             temporal=conv(TemporalParams, d.get("temporal", {})),
             # a model from before the colour map had none, and one from before the hand

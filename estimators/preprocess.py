@@ -12,6 +12,12 @@ Per frame (``Preprocessor.process``):
    ``skin_maha``. The model only ever sees pixels (never labels) and only past frames, so it is
    what an online estimator can run too. In both cases the *hand* is the largest connected skin
    component close to the yellow marker; skin-hued clutter elsewhere is dropped.
+   The hand check (``hand_check``, adaptive only): a hand mask that covers much of the hand
+   disc's rim (it leaked into a skin-coloured desk) or is only a fingertip sends a search over
+   seed splits and tighter thresholds; the model found replaces the running one, and its hand
+   teaches a table that vetoes the colours more frequent in the background than in the hand.
+   A frame for which nothing passes is marked (``HAND_IMPLAUSIBLE``). docs/estimators.md has
+   the measurements.
 3. Marker 1: the yellow marker, HSV threshold + opening, the roundest sufficiently large blob
    (fill ratio of its enclosing circle), then a sub-pixel centre on the full frame: the centroid
    of a soft "yellowness" weight, calibrated between the marker interior and its surroundings
@@ -33,6 +39,10 @@ import numpy as np
 
 from dataset.errors import UsageError
 from dataset.jsonutil import dataclass_dict
+
+#: failure reason of a frame whose hand mask leaked into the background or is only a fingertip,
+#: and for which no skin model passing the check was found
+HAND_IMPLAUSIBLE = "hand mask leaks into the background or is too small"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,6 +66,31 @@ class PreprocessParams:
     skin_adapt_frames: float = 60.0
     # a seed more than this many times as spread (covariance trace) as the model is ignored
     skin_max_var_ratio: float = 2.0
+    # the seed is split in two materials when its two k-means clusters are more than this many
+    # pooled standard deviations apart (0: never split)
+    skin_split_sigma: float = 3.5
+    # check every frame's hand mask (below) and, where it fails, look for a skin model that
+    # passes: other seed splits first, then tighter Mahalanobis thresholds (in this order)
+    hand_check: bool = True
+    skin_split_fallbacks: tuple[float, ...] = (2.5, 0.0)
+    skin_maha_fallbacks: tuple[float, ...] = (2.5, 2.0)
+    # a hand mask covering more than this fraction of the hand disc's rim (its edge and the
+    # image border inside it) has leaked into the background (a desk of skin-like colour)
+    hand_max_leak: float = 0.2
+    # a model found by the search must pass a stricter leak (its hand teaches the table below)
+    hand_search_max_leak: float = 0.1
+    # a hand mask smaller than this many squared marker radii is a fingertip, not a hand
+    hand_min_area_markers: float = 50.0
+    # after a search, frames before the next one is allowed (a failing hand is marked meanwhile)
+    hand_recheck_frames: int = 30
+    # the veto table (with hand_check): learned from the first hand that passes the check and
+    # then from every one, it vetoes the colours this many times more frequent in the rest of
+    # the hand disc than in the hand; after a search found a model, the stricter ratio
+    hand_table: bool = True
+    hand_table_ratio: float = 4.0
+    hand_table_ratio_found: float = 1.0
+    # the hand is eroded, and the rest of the disc taken outside it dilated, by this kernel, px
+    hand_table_margin_px: int = 7
     # yellow marker: hue range (OpenCV 0..179), minimum saturation and value (0..255)
     marker_hue: tuple[int, int] = (18, 40)
     marker_s_min: int = 110
@@ -87,6 +122,26 @@ class PreprocessParams:
             problems.append(f"skin_max_var_ratio must be > 1, got {self.skin_max_var_ratio}")
         if self.skin_adapt_frames < 1:
             problems.append(f"skin_adapt_frames must be >= 1, got {self.skin_adapt_frames}")
+        if self.skin_split_sigma < 0:
+            problems.append(f"skin_split_sigma must be >= 0, got {self.skin_split_sigma}")
+        if any(v < 0 for v in self.skin_split_fallbacks):
+            problems.append(f"skin_split_fallbacks must be >= 0, got {self.skin_split_fallbacks}")
+        if any(v <= 0 for v in self.skin_maha_fallbacks):
+            problems.append(f"skin_maha_fallbacks must be > 0, got {self.skin_maha_fallbacks}")
+        for name in ("hand_max_leak", "hand_search_max_leak"):
+            if not 0 < getattr(self, name) <= 1:
+                problems.append(f"{name} must be in (0, 1], got {getattr(self, name)}")
+        if self.hand_min_area_markers < 0:
+            problems.append(
+                f"hand_min_area_markers must be >= 0, got {self.hand_min_area_markers}"
+            )
+        for name in ("hand_table_ratio", "hand_table_ratio_found"):
+            if not getattr(self, name) > 0:
+                problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.hand_table_margin_px < 1:
+            problems.append(f"hand_table_margin_px must be >= 1, got {self.hand_table_margin_px}")
+        if self.hand_recheck_frames < 1:
+            problems.append(f"hand_recheck_frames must be >= 1, got {self.hand_recheck_frames}")
         if not 0 < self.marker_min_roundness <= 1:
             problems.append(
                 f"marker_min_roundness must be in (0, 1], got {self.marker_min_roundness}"
@@ -298,7 +353,7 @@ def robust_skin_gaussian(
     cv2.setRNGSeed(0)
     _, lab, cen = cv2.kmeans(x.astype(np.float32), 2, None, crit, 2, cv2.KMEANS_PP_CENTERS)
     lab = lab.ravel()
-    if min((lab == 0).sum(), (lab == 1).sum()) >= 10:
+    if split_sigma > 0 and min((lab == 0).sum(), (lab == 1).sum()) >= 10:
         d = (cen[1] - cen[0]).astype(np.float64)
         nd = float(np.hypot(*d))
         if nd > 0:
@@ -359,14 +414,20 @@ class SkinModel:
         Evaluated once per call on the 256 x 256 (Cr, Cb) plane and looked up per pixel
         (8-bit chroma: the same answer as per pixel, several times faster)."""
         assert self.mean is not None and self.cov is not None
-        v = np.arange(256, dtype=np.float32)
-        dcr = v[:, None] - np.float32(self.mean[0])
-        dcb = v[None, :] - np.float32(self.mean[1])
-        inv = np.linalg.inv(self.cov).astype(np.float32)
-        d2 = inv[0, 0] * dcr * dcr + (inv[0, 1] + inv[1, 0]) * dcr * dcb + inv[1, 1] * dcb * dcb
-        table = (d2 < maha**2).astype(np.uint8).ravel()
-        idx = ycrcb[..., 1].astype(np.intp) * 256 + ycrcb[..., 2]
-        return table[idx]
+        return gaussian_mask(ycrcb, self.mean, self.cov, maha)
+
+
+def gaussian_mask(ycrcb: np.ndarray, mean: np.ndarray, cov: np.ndarray, maha: float) -> np.ndarray:
+    """uint8 0/1 mask of the pixels within ``maha`` Mahalanobis distance of a (Cr, Cb)
+    Gaussian (mean (2,), covariance (2, 2)); see ``SkinModel.mask``."""
+    v = np.arange(256, dtype=np.float32)
+    dcr = v[:, None] - np.float32(mean[0])
+    dcb = v[None, :] - np.float32(mean[1])
+    inv = np.linalg.inv(cov).astype(np.float32)
+    d2 = inv[0, 0] * dcr * dcr + (inv[0, 1] + inv[1, 0]) * dcr * dcb + inv[1, 1] * dcb * dcb
+    table = (d2 < maha**2).astype(np.uint8).ravel()
+    idx = ycrcb[..., 1].astype(np.intp) * 256 + ycrcb[..., 2]
+    return table[idx]
 
 
 class Preprocessor:
@@ -382,10 +443,20 @@ class Preprocessor:
         self.reset()
 
     def reset(self) -> None:
+        p = self.params
         self.skin_model = SkinModel(
-            self.params.skin_adapt_frames, max_var_ratio=self.params.skin_max_var_ratio
+            p.skin_adapt_frames, split_sigma=p.skin_split_sigma, max_var_ratio=p.skin_max_var_ratio
         )
         self._last_marker = None
+        # frames since the last search for a skin model, searches, and how many replaced it
+        self._since_search = p.hand_recheck_frames
+        self.searches = 0
+        self.replaced = 0
+        # the veto table: normalised (Cr, Cb) histograms of the hand and of the rest of the
+        # hand disc, and the ratio above which a colour is vetoed
+        self._hist: list[np.ndarray] | None = None
+        self._table: np.ndarray | None = None
+        self._ratio = p.hand_table_ratio
 
     def _hand(
         self, mask: np.ndarray, m1_w: np.ndarray, r_w: float
@@ -406,6 +477,87 @@ class Preprocessor:
         hand = np.isin(lab, keep).astype(np.uint8)
         ys, xs = np.nonzero(hand)
         return hand, np.array([xs.mean(), ys.mean()])
+
+    def _clean(self, m: np.ndarray) -> np.ndarray:
+        p = self.params
+        k = _kernel(p.morph_kernel_px)
+        if p.morph_open_iter:
+            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k, iterations=p.morph_open_iter)
+        if p.morph_close_iter:
+            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=p.morph_close_iter)
+        return m
+
+    def _plausible(
+        self, hand: tuple[np.ndarray, np.ndarray] | None, rim: np.ndarray, r_w: float,
+        max_leak: float | None = None,
+    ) -> bool:
+        """A hand mask that neither leaks into the background nor is only a fingertip."""
+        p = self.params
+        max_leak = p.hand_max_leak if max_leak is None else max_leak
+        if hand is None:
+            return False
+        mask = hand[0]
+        if mask.sum() < p.hand_min_area_markers * r_w * r_w:
+            return False
+        return bool(rim.any()) and float(mask[rim].mean()) <= max_leak
+
+    def _search(
+        self, ycrcb: np.ndarray, disc: np.ndarray, rim: np.ndarray, seed: np.ndarray | None,
+        m1_c: np.ndarray, r_w: float,
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Look for a skin model whose hand passes ``_plausible`` with the stricter
+        ``hand_search_max_leak``: the Gaussian of this frame's seed under each seed split, at
+        the configured Mahalanobis threshold and each tighter one. Of those that pass, the one
+        whose hand leaks least (the first in that order on a tie) replaces the running model and
+        teaches the table; None when none passes (the model is left as it was)."""
+        p = self.params
+        self.searches += 1
+        if seed is None or seed.shape[0] < 20:
+            return None
+        fits: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        best = None
+        for maha in (p.skin_maha, *p.skin_maha_fallbacks):
+            for split in (p.skin_split_sigma, *p.skin_split_fallbacks):
+                if split not in fits:
+                    fits[split] = robust_skin_gaussian(seed, split)
+                mu, cov = fits[split]
+                m = self._clean(gaussian_mask(ycrcb, mu, cov, maha) & disc)
+                hand = self._hand(m, m1_c, r_w)
+                if hand is not None and self._plausible(hand, rim, r_w, p.hand_search_max_leak):
+                    leak = float(hand[0][rim].mean())
+                    if best is None or leak < best[0]:
+                        best = (leak, split, hand)
+        if best is None:
+            return None
+        _, split, hand = best
+        self.skin_model.mean, self.skin_model.cov = fits[split]
+        self.skin_model.split_sigma = split
+        self.replaced += 1
+        self._hist = None
+        self._ratio = p.hand_table_ratio_found
+        self._update_table(ycrcb, disc, hand[0])
+        return hand
+
+    def _update_table(self, ycrcb: np.ndarray, disc: np.ndarray, hand: np.ndarray) -> None:
+        """Blend this frame's hand / background chroma histograms into the veto table (skin
+        model's time constant): a colour whose normalised histogram is more than ``_ratio``
+        times higher in the background than in the hand is vetoed; one seen in neither is
+        left to the Gaussian."""
+        p = self.params
+        k = _kernel(p.hand_table_margin_px)
+        fg = cv2.erode(hand, k)  # thin bridges into the desk and the edges are left out
+        bg = disc & (cv2.dilate(hand, k) == 0)
+        hists = []
+        for m in (fg, bg):
+            h = cv2.calcHist([ycrcb], [1, 2], m, [256, 256], [0, 256, 0, 256])
+            h = cv2.GaussianBlur(h, (0, 0), 1.0)
+            hists.append(h / max(float(h.sum()), 1.0))
+        if self._hist is None:
+            self._hist = hists
+        else:
+            a = 1.0 / p.skin_adapt_frames
+            self._hist = [(1 - a) * o + a * n for o, n in zip(self._hist, hists, strict=True)]
+        self._table = (self._hist[1] <= self._ratio * self._hist[0]).astype(np.uint8).ravel()
 
     def process(self, frame_bgr: np.ndarray) -> FrameGeometry:
         """Preprocess one frame (H, W, 3) uint8 BGR -> ``FrameGeometry``."""
@@ -436,24 +588,46 @@ class Preprocessor:
         disc = (d2 <= rad**2).astype(np.uint8)
         ycrcb = cv2.cvtColor(work[y0:y1, x0:x1], cv2.COLOR_BGR2YCrCb)
         base = skin_threshold(ycrcb, p) & disc
+        seed = None
         if p.adaptive_skin:
             ring = (d2 >= (p.seed_ring_markers[0] * r_w) ** 2) & (
                 d2 <= (p.seed_ring_markers[1] * r_w) ** 2
             )
-            seed = cv2.erode(base, _kernel(3)).astype(bool) & ring
-            self.skin_model.update(ycrcb[seed][:, 1:3].astype(np.float64))
-        if p.adaptive_skin and self.skin_model.mean is not None:
+            seed = ycrcb[cv2.erode(base, _kernel(3)).astype(bool) & ring][:, 1:3].astype(
+                np.float64
+            )
+            self.skin_model.update(seed)
+        adaptive = p.adaptive_skin and self.skin_model.mean is not None
+        if adaptive:
             m = self.skin_model.mask(ycrcb, p.skin_maha) & disc
-            k = _kernel(p.morph_kernel_px)
-            if p.morph_open_iter:
-                m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k, iterations=p.morph_open_iter)
-            if p.morph_close_iter:
-                m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=p.morph_close_iter)
+            if self._table is not None:
+                m &= self._table[ycrcb[..., 1].astype(np.intp) * 256 + ycrcb[..., 2]]
+            m = self._clean(m)
         else:
             m = base
         hand = self._hand(m, m1_c, r_w)
+        implausible = False
+        if adaptive and p.hand_check:
+            # the rim: the disc's edge and the image border inside it, 2 px wide
+            rim = (disc > 0) & (
+                cv2.erode(disc, _kernel(5), borderType=cv2.BORDER_CONSTANT, borderValue=0) == 0
+            )
+            self._since_search += 1
+            if not self._plausible(hand, rim, r_w):
+                found = None
+                if self._since_search > p.hand_recheck_frames:
+                    self._since_search = 0
+                    found = self._search(ycrcb, disc, rim, seed, m1_c, r_w)
+                if found is not None:
+                    hand = found
+                else:
+                    implausible = hand is not None
+            elif hand is not None and (p.hand_table or self._table is not None):
+                self._update_table(ycrcb, disc, hand[0])
         if hand is None:
             return _failed("no hand skin near the marker", ws, marker)
+        if implausible:
+            return _failed(HAND_IMPLAUSIBLE, ws, marker)
         skin_c, c2_c = hand
         skin = np.zeros((hh, ww), np.uint8)
         skin[y0:y1, x0:x1] = skin_c
