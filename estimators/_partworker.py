@@ -23,7 +23,7 @@ def main() -> None:
 
     a = json.loads(sys.argv[1])
     _extract_part(a["episode"], a["params"], a["start"], a["stop"], a["colour_start"], a["out"],
-                  a["part"], _Lines(), a["warmup"])
+                  a["part"], _Lines(), a["warmup"], a.get("table"))
 
 
 if __name__ == "__main__":

@@ -446,6 +446,21 @@ def _colour_start(episode: Any, params: FeatureParams, stop: int) -> ColourStart
     return None
 
 
+def _table_start(episode: Any, params: FeatureParams, stop: int) -> dict | None:
+    """The veto table exactly as a sequential pass first learns it (None: never, before
+    ``stop``, or the table is off)."""
+    p = params.preprocess
+    if not (p.adaptive_skin and p.hand_check):
+        return None
+    pre = Preprocessor(p)
+    for _, frame in episode.iter_frames(0, stop):
+        pre.process(frame)
+        state = pre.table_state()
+        if state is not None:
+            return state
+    return None
+
+
 def _extract_part(
     episode_path: str,
     params_json: str,
@@ -456,6 +471,7 @@ def _extract_part(
     part: int,
     messages: Any,
     warmup: int = WARMUP_FRAMES,
+    table_path: str | None = None,
 ) -> None:
     """Worker process: rows [start, stop) of an episode into ``out_path`` (HDF5)."""
     try:
@@ -468,6 +484,9 @@ def _extract_part(
         params = FeatureParams.from_dict(json.loads(params_json))
         ep = Episode.open(episode_path)
         fz = FrameFeaturizer(params)
+        if table_path is not None:
+            with np.load(table_path) as z:
+                fz.pre.set_table_state({k: z[k] for k in z.files})
         if colour_start is not None and fz.cmap is not None:
             cs = ColourStart(**colour_start)
             fz.cmap.fix_scale(cs.px_per_mm)
@@ -519,9 +538,13 @@ def _extract_parallel(
             return None
     base = Path(h5.filename)
     paths = [base.with_name(f"{base.name}.part{k}") for k in range(len(parts))]
-    for q in paths:
+    table_path = base.with_name(f"{base.name}.table.npz")
+    for q in (*paths, table_path):
         if q.exists():
             q.unlink()
+    table = _table_start(episode, params, parts[1][0])
+    if table is not None:
+        np.savez(table_path, **table)
     pj = json.dumps(params.to_dict(), sort_keys=True)
     messages: queue.Queue = queue.Queue()
     procs: list[subprocess.Popen] = []
@@ -545,7 +568,8 @@ def _extract_parallel(
             arg = {"episode": str(episode.path), "params": pj, "start": a, "stop": b,
                    "colour_start": asdict(start) if (k > 0 and start) else None,
                    "out": str(paths[k]), "part": k,
-                   "warmup": WARMUP_FRAMES}
+                   "warmup": WARMUP_FRAMES,
+                   "table": str(table_path) if (k > 0 and table is not None) else None}
             proc = subprocess.Popen(
                 [sys.executable, "-m", "estimators._partworker", json.dumps(arg)],
                 stdout=subprocess.PIPE, text=True,
@@ -584,7 +608,7 @@ def _extract_parallel(
                     proc.wait(timeout=5)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-        for q in paths:
+        for q in (*paths, table_path):
             if q.exists():
                 q.unlink()
 

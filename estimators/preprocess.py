@@ -458,6 +458,22 @@ class Preprocessor:
         self._table: np.ndarray | None = None
         self._ratio = p.hand_table_ratio
 
+    def table_state(self) -> dict | None:
+        """The veto table's state (histograms, ratio, the seed split in use), or None before
+        it is learned; ``set_table_state`` starts another Preprocessor from it (the parallel
+        feature extraction hands the video's first table to the workers of later parts, so a
+        part that starts while the plain model leaks does not learn the leak as skin)."""
+        if self._hist is None:
+            return None
+        return {"fg": self._hist[0], "bg": self._hist[1], "ratio": self._ratio,
+                "split_sigma": self.skin_model.split_sigma}
+
+    def set_table_state(self, state: dict) -> None:
+        self._hist = [np.asarray(state["fg"], np.float32), np.asarray(state["bg"], np.float32)]
+        self._ratio = float(state["ratio"])
+        self.skin_model.split_sigma = float(state["split_sigma"])
+        self._table = (self._hist[1] <= self._ratio * self._hist[0]).astype(np.uint8).ravel()
+
     def _hand(
         self, mask: np.ndarray, m1_w: np.ndarray, r_w: float
     ) -> tuple[np.ndarray, np.ndarray] | None:

@@ -129,6 +129,7 @@ def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Pat
     with h5py.File(F.cache_path(dirs[1] / "ep1.h5", params)) as fh:
         assert fh.attrs["workers"] == 2 and fh.attrs["complete"]
     assert not list(dirs[1].glob("*.part*")) and not list(dirs[1].glob("*.tmp-*"))
+    assert not list(dirs[1].glob("*.table.npz"))  # the veto table handed to the workers
     assert seen[-1] == n and len(two) == n
     # the first part is the sequential pass itself
     for name in ("spatial_fine", "temporal_fine", "colour_map", "geometry", "reason"):

@@ -161,3 +161,26 @@ def test_params_are_checked_and_old_models_keep_their_preprocessing() -> None:
     del d["preprocess"]["hand_check"], d["preprocess"]["hand_table"]  # a manifest from before
     pre = FeatureParams.from_dict(d).preprocess
     assert pre.hand_check is False and pre.hand_table is False
+
+
+def test_the_table_state_starts_another_preprocessor_where_this_one_is() -> None:
+    # the parallel extraction hands the video's first table to the workers of later parts
+    sc, tl = _scene(1)
+    frames = [sc.render(tl, i) for i in range(N_FRAMES)]
+    first = Preprocessor()
+    assert first.table_state() is None
+    first.process(frames[0])
+    state = first.table_state()
+    assert state is not None and state["ratio"] == PreprocessParams().hand_table_ratio
+    later = Preprocessor()
+    later.set_table_state(state)
+    assert np.array_equal(later._table, first._table)
+    cold = Preprocessor()
+    for f in frames[1:]:
+        a, b, c = first.process(f), later.process(f), cold.process(f)
+        assert a.ok and b.ok and c.ok
+    # the seeded one stays closer to the sequential state than a cold start does
+    def gap(pre: Preprocessor) -> float:
+        return float(sum(np.abs(h - g).sum() for h, g in zip(pre._hist, first._hist, strict=True)))
+
+    assert gap(later) < gap(cold)
