@@ -14,10 +14,11 @@ Per frame (``Preprocessor.process``):
    component close to the yellow marker; skin-hued clutter elsewhere is dropped.
    The hand check (``hand_check``, adaptive only): a hand mask that covers much of the hand
    disc's rim (it leaked into a skin-coloured desk) or is only a fingertip sends a search over
-   seed splits and tighter thresholds; the model found replaces the running one, and its hand
-   teaches a table that vetoes the colours more frequent in the background than in the hand.
-   A frame for which nothing passes is marked (``HAND_IMPLAUSIBLE``). docs/estimators.md has
-   the measurements.
+   seed splits and tighter thresholds, and the model found replaces the running one; a frame
+   for which nothing passes is marked (``HAND_IMPLAUSIBLE``). The veto table (``hand_table``),
+   learned from the hands that pass, vetoes the colours much more frequent in the rest of the
+   hand disc than in the hand (a leak inside the disc, which the rim does not see).
+   docs/estimators.md has the measurements.
 3. Marker 1: the yellow marker, HSV threshold + opening, the roundest sufficiently large blob
    (fill ratio of its enclosing circle), then a sub-pixel centre on the full frame: the centroid
    of a soft "yellowness" weight, calibrated between the marker interior and its surroundings
@@ -69,8 +70,9 @@ class PreprocessParams:
     # the seed is split in two materials when its two k-means clusters are more than this many
     # pooled standard deviations apart (0: never split)
     skin_split_sigma: float = 3.5
-    # check every frame's hand mask (below) and, where it fails, look for a skin model that
-    # passes: other seed splits first, then tighter Mahalanobis thresholds (in this order)
+    # check every frame's hand mask (below) and, where it fails, search for a skin model that
+    # passes: each seed split (this one and the fallbacks) at each Mahalanobis threshold (the
+    # configured one and the fallbacks); the one whose hand leaks least is taken
     hand_check: bool = True
     skin_split_fallbacks: tuple[float, ...] = (2.5, 0.0)
     skin_maha_fallbacks: tuple[float, ...] = (2.5, 2.0)
