@@ -40,10 +40,11 @@ import numpy as np
 from dataset.errors import FormatError, UsageError
 from dataset.jsonutil import json_default
 from estimators.colourmap import colour_features
-from estimators.features import FeatureParams, RawFeatures
+from estimators.features import REASONS, FeatureParams, RawFeatures
 from estimators.filtering import FILTER_MODES, lowpass
 from estimators.fusion import ADC_FULL_SCALE, KalmanFusion
 from estimators.models import StreamModel
+from estimators.preprocess import HAND_IMPLAUSIBLE
 from estimators.spatial import learn_spatial_limits, spatial_features
 from estimators.temporal import learn_temporal_limits, temporal_features
 
@@ -615,6 +616,13 @@ def _colour_gaps(episodes: list[EpisodeData]) -> tuple[int, int]:
     return missing, marked
 
 
+def _implausible_hands(ep: EpisodeData) -> tuple[int, int]:
+    """(training frames marked with the hand check's failure, training frames)."""
+    code = next(k for k, v in REASONS.items() if v == HAND_IMPLAUSIBLE)
+    n_bad = sum(int((ep.raw.reason[a:b] == code).sum()) for a, b in ep.train)
+    return n_bad, sum(b - a for a, b in ep.train)
+
+
 def _spatial_coverage(ep: EpisodeData) -> tuple[int, int]:
     """(training frames with skin in the fingertip ROI, training frames with a marker)."""
     n_roi = n_marked = 0
@@ -734,6 +742,14 @@ def fit_force_model(
         for ei, rows in enumerate(per_ep_rows):
             rows.X_s = np.concatenate([rows.X_s, oof_c[ei][:, None]], axis=1)
     for ep in episodes:
+        n_bad, n_train = _implausible_hands(ep)
+        if n_bad > 0.01 * n_train:
+            say(
+                f"{ep.name}: {n_bad} of {n_train} training frames are marked "
+                f"'{HAND_IMPLAUSIBLE}' (no skin model kept the hand apart from the background "
+                "there) and have no spatial estimate; a plainer, less skin-coloured desk or "
+                "cover helps"
+            )
         n_roi, n_marked = _spatial_coverage(ep)
         if n_marked and n_roi < 0.5 * n_marked:
             say(

@@ -127,3 +127,30 @@ def test_the_report_says_how_many_scored_frames_used_the_fallback(tmp_path) -> N
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "ep1: the spatial estimate of 40 of 120 scored frames is the colour model's" in md
     assert "ep2: the spatial estimate" not in md
+
+
+def test_frames_the_hand_check_marked_are_counted_in_training() -> None:
+    from estimators.features import REASONS
+    from estimators.preprocess import HAND_IMPLAUSIBLE
+
+    ep = _episode(1, 1400)
+    ep.train, ep.test = [(0, 1000), (1200, 1400)], [(1060, 1140)]
+    other = _episode(2, 900)
+    other.train, other.test = [(0, 500), (700, 900)], [(540, 660)]
+    r = ep.raw
+    reason, ok, geom = r.reason.copy(), r.ok_spatial.copy(), r.geometry.copy()
+    code = next(k for k, v in REASONS.items() if v == HAND_IMPLAUSIBLE)
+    reason[100:160], ok[100:160], geom[100:160, 2:] = code, False, np.nan  # marker 1 kept
+    reason[1070:1100] = code  # test frames do not count
+    raw = RawFeatures(r.spatial_fine, r.temporal_fine, ok, r.ok_temporal, geom, reason,
+                      r.colour_map)
+    marked = EpisodeData(name=ep.name, fps=ep.fps, raw=raw, force_mean_N=ep.force_mean_N,
+                         dforce_raw_N=ep.dforce_raw_N, usable=ep.usable, train=ep.train,
+                         test=ep.test, content_sha256=ep.content_sha256)
+    said: list[str] = []
+    fit_force_model([marked, other], CFG, on_progress=said.append)
+    warn = [m for m in said if HAND_IMPLAUSIBLE in m]
+    assert len(warn) == 1 and warn[0].startswith("ep1: 60 of 1200 training frames are marked")
+    said.clear()
+    fit_force_model([ep, other], CFG, on_progress=said.append)
+    assert not [m for m in said if HAND_IMPLAUSIBLE in m]
