@@ -70,7 +70,8 @@ REASONS = {
 }
 
 
-def _reason_code(text: str) -> int:
+def reason_code(text: str) -> int:
+    """The ``reason`` column's code of a failure text (9: other)."""
     for k, v in REASONS.items():
         if v == text:
             return k
@@ -201,7 +202,7 @@ class FrameFeaturizer:
             cm = self.cmap.push(frame_bgr, g.m1_px, g.marker_radius_px, pyr)
             if cm is None:
                 cm = np.full(self.params.colour.n_raw, np.nan, np.float32)
-        return sp, tf, ok_s, ok_t, geom, (0 if g.ok else _reason_code(g.reason)), cm
+        return sp, tf, ok_s, ok_t, geom, (0 if g.ok else reason_code(g.reason)), cm
 
 
 def threaded(frames: Iterable[np.ndarray], maxsize: int = 8) -> Iterator[np.ndarray]:

@@ -432,6 +432,12 @@ def gaussian_mask(ycrcb: np.ndarray, mean: np.ndarray, cov: np.ndarray, maha: fl
     return table[idx]
 
 
+def disc_rim(disc: np.ndarray) -> np.ndarray:
+    """The rim of a uint8 0/1 disc mask: its edge and the image border inside it, 2 px wide."""
+    inner = cv2.erode(disc, _kernel(5), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return (disc > 0) & (inner == 0)
+
+
 class Preprocessor:
     """Stateful per-episode preprocessing (the adaptive skin model lives here).
 
@@ -626,10 +632,7 @@ class Preprocessor:
         hand = self._hand(m, m1_c, r_w)
         implausible = False
         if adaptive and p.hand_check:
-            # the rim: the disc's edge and the image border inside it, 2 px wide
-            rim = (disc > 0) & (
-                cv2.erode(disc, _kernel(5), borderType=cv2.BORDER_CONSTANT, borderValue=0) == 0
-            )
+            rim = disc_rim(disc)
             self._since_search += 1
             if not self._plausible(hand, rim, r_w):
                 found = None

@@ -40,7 +40,7 @@ import numpy as np
 from dataset.errors import FormatError, UsageError
 from dataset.jsonutil import json_default
 from estimators.colourmap import colour_features
-from estimators.features import REASONS, FeatureParams, RawFeatures
+from estimators.features import FeatureParams, RawFeatures, reason_code
 from estimators.filtering import FILTER_MODES, lowpass
 from estimators.fusion import ADC_FULL_SCALE, KalmanFusion
 from estimators.models import StreamModel
@@ -618,7 +618,7 @@ def _colour_gaps(episodes: list[EpisodeData]) -> tuple[int, int]:
 
 def _implausible_hands(ep: EpisodeData) -> tuple[int, int]:
     """(training frames marked with the hand check's failure, training frames)."""
-    code = next(k for k, v in REASONS.items() if v == HAND_IMPLAUSIBLE)
+    code = reason_code(HAND_IMPLAUSIBLE)
     n_bad = sum(int((ep.raw.reason[a:b] == code).sum()) for a, b in ep.train)
     return n_bad, sum(b - a for a, b in ep.train)
 

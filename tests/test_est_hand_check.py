@@ -9,7 +9,12 @@ import pytest
 
 from dataset.errors import UsageError
 from estimators.features import REASONS, FeatureParams
-from estimators.preprocess import HAND_IMPLAUSIBLE, Preprocessor, PreprocessParams
+from estimators.preprocess import (
+    HAND_IMPLAUSIBLE,
+    Preprocessor,
+    PreprocessParams,
+    disc_rim,
+)
 from rig.sim.camera import frame_times_s
 from rig.sim.scene import Scene, build_timeline
 
@@ -140,7 +145,8 @@ def test_leak_and_area_of_a_mask() -> None:
     pre = Preprocessor()
     disc = np.zeros((101, 101), np.uint8)
     cv2.circle(disc, (50, 50), 50, 1, -1)
-    rim = (disc > 0) & (cv2.erode(disc, np.ones((5, 5), np.uint8), borderValue=0) == 0)
+    rim = disc_rim(disc)
+    assert rim[50, 0] and rim[50, 100] and not rim[50, 50] and not rim[0, 0]
     full = (disc.copy(), np.array([50.0, 50.0]))
     assert not pre._plausible(full, rim, 4.0)  # fills the disc to its edge
     arm = np.zeros_like(disc)

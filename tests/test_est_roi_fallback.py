@@ -130,7 +130,7 @@ def test_the_report_says_how_many_scored_frames_used_the_fallback(tmp_path) -> N
 
 
 def test_frames_the_hand_check_marked_are_counted_in_training() -> None:
-    from estimators.features import REASONS
+    from estimators.features import reason_code
     from estimators.preprocess import HAND_IMPLAUSIBLE
 
     ep = _episode(1, 1400)
@@ -139,7 +139,7 @@ def test_frames_the_hand_check_marked_are_counted_in_training() -> None:
     other.train, other.test = [(0, 500), (700, 900)], [(540, 660)]
     r = ep.raw
     reason, ok, geom = r.reason.copy(), r.ok_spatial.copy(), r.geometry.copy()
-    code = next(k for k, v in REASONS.items() if v == HAND_IMPLAUSIBLE)
+    code = reason_code(HAND_IMPLAUSIBLE)
     reason[100:160], ok[100:160], geom[100:160, 2:] = code, False, np.nan  # marker 1 kept
     reason[1070:1100] = code  # test frames do not count
     raw = RawFeatures(r.spatial_fine, r.temporal_fine, ok, r.ok_temporal, geom, reason,
