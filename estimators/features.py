@@ -54,7 +54,7 @@ from estimators.preprocess import (
 from estimators.spatial import N_FINE_TOTAL, SpatialParams, roi_ranges, spatial_fine
 from estimators.temporal import TemporalFineExtractor, TemporalParams
 
-FEATURE_CODE_VERSION = 5
+FEATURE_CODE_VERSION = 6  # 6: the work image is shrunk in halvings (preprocess.shrink)
 CACHE_SCHEMA = "gripforce.features"
 CACHE_SCHEMA_VERSION = 1
 _BLOCK = 256

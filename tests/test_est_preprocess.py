@@ -12,6 +12,7 @@ from estimators.preprocess import (
     Preprocessor,
     PreprocessParams,
     find_marker,
+    shrink,
     similarity_to_norm,
     warp_to_norm,
 )
@@ -175,3 +176,23 @@ def test_skin_model_ignores_a_seed_spread_over_another_material() -> None:
     for _ in range(30):
         wide.update(np.concatenate([skin(800), desk]))
     assert np.trace(wide.cov) > 2 * var0
+
+
+@pytest.mark.parametrize(("w", "h"), [(1920, 1080), (1280, 720), (640, 360), (960, 541)])
+def test_shrink_in_halvings_matches_one_area_step(w: int, h: int) -> None:
+    """The work image is area-averaged in halvings (OpenCV's fast path) where the size
+    allows: the same size as one INTER_AREA step, and the same pixels within one level for
+    exact factors of two (a smooth image: the difference is the intermediate rounding)."""
+    rng = np.random.default_rng(w + h)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 3)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
+    out = shrink(img, 480)
+    ref = cv2.resize(img, (480, round(h * 480 / w)), interpolation=cv2.INTER_AREA)
+    assert out.shape == ref.shape
+    diff = np.abs(out.astype(int) - ref)
+    if w % 480 == 0 and (w // 480) & (w // 480 - 1) == 0:
+        assert diff.max() <= 1
+    else:  # halved first (1280 -> 640 -> 480), or one step (640, odd height)
+        assert diff.mean() < 1.0
+    narrow = img[:, :400]
+    assert shrink(narrow, 480) is narrow  # never enlarges
