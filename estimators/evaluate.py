@@ -16,6 +16,11 @@ truth and estimate are mapped through the inverse of the episode's calibration c
 mean of the left and right curves' counts at that force), so the unit is what the paper's
 raw-count labels would have been. Without a calibration (raw builds) the labels already are
 counts and the ADC column equals the MSE column.
+
+Error by force band (``force_bands``): the scored frames of each episode in ``N_BANDS`` equal
+bands of the true force, from 0 to the episode's largest test label, with the mean error
+(estimate - truth: a regression reads low where its training rows were few) and the RMSE of
+the spatial and fused estimates; in ``report.md`` and ``metrics.json``.
 """
 
 from __future__ import annotations
@@ -74,6 +79,48 @@ def newtons_to_counts_fn(calibration: dict | None):
     return conv
 
 
+N_BANDS = 5
+BAND_STREAMS = ("spatial", "fused")
+
+
+def force_bands(
+    y: np.ndarray, p: np.ndarray, n_bands: int = N_BANDS, *, train_y: np.ndarray | None = None
+) -> list[dict[str, float]]:
+    """Frames, mean error (p - y) and RMSE of ``p`` in ``n_bands`` equal bands of ``y`` from
+    0 (or a negative minimum) to ``y.max()``; rows where either is NaN are left out, and a band
+    without frames has NaN error. ``train_y``: training labels, counted in the same bands
+    (``train_frames``; the top band also counts those above it)."""
+    y, p = np.asarray(y, float), np.asarray(p, float)
+    m = np.isfinite(y) & np.isfinite(p)
+    y, p = y[m], p[m]
+    if y.size == 0:
+        return []
+    hi = float(y.max())
+    lo = min(0.0, float(y.min()))
+    edges = np.linspace(lo, hi if hi > lo else lo + 1.0, n_bands + 1)
+    idx = np.clip(np.searchsorted(edges, y, side="right") - 1, 0, n_bands - 1)
+    tr = None
+    if train_y is not None:
+        ty = np.asarray(train_y, float)
+        ty = ty[np.isfinite(ty)]
+        tr = np.bincount(
+            np.clip(np.searchsorted(edges, ty, side="right") - 1, 0, n_bands - 1),
+            minlength=n_bands,
+        )
+    out = []
+    for i in range(n_bands):
+        e = p[idx == i] - y[idx == i]
+        out.append({
+            "lo_N": float(edges[i]),
+            "hi_N": float(edges[i + 1]),
+            "n_frames": int(e.size),
+            "mean_error_N": float(e.mean()) if e.size else float("nan"),
+            "rmse_N": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+            **({"train_frames": int(tr[i])} if tr is not None else {}),
+        })
+    return out
+
+
 @dataclass
 class EpisodeResult:
     """Per-frame truth and estimates over one episode's test ranges."""
@@ -86,6 +133,8 @@ class EpisodeResult:
     metrics: dict[str, dict[str, float]]
     # scored test frames whose spatial estimate is the colour model's alone (no ROI skin)
     spatial_colour_only: int = 0
+    # stream -> force_bands() of its scored frames (BAND_STREAMS)
+    bands: dict[str, list[dict[str, float]]] | None = None
 
 
 def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
@@ -134,7 +183,12 @@ def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
         }
     t = np.arange(n) / ep.fps
     only = int((use & pred["spatial_colour_only"]).sum())
-    return EpisodeResult(ep.name, t, y, use, est, metrics, only)
+    trained = np.zeros(n, bool)
+    for a, b in ep.train:
+        trained[a:b] = True
+    y_train = y[trained & ep.usable]
+    bands = {k: force_bands(y[use], est[k][use], train_y=y_train) for k in BAND_STREAMS}
+    return EpisodeResult(ep.name, t, y, use, est, metrics, only, bands)
 
 
 def write_report(
@@ -164,6 +218,8 @@ def write_report(
             )
             for r in results
         },
+        "spatial_colour_only_frames": {r.name: r.spatial_colour_only for r in results},
+        "force_bands": {r.name: r.bands for r in results if r.bands is not None},
         "models": {"spatial": model.spatial.summary(), "temporal": model.temporal.summary()},
         "kalman": model.fusion.to_dict(),
     }
@@ -198,6 +254,30 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
                 f"{r.metrics['spatial']['n_frames']} scored frames is the colour model's alone "
                 "(no skin was found in the fingertip ROI there).",
             ]
+    if any(r.bands for r in results):
+        lines += [
+            "",
+            "## Error by force band",
+            "",
+            "Mean error (estimate - truth) and RMSE, N, in equal bands of the true force, with "
+            "the episode's training frames in the same band. A negative mean error at the top: "
+            "the estimate reads low where the training rows had few such forces.",
+            "",
+            "| episode | band (N) | test frames | training frames | "
+            + " | ".join(f"{k} mean error | {k} RMSE" for k in BAND_STREAMS)
+            + " |",
+            "|---|---|---|---|" + "---|---|" * len(BAND_STREAMS),
+        ]
+        for r in results:
+            for i, b in enumerate((r.bands or {}).get(BAND_STREAMS[0], [])):
+                cells = " | ".join(
+                    f"{_fmt(r.bands[k][i]['mean_error_N'], 2)} | {_fmt(r.bands[k][i]['rmse_N'], 2)}"
+                    for k in BAND_STREAMS
+                )
+                lines.append(
+                    f"| {r.name} | {b['lo_N']:.1f}-{b['hi_N']:.1f} | {b['n_frames']} | "
+                    f"{b.get('train_frames', 'n/a')} | {cells} |"
+                )
     lines += ["", "## RMSE and the paper's units", ""]
     lines += [
         "| episode | stream | frames | RMSE (N) | RMSE (% of range) | MSE (ADC counts^2) |",
@@ -228,7 +308,13 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
     k = model.fusion.to_dict()
     lines += [
         f"- Kalman: Q = {np.round(np.array(k['Q']), 6).tolist()}, "
-        f"R = {np.round(np.array(k['R']), 6).tolist()} (EM on out-of-fold predictions)",
+        f"R = {np.round(np.array(k['R']), 6).tolist()} ("
+        + (
+            "EM"
+            if k.get("method_used") == "em"
+            else "measured against the training labels"
+        )
+        + " on out-of-fold predictions)",
         "",
         "Plots: `time_<episode>.png` (truth vs each stream vs fused), `scatter_<episode>.png`.",
         "",

@@ -75,7 +75,15 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     for m in summary["episodes"].values():
         assert set(m) == {"spatial", "temporal_cumsum", "fused", "fused_smooth"}
         assert m["fused"]["n_frames"] > 100
+    for name, m in summary["episodes"].items():
+        bands = summary["force_bands"][name]
+        assert set(bands) == {"spatial", "fused"}
+        assert len(bands["fused"]) == 5
+        assert sum(b["n_frames"] for b in bands["fused"]) == m["fused"]["n_frames"]
+        assert sum(b["train_frames"] for b in bands["fused"]) > 500
+        assert summary["spatial_colour_only_frames"][name] == 0
     text = (report / "report.md").read_text()
+    assert "## Error by force band" in text and "| ep1 | 0.0-" in text
     assert "colour map (stacked into spatial): ensemble weights" in text
     assert "Spatial stream" in text and "Temporal stream (cumulative sum)" in text
     rows = list(csv.DictReader((report / "metrics.csv").read_text().splitlines()))
@@ -95,6 +103,22 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     assert run(["predict", str(model), "--video", str(missing), "-o", str(tmp_path / "f.csv")]) == 2
     err = capsys.readouterr().err
     assert "not found" in err and "frames" not in err  # no progress bar before the error
+
+
+def test_force_bands() -> None:
+    from estimators.evaluate import force_bands
+
+    y = np.array([0.0, 1.0, 2.0, 9.0, 10.0, np.nan])
+    p = np.array([0.5, 1.0, 2.0, 7.0, 8.0, 3.0])
+    b = force_bands(y, p, n_bands=2, train_y=np.array([0.0, 4.0, 6.0, 30.0, np.nan]))
+    assert [x["n_frames"] for x in b] == [3, 2]
+    assert [x["train_frames"] for x in b] == [2, 2]  # the top band counts 30 N too
+    assert b[0]["lo_N"] == 0.0 and b[1]["hi_N"] == 10.0
+    assert np.isclose(b[0]["mean_error_N"], 0.5 / 3) and np.isclose(b[1]["mean_error_N"], -2.0)
+    assert np.isclose(b[1]["rmse_N"], 2.0)
+    empty = force_bands(np.array([0.0, 10.0]), np.array([1.0, 10.0]), n_bands=3)
+    assert empty[1]["n_frames"] == 0 and np.isnan(empty[1]["mean_error_N"])
+    assert force_bands(np.array([np.nan]), np.array([1.0])) == []
 
 
 def test_bad_model_dir_is_a_usage_error(tmp_path: Path, split_file: Path, capsys) -> None:
