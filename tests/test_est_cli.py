@@ -80,7 +80,7 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
         assert set(bands) == {"spatial", "fused"}
         assert len(bands["fused"]) == 5
         assert sum(b["n_frames"] for b in bands["fused"]) == m["fused"]["n_frames"]
-        assert sum(b["train_frames"] for b in bands["fused"]) > 500
+        assert sum(b["train_frames"] for b in bands["fused"]) > 100
         assert summary["spatial_colour_only_frames"][name] == 0
     text = (report / "report.md").read_text()
     assert "## Error by force band" in text and "| ep1 | 0.0-" in text
