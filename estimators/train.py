@@ -107,6 +107,12 @@ class TrainConfig:
     # where the fingertip ROI has no skin (the HSV features failed) but the colour map has a
     # row (it does not use the skin mask), the spatial estimate is the colour model's alone
     spatial_colour_fallback: bool = True
+    # low-pass cut-off of the colour map's cells, Hz (not in the paper; None: cutoff_hz). The
+    # cells average hundreds of pixels each, and the PLS model thousands of cells, so they need
+    # less smoothing than the paper's histograms: at 3 Hz (filtfilt: half power at 3 Hz) a
+    # 2-3 Hz clench reaches the model at about half its size, while the label is not filtered.
+    # Chosen by the colour model's time-blocked CV on the training rows (docs/estimators.md)
+    colour_cutoff_hz: float | None = 10.0
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
     # EM iterations for the Kalman covariances (0: keep the paper's initial values)
@@ -125,6 +131,13 @@ class TrainConfig:
         if self.filter_mode == "causal":
             return (0,)
         return tuple(dict.fromkeys(self.colour_lead_candidates)) or (0,)
+
+    def colour_filter(self, fps: float) -> TrainConfig:
+        """This configuration with the colour map's cut-off as the filter's (at most 0.4 of
+        the frame rate ``fps``, so a slow camera keeps the default usable)."""
+        if self.colour_cutoff_hz is None or self.colour_cutoff_hz == self.cutoff_hz:
+            return self
+        return replace(self, cutoff_hz=min(self.colour_cutoff_hz, 0.4 * fps))
 
     @property
     def integral_backward(self) -> bool:
@@ -155,6 +168,10 @@ class TrainConfig:
             raise UsageError("colour_lead_frames looks into the future; it needs zero_phase")
         if self.kalman_em_iter < 0:
             raise UsageError(f"kalman_em_iter must be >= 0, got {self.kalman_em_iter}")
+        for name in ("cutoff_hz", "colour_cutoff_hz"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise UsageError(f"{name} must be > 0 Hz, got {v}")
 
 
 @dataclass
@@ -340,7 +357,7 @@ def stream_rows(
         if sel.any():
             Xc[sel] = colour_features(ep.raw.colour_map[sel])
         ok_c = sel & np.isfinite(Xc).all(axis=1)
-        Xc = _filtered(Xc, ok_c, ranges, ep.fps, cfg)
+        Xc = _filtered(Xc, ok_c, ranges, ep.fps, cfg.colour_filter(ep.fps))
         if cfg.colour_deltas and cfg.spatial_delta_frames > 0:
             Xc = np.concatenate([Xc, _deltas(Xc, ok_c, ranges, cfg)], axis=1)
         if cfg.colour_lead_frames > 0:
@@ -468,6 +485,7 @@ class ForceModel:
                 "spatial_integral_backward": self.config.spatial_integral_backward,
                 "colour_map": self.colour is not None,
                 "colour_candidates": list(self.config.colour_candidates),
+                "colour_cutoff_hz": self.config.colour_cutoff_hz,
                 "colour_deltas": self.config.colour_deltas,
                 "colour_lead_candidates": list(self.config.colour_lead_candidates),
                 "colour_lead_frames": self.config.colour_lead_frames,
@@ -554,6 +572,8 @@ class ForceModel:
             spatial_integral_backward=tc.get("spatial_integral_backward", False),
             colour_map=bool(tc.get("colour_map", False)),
             colour_candidates=tuple(tc.get("colour_candidates", ("pls8", "pls16"))),
+            # models from before this option filtered the colour map like everything else
+            colour_cutoff_hz=tc.get("colour_cutoff_hz"),
             # models from before this option always had the deltas
             colour_deltas=bool(tc.get("colour_deltas", True)),
             colour_lead_candidates=tuple(tc.get("colour_lead_candidates", (0,))),

@@ -73,6 +73,13 @@ def register(app: typer.Typer) -> None:
             help="Stack a PLS model of the fingertip colour map (a grid of cell colours that "
             "follows the hand) into the spatial stream (not in the paper).",
         ),
+        colour_cutoff: float = typer.Option(
+            10.0,
+            "--colour-cutoff",
+            help="Low-pass cut-off of the colour map's cells, Hz (0: the 3 Hz of the other "
+            "features, the paper's).",
+            min=0.0,
+        ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
         workers: int = typer.Option(
             0, "--workers", help="Feature extraction processes per video (0: the usable "
@@ -99,6 +106,7 @@ def register(app: typer.Typer) -> None:
                 spatial_lead_frames=0 if filter_mode == "causal" else spatial_lead,
                 kalman_fit=kalman_fit,
                 colour_map=colour_map,
+                colour_cutoff_hz=colour_cutoff or None,
             )
         except UsageError as exc:
             raise UsageError(f"bad option: {exc}") from exc
