@@ -2,11 +2,15 @@
 
 Rows per episode (scored on the test frames whose label is usable):
 
-- ``spatial``: the spatial stream's force;
+- ``spatial``: the spatial stream's force, from the picture alone (the paper's spatial
+  stream);
 - ``temporal_cumsum``: the temporal stream alone, integrated: the cumulative sum of its
   predicted force differences over the test block, started from the *true* force at the
   block's first frame (as the paper's temporal-stream curve; this one reference value is the
   only label it sees, and only for this row);
+- ``stacked``: the spatial model that also takes the leaky integrals of the temporal stream's
+  prediction (the first stage of the fusion; the Kalman filter observes it). For models
+  without the integrals it equals ``spatial``;
 - ``fused``: the causal Kalman filter (what an online estimator would output);
 - ``fused_smooth``: the RTS smoother (offline).
 
@@ -36,10 +40,11 @@ import numpy as np
 
 from estimators.train import EpisodeData, ForceModel
 
-STREAMS = ("spatial", "temporal_cumsum", "fused", "fused_smooth")
+STREAMS = ("spatial", "temporal_cumsum", "stacked", "fused", "fused_smooth")
 STREAM_TITLES = {
     "spatial": "Spatial stream",
     "temporal_cumsum": "Temporal stream (cumulative sum)",
+    "stacked": "Spatial + temporal integrals (stacked; what the Kalman filter observes)",
     "fused": "Fused (Kalman filter, causal)",
     "fused_smooth": "Fused (RTS smoother, offline)",
 }
@@ -150,6 +155,7 @@ def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
     est = {
         "spatial": pred["spatial_N"],
         "temporal_cumsum": cums,
+        "stacked": pred["stacked_N"],
         "fused": pred["fused_N"],
         "fused_smooth": pred["fused_smooth_N"],
     }
@@ -220,7 +226,15 @@ def write_report(
         },
         "spatial_colour_only_frames": {r.name: r.spatial_colour_only for r in results},
         "force_bands": {r.name: r.bands for r in results if r.bands is not None},
-        "models": {"spatial": model.spatial.summary(), "temporal": model.temporal.summary()},
+        "models": {
+            "spatial": model.spatial.summary(),
+            **(
+                {"spatial_alone": model.spatial_alone.summary()}
+                if model.spatial_alone is not None
+                else {}
+            ),
+            "temporal": model.temporal.summary(),
+        },
         "kalman": model.fusion.to_dict(),
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
@@ -298,6 +312,12 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
     ]
     lines += ["## Models", ""]
     streams = [("spatial", model.spatial), ("temporal", model.temporal)]
+    if model.spatial_alone is not None:
+        streams = [
+            ("spatial alone", model.spatial_alone),
+            ("spatial + temporal integrals (stacked)", model.spatial),
+            ("temporal", model.temporal),
+        ]
     if model.colour is not None:
         streams.insert(0, ("colour map (stacked into spatial)", model.colour))
     for s, m in streams:
@@ -337,6 +357,8 @@ def _plots(results: list[EpisodeResult], out: Path) -> None:
         fig, ax = plt.subplots(figsize=(11, 4.5))
         ax.plot(t, r.truth_N[idx], "k", lw=1.5, label="truth")
         ax.plot(t, r.estimates["spatial"][idx], lw=0.7, alpha=0.7, label="spatial")
+        if not np.array_equal(r.estimates["stacked"], r.estimates["spatial"], equal_nan=True):
+            ax.plot(t, r.estimates["stacked"][idx], lw=0.7, alpha=0.7, label="stacked")
         ax.plot(
             t, r.estimates["temporal_cumsum"][idx], lw=0.7, alpha=0.7, label="temporal (cumsum)"
         )

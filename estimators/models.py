@@ -220,6 +220,7 @@ class StreamModel(RegressorMixin, BaseEstimator):
             raise UsageError("training rows must be finite (drop failed frames first)")
         if blocks is None:
             blocks = np.zeros(X.shape[0], int)
+        self.n_features_in_ = X.shape[1]
         pool = candidate_models(self.random_state, self.n_jobs)
         unknown = [c for c in self.candidates if c not in pool]
         if unknown:

@@ -25,7 +25,8 @@ def predict_video(
     *,
     progress: Callable[[int, int | None], None] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Per-frame estimates of a video: t_s, force (spatial, fused, fused_smooth), dforce, ok."""
+    """Per-frame estimates of a video: t_s, force (spatial alone, stacked, fused,
+    fused_smooth), dforce, ok."""
     frames, fps, n_hint = read_video_frames(video)
     raw = extract_frames(frames, model.config.features, n_frames=n_hint or None, progress=progress)
     n = len(raw)
@@ -46,6 +47,7 @@ def predict_video(
         "frame": np.arange(n),
         "t_s": np.arange(n) / fps,
         "spatial_N": pred["spatial_N"],
+        "stacked_N": pred["stacked_N"],
         "temporal_dN": pred["temporal_dN"],
         "fused_N": pred["fused_N"],
         "fused_smooth_N": pred["fused_smooth_N"],

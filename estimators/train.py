@@ -394,14 +394,20 @@ class ForceModel:
         fusion: KalmanFusion,
         info: dict[str, Any],
         colour: StreamModel | None = None,
+        spatial_alone: StreamModel | None = None,
     ) -> None:
         self.config = config
         self.limits = limits
+        # the spatial model the Kalman filter observes: with the temporal integrals stacked in
+        # (when spatial_integral_tau_s is set), so it already fuses the two streams
         self.spatial = spatial
         self.temporal = temporal
         self.fusion = fusion
         self.info = info
         self.colour = colour
+        # the paper's spatial stream: the same inputs without the temporal integrals (None
+        # when there are none to leave out, or for models saved before it)
+        self.spatial_alone = spatial_alone
 
     # -- prediction ------------------------------------------------------------------------
     def predict_episode(
@@ -409,10 +415,14 @@ class ForceModel:
     ) -> dict[str, np.ndarray]:
         """Per-frame predictions (F,) over ``ranges`` (NaN elsewhere).
 
-        Keys: ``spatial_N``, ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman filter),
-        ``fused_smooth_N`` (RTS), ``fused_dN``, ``colour_N`` (the colour-map model alone, NaN
-        without one), ``spatial_colour_only`` (bool: the frame's spatial estimate is the colour
-        model's, because the fingertip ROI had no skin); each range is filtered independently.
+        Keys: ``spatial_N`` (the spatial stream alone, from the picture only),
+        ``stacked_N`` (the spatial model with the temporal stream's integrals stacked in: what
+        the Kalman filter observes; equal to ``spatial_N`` without integrals or for models
+        saved before the split), ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman
+        filter), ``fused_smooth_N`` (RTS), ``fused_dN``, ``colour_N`` (the colour-map model
+        alone, NaN without one), ``spatial_colour_only`` (bool: the frame's spatial estimates
+        are the colour model's, because the fingertip ROI had no skin); each range is
+        filtered independently.
         """
         if self.colour is not None and ep.raw.colour_map is None:
             raise UsageError(
@@ -424,11 +434,12 @@ class ForceModel:
         out = {
             k: np.full(n, np.nan)
             for k in (
-                "spatial_N", "temporal_dN", "fused_N", "fused_smooth_N", "fused_dN", "colour_N"
+                "spatial_N", "stacked_N", "temporal_dN", "fused_N", "fused_smooth_N", "fused_dN",
+                "colour_N",
             )
         }
         out["temporal_dN"] = self.temporal.predict(rows.X_t)
-        X_s = rows.X_s
+        X_s = X_alone = rows.X_s
         taus = self.config.spatial_integral_tau_s
         if taus:
             li = leaky_integrals(
@@ -438,18 +449,22 @@ class ForceModel:
         if self.colour is not None:
             out["colour_N"] = self.colour.predict(rows.X_c)
             X_s = np.concatenate([X_s, out["colour_N"][:, None]], axis=1)
-        out["spatial_N"] = self.spatial.predict(X_s)
+            X_alone = np.concatenate([X_alone, out["colour_N"][:, None]], axis=1)
+        out["stacked_N"] = self.spatial.predict(X_s)
+        alone = self.spatial_alone
+        out["spatial_N"] = alone.predict(X_alone) if alone is not None else out["stacked_N"].copy()
         out["spatial_colour_only"] = np.zeros(n, bool)
         if self.colour is not None and self.config.spatial_colour_fallback:
             # no skin in the fingertip ROI, but a colour-map row: the colour model's estimate
-            fb = np.isnan(out["spatial_N"]) & np.isfinite(out["colour_N"]) & ~np.isfinite(
+            fb = np.isnan(out["stacked_N"]) & np.isfinite(out["colour_N"]) & ~np.isfinite(
                 rows.X_s
             ).all(axis=1)
-            out["spatial_N"][fb] = np.clip(out["colour_N"][fb], *self.spatial.y_range_)
+            for key in ("stacked_N", "spatial_N"):
+                out[key][fb] = np.clip(out["colour_N"][fb], *self.spatial.y_range_)
             out["spatial_colour_only"] = fb
         for a, b in ranges:
-            x = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b])
-            xs = self.fusion.fuse(out["spatial_N"][a:b], out["temporal_dN"][a:b], smooth=True)
+            x = self.fusion.fuse(out["stacked_N"][a:b], out["temporal_dN"][a:b])
+            xs = self.fusion.fuse(out["stacked_N"][a:b], out["temporal_dN"][a:b], smooth=True)
             out["fused_N"][a:b] = x[:, 0]
             out["fused_dN"][a:b] = x[:, 1]
             out["fused_smooth_N"][a:b] = xs[:, 0]
@@ -497,6 +512,11 @@ class ForceModel:
             "limits": self.limits.to_dict(),
             "models": {
                 "spatial": self.spatial.summary(),
+                **(
+                    {"spatial_alone": self.spatial_alone.summary()}
+                    if self.spatial_alone is not None
+                    else {}
+                ),
                 "temporal": self.temporal.summary(),
                 **({"colour": self.colour.summary()} if self.colour is not None else {}),
             },
@@ -523,7 +543,12 @@ class ForceModel:
             )
         d.mkdir(parents=True, exist_ok=True)
         joblib.dump(
-            {"spatial": self.spatial, "temporal": self.temporal, "colour": self.colour},
+            {
+                "spatial": self.spatial,
+                "temporal": self.temporal,
+                "colour": self.colour,
+                "spatial_alone": self.spatial_alone,
+            },
             d / "estimators.joblib",
         )
         (d / "manifest.json").write_text(
@@ -599,7 +624,10 @@ class ForceModel:
             for key in ("training_data_sha256", "training", "label_units")
             if key in man
         }
-        return cls(cfg, lim, est["spatial"], est["temporal"], fusion, info, est.get("colour"))
+        return cls(
+            cfg, lim, est["spatial"], est["temporal"], fusion, info, est.get("colour"),
+            est.get("spatial_alone"),
+        )
 
 
 def _on_frames(
@@ -701,6 +729,7 @@ def fit_force_model(
         Xt_, yt_, bt_, on_progress=lambda m: say(f"temporal {m}")
     )
     oof_t = _on_frames(tm.oof_, where_t, episodes)
+    n_base = per_ep_rows[0].X_s.shape[1]  # the spatial inputs before the temporal integrals
     if cfg.spatial_integral_tau_s:
         # stacking on the temporal stream's out-of-fold predictions (honest noise level)
         for ei, ep in enumerate(episodes):
@@ -792,6 +821,20 @@ def fit_force_model(
     sp = StreamModel(**spatial_common).fit(
         Xs_, ys_, bs_, on_progress=lambda m: say(f"spatial {m}")
     )
+    sp_alone = None
+    n_int = per_ep_rows[0].X_s.shape[1] - n_base - (cm is not None)
+    if n_int > 0:
+        # the paper's spatial stream, for the report: the same inputs without the temporal
+        # integrals (fitted on its own rows: those where the picture gave features)
+        keep = np.r_[0:n_base, n_base + n_int : per_ep_rows[0].X_s.shape[1]]
+        for rows in per_ep_rows:
+            rows.X_a, rows.y_a = rows.X_s[:, keep], rows.y_s
+        Xa_, ya_, ba_, _ = gather("a")
+        say(f"spatial stream alone (no temporal integrals): {ya_.size} frames")
+        sp_alone = StreamModel(**spatial_common).fit(
+            Xa_, ya_, ba_, on_progress=lambda m: say(f"spatial alone {m}")
+        )
+        del Xa_
     # out-of-fold spatial predictions back on the frame axis, per training range
     oof_s = _on_frames(sp.oof_, where_s, episodes)
     label_range = cfg.label_range_N
@@ -838,7 +881,7 @@ def fit_force_model(
     }
     if cm is not None:
         info["colour_lead_cv_mse"] = lead_cv
-    return ForceModel(cfg, limits, sp, tm, fusion, info, cm)
+    return ForceModel(cfg, limits, sp, tm, fusion, info, cm, sp_alone)
 
 
 # ------------------------------------------------------------------------------------------

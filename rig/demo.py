@@ -174,6 +174,7 @@ def run_demo(config: DemoConfig, say: Callable[[str], None]) -> Path:
 PAPER_ROWS = (
     ("spatial", "Spatial"),
     ("temporal_cumsum", "Temporal (cumulative sum)"),
+    ("stacked", "Spatial + temporal integrals"),
     ("fused", "Fused (Kalman, causal)"),
     ("fused_smooth", "Fused (RTS smoother, offline)"),
 )

@@ -54,7 +54,7 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     assert rc == 0, capsys.readouterr().err
     man = json.loads((model / "manifest.json").read_text())
     assert man["schema"] == "gripforce.model"
-    assert set(man["models"]) == {"spatial", "temporal", "colour"}
+    assert set(man["models"]) == {"spatial", "spatial_alone", "temporal", "colour"}
     assert man["train_config"]["colour_map"] is True
     assert len(man["limits"]["spatial"]) == 3 and len(man["limits"]["temporal"]) == 2
     assert np.array(man["kalman"]["Q"]).shape == (2, 2)
@@ -73,7 +73,7 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     summary = json.loads(out.out)
     assert set(summary["episodes"]) == {"ep1", "ep2"}
     for m in summary["episodes"].values():
-        assert set(m) == {"spatial", "temporal_cumsum", "fused", "fused_smooth"}
+        assert set(m) == {"spatial", "temporal_cumsum", "stacked", "fused", "fused_smooth"}
         assert m["fused"]["n_frames"] > 100
     for name, m in summary["episodes"].items():
         bands = summary["force_bands"][name]
@@ -87,7 +87,9 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     assert "colour map (stacked into spatial): ensemble weights" in text
     assert "Spatial stream" in text and "Temporal stream (cumulative sum)" in text
     rows = list(csv.DictReader((report / "metrics.csv").read_text().splitlines()))
-    assert len(rows) == 8 and {"mse_N2", "r2", "rmse_N", "mse_adc"} <= set(rows[0])
+    assert len(rows) == 10 and {"mse_N2", "r2", "rmse_N", "mse_adc"} <= set(rows[0])
+    assert "Spatial + temporal integrals (stacked" in text
+    assert "spatial alone: ensemble weights" in text
     assert (report / "time_ep1.png").stat().st_size > 1000
     assert (report / "scatter_ep2.png").stat().st_size > 1000
 
@@ -95,7 +97,7 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     forces = tmp_path / "forces.csv"
     assert run(["predict", str(model), "--video", str(video), "-o", str(forces)]) == 0
     rows = list(csv.DictReader(forces.read_text().splitlines()))
-    assert len(rows) > 550 and "fused_N" in rows[0]
+    assert len(rows) > 550 and "fused_N" in rows[0] and "stacked_N" in rows[0]
     assert sum(1 for r in rows if r["fused_N"]) > 0.9 * len(rows)
     assert run(["predict", str(model), "--video", str(video), "-o", str(forces)]) == 2
     capsys.readouterr()

@@ -121,12 +121,15 @@ def register(app: typer.Typer) -> None:
                 workers=workers or None,
             )
         man = model.manifest()
-        for s in ("colour", "spatial", "temporal"):
+        titles = {"spatial_alone": "spatial alone"}
+        if "spatial_alone" in man["models"]:
+            titles["spatial"] = "spatial + temporal integrals"
+        for s in ("colour", "spatial_alone", "spatial", "temporal"):
             if s not in man["models"]:
                 continue
             m = man["models"][s]
             _common.say(
-                f"{s}: chose {m['chosen']} (weights {m['ensemble_weights']}), "
+                f"{titles.get(s, s)}: chose {m['chosen']} (weights {m['ensemble_weights']}), "
                 f"CV MSE {m['cv_mse']['ensemble']:.4g}"
             )
         _common.say(f"model written to {path}")
@@ -165,7 +168,8 @@ def register(app: typer.Typer) -> None:
             m = r.metrics
             _common.say(
                 f"{r.name}: r2 spatial {m['spatial']['r2']:.3f}, temporal cumsum "
-                f"{m['temporal_cumsum']['r2']:.3f}, fused {m['fused']['r2']:.3f} "
+                f"{m['temporal_cumsum']['r2']:.3f}, stacked {m['stacked']['r2']:.3f}, "
+                f"fused {m['fused']['r2']:.3f} "
                 f"(smoothed {m['fused_smooth']['r2']:.3f}); fused RMSE "
                 f"{m['fused']['rmse_N']:.3f} N"
             )

@@ -1,0 +1,77 @@
+"""The paper's spatial stream is reported on its own: ``spatial_N`` comes from a model that never
+sees the temporal stream, ``stacked_N`` from the one with the temporal integrals stacked in,
+which is what the Kalman filter observes."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from test_est_split_discipline import _episode
+
+from estimators.features import RawFeatures
+from estimators.train import EpisodeData, ForceModel, TrainConfig, fit_force_model
+
+CFG = TrainConfig(candidates=("ridge",), n_folds=3, kalman_em_iter=2, colour_candidates=("pls8",))
+
+
+def _eps() -> list[EpisodeData]:
+    out = []
+    for seed in (1, 2):
+        ep = _episode(seed, 900)
+        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
+        out.append(ep)
+    return out
+
+
+def _scrambled_flow(ep: EpisodeData) -> EpisodeData:
+    """The same episode with the test block's flow histograms shuffled in time."""
+    r = ep.raw
+    tf = r.temporal_fine.copy()
+    rng = np.random.default_rng(0)
+    tf[540:660] = tf[540:660][rng.permutation(120)]
+    raw = RawFeatures(r.spatial_fine, tf, r.ok_spatial, r.ok_temporal, r.geometry, r.reason,
+                      r.colour_map)
+    return EpisodeData(name=ep.name, fps=ep.fps, raw=raw, force_mean_N=ep.force_mean_N,
+                       dforce_raw_N=ep.dforce_raw_N, usable=ep.usable, train=ep.train,
+                       test=ep.test, content_sha256=ep.content_sha256)
+
+
+def test_the_spatial_stream_alone_never_sees_the_temporal_stream(tmp_path) -> None:
+    model = fit_force_model(_eps(), CFG)
+    assert model.spatial_alone is not None
+    # the stacked model has the integrals' columns, the one alone does not
+    n_int = 2 * len(CFG.spatial_integral_tau_s)
+    assert model.spatial.n_features_in_ == model.spatial_alone.n_features_in_ + n_int
+    ep = _eps()[0]
+    p = model.predict_episode(ep, ep.test)
+    q = model.predict_episode(_scrambled_flow(ep), ep.test)
+    a, b = ep.test[0]
+    assert np.isfinite(p["spatial_N"][a:b]).all()
+    assert np.array_equal(p["spatial_N"], q["spatial_N"], equal_nan=True)
+    assert not np.allclose(p["stacked_N"][a:b], q["stacked_N"][a:b])
+    # the Kalman filter observes the stacked estimate
+    assert not np.allclose(p["fused_N"][a:b], q["fused_N"][a:b])
+    back = ForceModel.load(model.save(tmp_path / "m"))
+    r = back.predict_episode(ep, ep.test)
+    for k in ("spatial_N", "stacked_N", "fused_N"):
+        assert np.array_equal(p[k], r[k], equal_nan=True)
+
+
+def test_without_integrals_the_two_are_one(tmp_path) -> None:
+    model = fit_force_model(_eps(), replace(CFG, spatial_integral_tau_s=()))
+    assert model.spatial_alone is None
+    ep = _eps()[0]
+    p = model.predict_episode(ep, ep.test)
+    assert np.array_equal(p["spatial_N"], p["stacked_N"], equal_nan=True)
+    # a model saved before the split loads without the alone model and reports the stacked one
+    d = fit_force_model(_eps(), CFG).save(tmp_path / "m")
+    import joblib
+
+    est = joblib.load(d / "estimators.joblib")
+    del est["spatial_alone"]
+    joblib.dump(est, d / "estimators.joblib")
+    old = ForceModel.load(d)
+    assert old.spatial_alone is None
+    q = old.predict_episode(ep, ep.test)
+    assert np.array_equal(q["spatial_N"], q["stacked_N"], equal_nan=True)
