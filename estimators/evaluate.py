@@ -256,6 +256,8 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
     head = "| |" + "|".join(f" {n} MSE | {n} r2 " for n in names) + "|"
     lines += [head, "|---|" + "---|---|" * len(names)]
     for k in STREAMS:
+        if k == "stacked" and model.spatial_alone is None:
+            continue  # no integrals (or a model from before the split): the spatial row
         cells = "|".join(
             f" {_fmt(r.metrics[k]['mse_N2'], 4)} | {_fmt(r.metrics[k]['r2'])} " for r in results
         )

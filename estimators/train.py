@@ -319,10 +319,16 @@ class StreamRows:
     y_s: np.ndarray  # (F,) force, NaN where not usable
     y_t: np.ndarray  # (F,) filtered force difference, NaN where not usable
     X_c: np.ndarray | None = None  # (F, colour map features) or None (no colour map)
+    # the spatial stream alone: X_s without the temporal integrals (set by fit_force_model)
+    X_a: np.ndarray | None = None
 
     @property
     def y_c(self) -> np.ndarray:
         return self.y_s  # the colour map's label is the force, like the spatial stream's
+
+    @property
+    def y_a(self) -> np.ndarray:
+        return self.y_s
 
 
 def stream_rows(
@@ -828,7 +834,7 @@ def fit_force_model(
         # integrals (fitted on its own rows: those where the picture gave features)
         keep = np.r_[0:n_base, n_base + n_int : per_ep_rows[0].X_s.shape[1]]
         for rows in per_ep_rows:
-            rows.X_a, rows.y_a = rows.X_s[:, keep], rows.y_s
+            rows.X_a = rows.X_s[:, keep]
         Xa_, ya_, ba_, _ = gather("a")
         say(f"spatial stream alone (no temporal integrals): {ya_.size} frames")
         sp_alone = StreamModel(**spatial_common).fit(
