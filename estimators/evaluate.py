@@ -94,7 +94,7 @@ def force_bands(
     """Frames, mean error (p - y) and RMSE of ``p`` in ``n_bands`` equal bands of ``y`` from
     0 (or a negative minimum) to ``y.max()``; rows where either is NaN are left out, and a band
     without frames has NaN error. ``train_y``: training labels, counted in the same bands
-    (``train_frames``; the top band also counts those above it)."""
+    (``train_frames``; labels outside the bands count in the end bands)."""
     y, p = np.asarray(y, float), np.asarray(p, float)
     m = np.isfinite(y) & np.isfinite(p)
     y, p = y[m], p[m]
