@@ -226,15 +226,7 @@ def write_report(
         },
         "spatial_colour_only_frames": {r.name: r.spatial_colour_only for r in results},
         "force_bands": {r.name: r.bands for r in results if r.bands is not None},
-        "models": {
-            "spatial": model.spatial.summary(),
-            **(
-                {"spatial_alone": model.spatial_alone.summary()}
-                if model.spatial_alone is not None
-                else {}
-            ),
-            "temporal": model.temporal.summary(),
-        },
+        "models": model.summaries(),
         "kalman": model.fusion.to_dict(),
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")

@@ -476,6 +476,14 @@ class ForceModel:
             out["fused_smooth_N"][a:b] = xs[:, 0]
         return out
 
+    def summaries(self) -> dict[str, dict[str, Any]]:
+        """The fitted models' summaries by role: ``spatial`` (what the Kalman filter
+        observes), ``spatial_alone``, ``temporal`` and ``colour`` (the last two only when
+        present)."""
+        models = {"spatial": self.spatial, "spatial_alone": self.spatial_alone,
+                  "temporal": self.temporal, "colour": self.colour}
+        return {k: m.summary() for k, m in models.items() if m is not None}
+
     # -- persistence -----------------------------------------------------------------------
     def manifest(self) -> dict[str, Any]:
         import cv2
@@ -516,16 +524,7 @@ class ForceModel:
                 "seed": self.config.seed,
             },
             "limits": self.limits.to_dict(),
-            "models": {
-                "spatial": self.spatial.summary(),
-                **(
-                    {"spatial_alone": self.spatial_alone.summary()}
-                    if self.spatial_alone is not None
-                    else {}
-                ),
-                "temporal": self.temporal.summary(),
-                **({"colour": self.colour.summary()} if self.colour is not None else {}),
-            },
+            "models": self.summaries(),
             "kalman": self.fusion.to_dict(),
             "versions": {
                 "python": platform.python_version(),

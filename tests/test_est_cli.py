@@ -72,6 +72,7 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     assert rc == 0, out.err
     summary = json.loads(out.out)
     assert set(summary["episodes"]) == {"ep1", "ep2"}
+    assert set(summary["models"]) == set(man["models"])  # the same summaries as the manifest
     for m in summary["episodes"].values():
         assert set(m) == {"spatial", "temporal_cumsum", "stacked", "fused", "fused_smooth"}
         assert m["fused"]["n_frames"] > 100
