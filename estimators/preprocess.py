@@ -487,9 +487,16 @@ class Preprocessor:
                 "split_sigma": self.skin_model.split_sigma}
 
     def set_table_state(self, state: dict) -> None:
+        """Start from a ``table_state()`` of another Preprocessor."""
         self._hist = [np.asarray(state["fg"], np.float32), np.asarray(state["bg"], np.float32)]
         self._ratio = float(state["ratio"])
         self.skin_model.split_sigma = float(state["split_sigma"])
+        self._veto_from_hist()
+
+    def _veto_from_hist(self) -> None:
+        """The veto table from the histograms: a colour more than ``_ratio`` times as frequent
+        in the background as in the hand is vetoed."""
+        assert self._hist is not None
         self._table = (self._hist[1] <= self._ratio * self._hist[0]).astype(np.uint8).ravel()
 
     def _hand(
@@ -591,7 +598,7 @@ class Preprocessor:
         else:
             a = 1.0 / p.skin_adapt_frames
             self._hist = [(1 - a) * o + a * n for o, n in zip(self._hist, hists, strict=True)]
-        self._table = (self._hist[1] <= self._ratio * self._hist[0]).astype(np.uint8).ravel()
+        self._veto_from_hist()
 
     def process(self, frame_bgr: np.ndarray) -> FrameGeometry:
         """Preprocess one frame (H, W, 3) uint8 BGR -> ``FrameGeometry``."""

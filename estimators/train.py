@@ -108,10 +108,11 @@ class TrainConfig:
     # row (it does not use the skin mask), the spatial estimate is the colour model's alone
     spatial_colour_fallback: bool = True
     # low-pass cut-off of the colour map's cells, Hz (not in the paper; None: cutoff_hz). The
-    # cells average hundreds of pixels each, and the PLS model thousands of cells, so they need
-    # less smoothing than the paper's histograms: at 3 Hz (filtfilt: half power at 3 Hz) a
-    # 2-3 Hz clench reaches the model at about half its size, while the label is not filtered.
-    # Chosen by the colour model's time-blocked CV on the training rows (docs/estimators.md)
+    # cells average tens of pixels each, and the PLS model thousands of cells, so they need
+    # less smoothing than the paper's histograms: at 3 Hz (filtfilt, order 1) a 2-3 Hz clench
+    # reaches the model at 0.69-0.50 of its size (0.97-0.93 at 10 Hz), while the label is not
+    # filtered. Chosen by the colour model's time-blocked CV on the training rows
+    # (docs/estimators.md)
     colour_cutoff_hz: float | None = 10.0
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
