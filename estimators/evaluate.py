@@ -44,7 +44,7 @@ STREAMS = ("spatial", "temporal_cumsum", "stacked", "fused", "fused_smooth")
 STREAM_TITLES = {
     "spatial": "Spatial stream",
     "temporal_cumsum": "Temporal stream (cumulative sum)",
-    "stacked": "Spatial + temporal integrals (stacked; what the Kalman filter observes)",
+    "stacked": "Spatial + temporal integrals (stacked)",
     "fused": "Fused (Kalman filter, causal)",
     "fused_smooth": "Fused (RTS smoother, offline)",
 }
@@ -253,7 +253,27 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
         cells = "|".join(
             f" {_fmt(r.metrics[k]['mse_N2'], 4)} | {_fmt(r.metrics[k]['r2'])} " for r in results
         )
-        lines.append(f"| {STREAM_TITLES[k]} |{cells}|")
+        title = STREAM_TITLES[k]
+        if k == "stacked" and model.config.kalman_input == "stacked":
+            title = title[:-1] + "; what the Kalman filter observes)"
+        lines.append(f"| {title} |{cells}|")
+    observed = (
+        "the stacked model (spatial + temporal integrals)"
+        if model.config.kalman_input == "stacked" and model.spatial_alone is not None
+        else "the spatial stream"
+    )
+    lines += [
+        "",
+        f"The Kalman filter observes {observed} and the temporal stream's force difference. "
+        + (
+            "This model's features were filtered offline (zero phase), so the RTS smoother is "
+            "its fused estimate of a recorded video; the causal filter is the paper's online "
+            "filter run over the same estimates."
+            if model.config.filter_mode == "zero_phase"
+            else "This model's features were filtered causally: the causal filter's fused "
+            "estimate is what an online run gets."
+        ),
+    ]
     for r in results:
         if r.spatial_colour_only:
             lines += [
@@ -328,12 +348,26 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
             if k.get("method_used") == "em"
             else "measured against the training labels"
         )
-        + " on out-of-fold predictions)",
+        + " on out-of-fold predictions"
+        + _kalman_choice(k)
+        + ")",
         "",
         "Plots: `time_<episode>.png` (truth vs each stream vs fused), `scatter_<episode>.png`.",
         "",
     ]
     return "\n".join(lines)
+
+
+def _kalman_choice(k: dict) -> str:
+    """'; chosen by ...' when the fit compared EM with the supervised covariances."""
+    smooth = bool(k.get("select_smooth"))
+    score = k.get("train_mse_smooth" if smooth else "train_mse") or {}
+    if len(score) < 2:
+        return ""
+    which = "RTS smoother" if smooth else "causal filter"
+    return f"; chosen by the {which}'s training-block MSE: " + ", ".join(
+        f"{name} {v:.4g}" for name, v in score.items()
+    )
 
 
 def _plots(results: list[EpisodeResult], out: Path) -> None:

@@ -217,21 +217,31 @@ class KalmanFusion:
     - ``"em"``: the paper's way: EM from the paper's initial Q, R (scaled by ``scale``);
       unsupervised, it only sees the predictions;
     - ``"supervised"``: Q and R measured against the labels (``supervised_covariances``);
-    - ``"auto"`` (default): both, then the one whose causal filter has the lower MSE against
-      the training labels on that block (model selection inside the training data).
+    - ``"auto"`` (default): both, then the one with the lower MSE against the training
+      labels on that block (model selection inside the training data): the MSE of the causal
+      filter, or of the RTS smoother with ``select_smooth`` (an offline model, whose fused
+      estimate for a recorded video is the smoothed one).
 
     ``fuse(f_pred, df_pred, smooth=...)`` returns the fused state (T, 2).
     Attributes after fit: ``Q_``, ``R_`` (2, 2), ``Q_init_``, ``R_init_``, ``loglik_``,
-    ``method_`` (what was used) and ``train_mse_`` (method -> MSE on the training block).
+    ``method_`` (what was used), ``train_mse_`` and ``train_mse_smooth_`` (method -> MSE of
+    the causal filter / the RTS smoother on the training block).
     """
 
     def __init__(
-        self, *, scale: float = 1.0, n_iter: int = 20, use_em: bool = True, method: str = "auto"
+        self,
+        *,
+        scale: float = 1.0,
+        n_iter: int = 20,
+        use_em: bool = True,
+        method: str = "auto",
+        select_smooth: bool = False,
     ) -> None:
         self.scale = scale
         self.n_iter = n_iter
         self.use_em = use_em
         self.method = method
+        self.select_smooth = select_smooth
 
     def fit(
         self,
@@ -263,16 +273,21 @@ class KalmanFusion:
             Qs, Rs = supervised_covariances(f_pred, df_pred, f_true, df_true)
             cands["supervised"] = (Qs, Rs, [])
         self.train_mse_: dict[str, float] = {}
+        self.train_mse_smooth_: dict[str, float] = {}
         if has_labels:
+            m = np.isfinite(f_true)
+            ft = np.asarray(f_true, float)[m]
             for name, (Q, R, _) in cands.items():
                 x0, P0 = _initial_state(z, R)
-                xf = kalman_filter(z, Q, R, x0, P0).x_filt[:, 0]
-                m = np.isfinite(f_true)
-                self.train_mse_[name] = float(np.mean((xf[m] - np.asarray(f_true)[m]) ** 2))
+                res = kalman_filter(z, Q, R, x0, P0)
+                xs = rts_smooth(res)[0][:, 0]
+                self.train_mse_[name] = float(np.mean((res.x_filt[m, 0] - ft) ** 2))
+                self.train_mse_smooth_[name] = float(np.mean((xs[m] - ft) ** 2))
         if len(cands) == 1:
             self.method_ = next(iter(cands))
         else:
-            self.method_ = min(self.train_mse_, key=self.train_mse_.get)
+            score = self.train_mse_smooth_ if self.select_smooth else self.train_mse_
+            self.method_ = min(score, key=score.get)
         self.Q_, self.R_, self.loglik_ = cands[self.method_]
         return self
 
@@ -297,7 +312,9 @@ class KalmanFusion:
             "use_em": self.use_em,
             "method": self.method,
             "method_used": self.method_,
+            "select_smooth": self.select_smooth,
             "train_mse": self.train_mse_,
+            "train_mse_smooth": self.train_mse_smooth_,
             "Q_init": self.Q_init_.tolist(),
             "R_init": self.R_init_.tolist(),
             "Q": self.Q_.tolist(),

@@ -50,6 +50,9 @@ from estimators.temporal import learn_temporal_limits, temporal_features
 
 MODEL_SCHEMA = "gripforce.model"
 MODEL_SCHEMA_VERSION = 1
+#: What the Kalman filter may observe as the force: the spatial stream alone (the paper's), or
+#: the spatial model with the temporal stream's integrals stacked in.
+KALMAN_INPUTS: tuple[str, ...] = ("spatial", "stacked")
 
 # invalid_reason bits (dataset.labels) that do not disqualify a frame's label
 _BELOW_BREAK = 4
@@ -121,6 +124,9 @@ class TrainConfig:
     # Kalman Q, R: "em" (the paper), "supervised" (against the labels) or "auto" (the one
     # with the lower training-block MSE)
     kalman_fit: str = "auto"
+    # what the Kalman filter observes as force: "stacked" (the spatial model with the temporal
+    # integrals) or "spatial" (the spatial stream alone, the paper's)
+    kalman_input: str = "spatial"
     # label range for scaling the paper's covariances (None: the training label range)
     label_range_N: float | None = None
     seed: int = 0
@@ -154,6 +160,10 @@ class TrainConfig:
             raise UsageError(f"n_folds must be >= 2, got {self.n_folds}")
         if self.kalman_fit not in ("auto", "em", "supervised"):
             raise UsageError(f"kalman_fit must be auto, em or supervised, got {self.kalman_fit!r}")
+        if self.kalman_input not in KALMAN_INPUTS:
+            raise UsageError(
+                f"kalman_input must be one of {', '.join(KALMAN_INPUTS)}, got {self.kalman_input!r}"
+            )
         if self.spatial_delta_frames < 0 or self.spatial_lead_frames < 0:
             raise UsageError("spatial_delta_frames and spatial_lead_frames must be >= 0")
         if any(not (t > 0) for t in self.spatial_integral_tau_s):
@@ -469,9 +479,10 @@ class ForceModel:
             for key in ("stacked_N", "spatial_N"):
                 out[key][fb] = np.clip(out["colour_N"][fb], *self.spatial.y_range_)
             out["spatial_colour_only"] = fb
+        f_in = out["spatial_N"] if self.config.kalman_input == "spatial" else out["stacked_N"]
         for a, b in ranges:
-            x = self.fusion.fuse(out["stacked_N"][a:b], out["temporal_dN"][a:b])
-            xs = self.fusion.fuse(out["stacked_N"][a:b], out["temporal_dN"][a:b], smooth=True)
+            x = self.fusion.fuse(f_in[a:b], out["temporal_dN"][a:b])
+            xs = self.fusion.fuse(f_in[a:b], out["temporal_dN"][a:b], smooth=True)
             out["fused_N"][a:b] = x[:, 0]
             out["fused_dN"][a:b] = x[:, 1]
             out["fused_smooth_N"][a:b] = xs[:, 0]
@@ -510,6 +521,7 @@ class ForceModel:
                 "kalman_em_iter": self.config.kalman_em_iter,
                 "spatial_delta_frames": self.config.spatial_delta_frames,
                 "kalman_fit": self.config.kalman_fit,
+                "kalman_input": self.config.kalman_input,
                 "spatial_lead_frames": self.config.spatial_lead_frames,
                 "spatial_integral_tau_s": list(self.config.spatial_integral_tau_s),
                 "spatial_integral_backward": self.config.spatial_integral_backward,
@@ -598,6 +610,8 @@ class ForceModel:
             kalman_em_iter=tc["kalman_em_iter"],
             spatial_delta_frames=tc.get("spatial_delta_frames", 0),
             kalman_fit=tc.get("kalman_fit", "auto"),
+            # models from before this option observed the stacked spatial model
+            kalman_input=tc.get("kalman_input", "stacked"),
             spatial_lead_frames=tc.get("spatial_lead_frames", 0),
             spatial_integral_tau_s=tuple(tc.get("spatial_integral_tau_s", ())),
             spatial_integral_backward=tc.get("spatial_integral_backward", False),
@@ -616,10 +630,15 @@ class ForceModel:
         )
         k = man["kalman"]
         fusion = KalmanFusion(
-            scale=k["scale"], n_iter=k["n_iter"], use_em=k["use_em"], method=k.get("method", "auto")
+            scale=k["scale"],
+            n_iter=k["n_iter"],
+            use_em=k["use_em"],
+            method=k.get("method", "auto"),
+            select_smooth=bool(k.get("select_smooth", False)),
         )
         fusion.Q_, fusion.R_ = np.array(k["Q"]), np.array(k["R"])
         fusion.method_, fusion.train_mse_ = k.get("method_used", "em"), k.get("train_mse", {})
+        fusion.train_mse_smooth_ = k.get("train_mse_smooth", {})
         fusion.Q_init_, fusion.R_init_ = np.array(k["Q_init"]), np.array(k["R_init"])
         fusion.loglik_ = k["loglik"]
         lim = Limits(
@@ -835,7 +854,7 @@ def fit_force_model(
         keep = np.r_[0:n_base, n_base + n_int : per_ep_rows[0].X_s.shape[1]]
         for rows in per_ep_rows:
             rows.X_a = rows.X_s[:, keep]
-        Xa_, ya_, ba_, _ = gather("a")
+        Xa_, ya_, ba_, where_a = gather("a")
         say(f"spatial stream alone (no temporal integrals): {ya_.size} frames")
         sp_alone = StreamModel(**spatial_common).fit(
             Xa_, ya_, ba_, on_progress=lambda m: say(f"spatial alone {m}")
@@ -843,13 +862,20 @@ def fit_force_model(
         del Xa_
     # out-of-fold spatial predictions back on the frame axis, per training range
     oof_s = _on_frames(sp.oof_, where_s, episodes)
+    if cfg.kalman_input == "spatial" and sp_alone is not None:
+        oof_s = _on_frames(sp_alone.oof_, where_a, episodes)
     label_range = cfg.label_range_N
     if label_range is None:
         label_range = float(np.ptp(ys_)) or 1.0
     scale = (label_range / ADC_FULL_SCALE) ** 2
     say("Kalman fusion: EM on out-of-fold training predictions")
     fusion = KalmanFusion(
-        scale=scale, n_iter=cfg.kalman_em_iter, use_em=cfg.kalman_em_iter > 0, method=cfg.kalman_fit
+        scale=scale,
+        n_iter=cfg.kalman_em_iter,
+        use_em=cfg.kalman_em_iter > 0,
+        method=cfg.kalman_fit,
+        # offline, the fused estimate of a recorded video is the RTS smoother's
+        select_smooth=cfg.filter_mode == "zero_phase",
     )
     # EM on the training range with the most frames where both streams have an out-of-fold
     # estimate (the filter must not integrate across range gaps)

@@ -91,6 +91,8 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     assert len(rows) == 10 and {"mse_N2", "r2", "rmse_N", "mse_adc"} <= set(rows[0])
     assert "Spatial + temporal integrals (stacked" in text
     assert "spatial alone: ensemble weights" in text
+    assert "The Kalman filter observes the spatial stream" in text
+    assert "the RTS smoother is its fused estimate" in text
     assert (report / "time_ep1.png").stat().st_size > 1000
     assert (report / "scatter_ep2.png").stat().st_size > 1000
 
@@ -127,6 +129,15 @@ def test_force_bands() -> None:
 def test_bad_model_dir_is_a_usage_error(tmp_path: Path, split_file: Path, capsys) -> None:
     assert run(["evaluate", str(tmp_path), str(split_file), "-o", str(tmp_path / "r")]) == 2
     assert "model directory" in capsys.readouterr().err
+
+
+def test_a_bad_kalman_input_is_refused_before_any_work(tmp_path: Path, split_file: Path,
+                                                      capsys) -> None:
+    out = tmp_path / "m"
+    assert run(["train", str(split_file), "-o", str(out), "--kalman-input", "colour"]) == 2
+    err = capsys.readouterr().err
+    assert "kalman_input must be one of spatial, stacked" in err and "Traceback" not in err
+    assert not out.exists()
 
 
 def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Path,

@@ -135,3 +135,17 @@ def test_supervised_covariances_recover_the_noise() -> None:
     assert R[0, 0] == pytest.approx(1.0, rel=0.1)
     assert R[1, 1] == pytest.approx(0.05**2, rel=0.1)
     assert Q[0, 0] < 5e-3  # second difference of a smooth force
+
+
+def test_auto_selects_by_the_smoother_for_offline_models() -> None:
+    f, z = _simulate(1500, 7)
+    df = np.diff(f, prepend=f[0])
+    args = (z[:1000, 0], z[:1000, 1], f[:1000], df[:1000])
+    kf = fusion.KalmanFusion(scale=(15.0 / 1023) ** 2, select_smooth=True).fit(*args)
+    assert set(kf.train_mse_smooth_) == {"em", "supervised"}
+    assert kf.train_mse_smooth_[kf.method_] == min(kf.train_mse_smooth_.values())
+    # the smoother's training MSE is its own, not the causal filter's
+    for name in kf.train_mse_:
+        assert kf.train_mse_smooth_[name] != kf.train_mse_[name]
+    d = kf.to_dict()
+    assert d["select_smooth"] is True and d["train_mse_smooth"] == kf.train_mse_smooth_

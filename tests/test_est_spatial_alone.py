@@ -1,6 +1,7 @@
 """The paper's spatial stream is reported on its own: ``spatial_N`` comes from a model that never
-sees the temporal stream, ``stacked_N`` from the one with the temporal integrals stacked in,
-which is what the Kalman filter observes."""
+sees the temporal stream, ``stacked_N`` from the one with the temporal integrals stacked in.
+The Kalman filter observes the one ``TrainConfig.kalman_input`` names (default: the spatial
+stream, the paper's fusion)."""
 
 from __future__ import annotations
 
@@ -50,7 +51,7 @@ def test_the_spatial_stream_alone_never_sees_the_temporal_stream(tmp_path) -> No
     assert np.isfinite(p["spatial_N"][a:b]).all()
     assert np.array_equal(p["spatial_N"], q["spatial_N"], equal_nan=True)
     assert not np.allclose(p["stacked_N"][a:b], q["stacked_N"][a:b])
-    # the Kalman filter observes the stacked estimate
+    # the Kalman filter observes the temporal stream too
     assert not np.allclose(p["fused_N"][a:b], q["fused_N"][a:b])
     back = ForceModel.load(model.save(tmp_path / "m"))
     r = back.predict_episode(ep, ep.test)
@@ -75,3 +76,36 @@ def test_without_integrals_the_two_are_one(tmp_path) -> None:
     assert old.spatial_alone is None
     q = old.predict_episode(ep, ep.test)
     assert np.array_equal(q["spatial_N"], q["stacked_N"], equal_nan=True)
+
+
+def test_the_kalman_filter_observes_the_stream_it_is_told_to(tmp_path) -> None:
+    import json
+
+    import pytest
+
+    from dataset.errors import UsageError
+
+    ep = _eps()[0]
+    a, b = ep.test[0]
+    for which in ("spatial", "stacked"):
+        model = fit_force_model(_eps(), replace(CFG, kalman_input=which))
+        p = model.predict_episode(ep, ep.test)
+        force = p["spatial_N" if which == "spatial" else "stacked_N"][a:b]
+        other = p["stacked_N" if which == "spatial" else "spatial_N"][a:b]
+        assert not np.allclose(force, other)
+        want = model.fusion.fuse(force, p["temporal_dN"][a:b])
+        assert np.allclose(p["fused_N"][a:b], want[:, 0])
+        smooth = model.fusion.fuse(force, p["temporal_dN"][a:b], smooth=True)
+        assert np.allclose(p["fused_smooth_N"][a:b], smooth[:, 0])
+        back = ForceModel.load(model.save(tmp_path / which))
+        assert back.config.kalman_input == which
+        assert np.array_equal(back.predict_episode(ep, ep.test)["fused_N"], p["fused_N"],
+                              equal_nan=True)
+    # a manifest from before the option: the filter observed the stacked model
+    man_path = tmp_path / "stacked" / "manifest.json"
+    man = json.loads(man_path.read_text())
+    del man["train_config"]["kalman_input"]
+    man_path.write_text(json.dumps(man))
+    assert ForceModel.load(tmp_path / "stacked").config.kalman_input == "stacked"
+    with pytest.raises(UsageError, match="kalman_input"):
+        replace(CFG, kalman_input="colour")

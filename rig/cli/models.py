@@ -67,6 +67,12 @@ def register(app: typer.Typer) -> None:
         kalman_fit: str = typer.Option(
             "auto", "--kalman-fit", help="Kalman Q, R: em (the paper), supervised, or auto."
         ),
+        kalman_input: str = typer.Option(
+            "spatial",
+            "--kalman-input",
+            help="What the Kalman filter observes as the force: spatial (the spatial stream, "
+            "the paper's) or stacked (the spatial model with the temporal integrals).",
+        ),
         colour_map: bool = typer.Option(
             True,
             "--colour-map/--no-colour-map",
@@ -105,6 +111,7 @@ def register(app: typer.Typer) -> None:
                 spatial_delta_frames=spatial_delta,
                 spatial_lead_frames=0 if filter_mode == "causal" else spatial_lead,
                 kalman_fit=kalman_fit,
+                kalman_input=kalman_input,
                 colour_map=colour_map,
                 colour_cutoff_hz=colour_cutoff or None,
             )
