@@ -125,8 +125,9 @@ class TrainConfig:
     # with the lower training-block MSE)
     kalman_fit: str = "auto"
     # what the Kalman filter observes as force: "stacked" (the spatial model with the temporal
-    # integrals) or "spatial" (the spatial stream alone, the paper's)
-    kalman_input: str = "spatial"
+    # integrals; its training CV is the lower on every set measured) or "spatial" (the
+    # spatial stream alone, the paper's fusion; docs/estimators.md compares the two)
+    kalman_input: str = "stacked"
     # label range for scaling the paper's covariances (None: the training label range)
     label_range_N: float | None = None
     seed: int = 0
