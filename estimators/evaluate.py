@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from estimators.train import EpisodeData, ForceModel
+from estimators.train import HOLD_S, EpisodeData, ForceModel, sustained_force_N
 
 STREAMS = ("spatial", "temporal_cumsum", "stacked", "fused", "fused_smooth")
 STREAM_TITLES = {
@@ -140,6 +140,24 @@ class EpisodeResult:
     spatial_colour_only: int = 0
     # stream -> force_bands() of its scored frames (BAND_STREAMS)
     bands: dict[str, list[dict[str, float]]] | None = None
+    # the largest force the test ranges hold for HOLD_S (sustained_force_N)
+    sustained_test_N: float = float("nan")
+
+
+def beyond_training(result: EpisodeResult, model: ForceModel) -> str | None:
+    """A one-line note when the episode's test ranges hold a force for ``HOLD_S`` well above
+    anything the model's training rows held that long (the estimate reads low there), else
+    None (also for models saved before the training rows' figure was recorded)."""
+    tr = (model.info.get("training") or {}).get("sustained_force_N")
+    te = result.sustained_test_N
+    if tr is None or not np.isfinite(te) or te <= tr + max(1.0, 0.1 * tr):
+        return None
+    hold = (model.info.get("training") or {}).get("hold_s", HOLD_S)
+    return (
+        f"{result.name}: the test frames hold {te:.1f} N for {hold:g} s, the training rows "
+        f"never more than {tr:.1f} N that long; estimates of sustained strong grips read low "
+        "(see the error by force band)"
+    )
 
 
 def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
@@ -194,7 +212,8 @@ def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
         trained[a:b] = True
     y_train = y[trained & ep.usable]
     bands = {k: force_bands(y[use], est[k][use], train_y=y_train) for k in BAND_STREAMS}
-    return EpisodeResult(ep.name, t, y, use, est, metrics, only, bands)
+    sustained = sustained_force_N(np.where(ep.usable, y, np.nan), ep.test, ep.fps)
+    return EpisodeResult(ep.name, t, y, use, est, metrics, only, bands, sustained)
 
 
 def write_report(
@@ -226,6 +245,12 @@ def write_report(
         },
         "spatial_colour_only_frames": {r.name: r.spatial_colour_only for r in results},
         "force_bands": {r.name: r.bands for r in results if r.bands is not None},
+        # the largest force held for hold_s: by the model's training rows, by each test block
+        "sustained_force_N": {
+            "hold_s": (model.info.get("training") or {}).get("hold_s", HOLD_S),
+            "training": (model.info.get("training") or {}).get("sustained_force_N"),
+            "test": {r.name: r.sustained_test_N for r in results},
+        },
         "models": model.summaries(),
         "kalman": model.fusion.to_dict(),
     }
@@ -291,6 +316,10 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
             "the episode's training frames in the same band. A negative mean error at the top: "
             "the estimate reads low where the training rows had few such forces.",
             "",
+        ]
+        notes = [n for n in (beyond_training(r, model) for r in results) if n]
+        lines += [f"- {n}" for n in notes] + ([""] if notes else [])
+        lines += [
             "| episode | band (N) | test frames | training frames | "
             + " | ".join(f"{k} mean error | {k} RMSE" for k in BAND_STREAMS)
             + " |",

@@ -690,6 +690,31 @@ def _colour_gaps(episodes: list[EpisodeData]) -> tuple[int, int]:
     return missing, marked
 
 
+#: How long a grip must be held to count as sustained (``sustained_force_N``), s.
+HOLD_S = 1.0
+
+
+def sustained_force_N(
+    force_N: np.ndarray, ranges: list[tuple[int, int]], fps: float, hold_s: float = HOLD_S
+) -> float:
+    """The largest force held for ``hold_s`` inside ``ranges``: the maximum over every window
+    of that length of the window's smallest label (a window with a missing label does not
+    count); 0 when no range is that long. Blanching lags force (0.3 s in the synthetic
+    scene), so only sustained grips show the colour a strong grip settles at."""
+    from scipy.ndimage import minimum_filter1d
+
+    w = max(1, int(round(hold_s * fps)))
+    best = 0.0
+    for a, b in ranges:
+        seg = np.asarray(force_N[a:b], float)
+        if seg.size < w:
+            continue
+        seg = np.where(np.isfinite(seg), seg, -np.inf)
+        lo = minimum_filter1d(seg, w, mode="constant", cval=-np.inf)
+        best = max(best, float(lo.max()))
+    return best
+
+
 def _implausible_hands(ep: EpisodeData) -> tuple[int, int]:
     """(training frames marked with the hand check's failure, training frames)."""
     code = reason_code(HAND_IMPLAUSIBLE)
@@ -833,6 +858,22 @@ def fit_force_model(
                 "(the skin model may have taken the desk or another skin-coloured surface for "
                 "skin); keep skin-coloured surfaces away from the hand or cover them"
             )
+    def usable_force(ep: EpisodeData) -> np.ndarray:
+        return np.where(ep.usable, ep.force_mean_N, np.nan)
+
+    sustained = max(sustained_force_N(usable_force(ep), ep.train, ep.fps) for ep in episodes)
+    peak = max(
+        (float(np.nanmax(usable_force(ep)[a:b])) for ep in episodes for a, b in ep.train
+         if np.isfinite(usable_force(ep)[a:b]).any()),
+        default=0.0,
+    )
+    if peak > 0 and sustained < 0.75 * peak:
+        say(
+            f"training rows: no grip above {sustained:.1f} N is held for {HOLD_S:g} s (their "
+            f"peaks reach {peak:.1f} N); the skin's colour lags force, so a sustained strong "
+            "grip will read low. Record a few holds of a few seconds near the top of the "
+            "force range"
+        )
     Xs_, ys_, bs_, where_s = gather("s")
     if ys_.size < 100:
         raise UsageError(
@@ -909,6 +950,10 @@ def fit_force_model(
             "rows_temporal": int(yt_.size),
             "label_range_N": label_range,
             "kalman_em_range": [ei, a, b],
+            # the largest force the training rows hold for HOLD_S, and their largest label
+            "sustained_force_N": sustained,
+            "hold_s": HOLD_S,
+            "peak_force_N": peak,
         },
         "label_units": episodes[0].label_units,
     }

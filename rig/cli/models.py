@@ -161,7 +161,7 @@ def register(app: typer.Typer) -> None:
 
         Example: rig evaluate model/ split.json -o report/
         """
-        from estimators.evaluate import evaluate_episode, write_report
+        from estimators.evaluate import beyond_training, evaluate_episode, write_report
         from estimators.train import ForceModel, load_split_episodes
 
         model = ForceModel.load(model_dir)
@@ -181,6 +181,9 @@ def register(app: typer.Typer) -> None:
                 f"(smoothed {m['fused_smooth']['r2']:.3f}); fused RMSE "
                 f"{m['fused']['rmse_N']:.3f} N"
             )
+            note = beyond_training(r, model)
+            if note:
+                _common.err(note)
         _common.say(f"report written to {output}")
         if json_out:
             _common.print_json(summary)
