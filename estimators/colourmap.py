@@ -101,6 +101,9 @@ class ColourMapParams:
 class ColourMapExtractor:
     """Per-episode, stateful (the mm scale is fixed from the first frames)."""
 
+    # These constants are code, not ColourMapParams: the feature cache's key does not see
+    # them, so changing one needs a FEATURE_CODE_VERSION bump (estimators/features.py).
+
     #: samples per cell along each axis before averaging
     SUPER = 3
 
