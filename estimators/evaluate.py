@@ -280,7 +280,7 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
         )
         title = STREAM_TITLES[k]
         if k == "stacked" and model.config.kalman_input == "stacked":
-            title = title[:-1] + "; what the Kalman filter observes)"
+            title = "Spatial + temporal integrals (stacked; what the Kalman filter observes)"
         lines.append(f"| {title} |{cells}|")
     observed = (
         "the stacked model (spatial + temporal integrals)"

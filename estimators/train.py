@@ -858,13 +858,18 @@ def fit_force_model(
                 "(the skin model may have taken the desk or another skin-coloured surface for "
                 "skin); keep skin-coloured surfaces away from the hand or cover them"
             )
-    def usable_force(ep: EpisodeData) -> np.ndarray:
-        return np.where(ep.usable, ep.force_mean_N, np.nan)
-
-    sustained = max(sustained_force_N(usable_force(ep), ep.train, ep.fps) for ep in episodes)
+    # sustained strong grips in the training rows (the colour of one needs time to settle)
+    labels = [np.where(ep.usable, ep.force_mean_N, np.nan) for ep in episodes]
+    sustained = max(
+        sustained_force_N(y, ep.train, ep.fps) for y, ep in zip(labels, episodes, strict=True)
+    )
     peak = max(
-        (float(np.nanmax(usable_force(ep)[a:b])) for ep in episodes for a, b in ep.train
-         if np.isfinite(usable_force(ep)[a:b]).any()),
+        (
+            float(np.nanmax(y[a:b]))
+            for y, ep in zip(labels, episodes, strict=True)
+            for a, b in ep.train
+            if np.isfinite(y[a:b]).any()
+        ),
         default=0.0,
     )
     if peak > 0 and sustained < 0.75 * peak:
