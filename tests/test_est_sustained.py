@@ -7,13 +7,12 @@ from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
-from test_est_split_discipline import _episode
+from test_est_spatial_alone import CFG, _eps
 
 from estimators.evaluate import EpisodeResult, beyond_training
-from estimators.train import HOLD_S, EpisodeData, TrainConfig, fit_force_model, sustained_force_N
+from estimators.train import HOLD_S, EpisodeData, fit_force_model, sustained_force_N
 
 FPS = 59.94
-CFG = TrainConfig(candidates=("ridge",), n_folds=3, kalman_em_iter=2, colour_candidates=("pls8",))
 
 
 def test_sustained_force_is_the_largest_force_held_for_the_whole_window() -> None:
@@ -28,15 +27,6 @@ def test_sustained_force_is_the_largest_force_held_for_the_whole_window() -> Non
     # the window never spans two ranges, and a range shorter than it counts for nothing
     assert sustained_force_N(f, [(60, 100), (100, 150)], FPS) == 0.0
     assert sustained_force_N(f, [(0, 600)], FPS, hold_s=0.25) == 15.0
-
-
-def _eps() -> list[EpisodeData]:
-    out = []
-    for seed in (1, 2):
-        ep = _episode(seed, 900)
-        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
-        out.append(ep)
-    return out
 
 
 def _spiky(ep: EpisodeData) -> EpisodeData:
