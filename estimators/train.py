@@ -103,6 +103,15 @@ class TrainConfig:
     # (ignored with the causal filter: 0); colour_lead_frames is the one a fitted model uses
     colour_lead_candidates: tuple[int, ...] = (0, 1, 2)
     colour_lead_frames: int = 0
+    # the temporal stream's inputs: frame k uses the flow histograms of frame k + lead
+    # (offline only: the soft tissue follows force with a lag, 0.04 s in the synthetic scene,
+    # so the flow that shows a force change comes a frame or two after it). Chosen among
+    # temporal_lead_candidates by the temporal model's time-blocked CV (0 with the causal
+    # filter); temporal_lead_frames is the one a fitted model uses. Off by default: it
+    # lowers the temporal CV by 13-21 %, but the fused estimate's training-block MSE rises
+    # (docs/estimators.md); (0, 1, 2, 3) searches
+    temporal_lead_candidates: tuple[int, ...] = (0,)
+    temporal_lead_frames: int = 0
     # the spatial ensemble may also take the colour model's estimate as it is (ensemble
     # selection weighs it against the fitted families by the same CV): trees cannot read
     # above the forces of their leaves, the linear colour model extrapolates further
@@ -140,6 +149,13 @@ class TrainConfig:
             return (0,)
         return tuple(dict.fromkeys(self.colour_lead_candidates)) or (0,)
 
+    @property
+    def temporal_leads(self) -> tuple[int, ...]:
+        """Temporal-stream leads to choose from (only 0 with the causal filter)."""
+        if self.filter_mode == "causal":
+            return (0,)
+        return tuple(dict.fromkeys(self.temporal_lead_candidates)) or (0,)
+
     def colour_filter(self, fps: float) -> TrainConfig:
         """This configuration with the colour map's cut-off as the filter's (at most 0.4 of
         the frame rate ``fps``, so a slow camera keeps the default usable)."""
@@ -176,6 +192,10 @@ class TrainConfig:
             )
         if any(k < 0 for k in self.colour_lead_candidates) or self.colour_lead_frames < 0:
             raise UsageError("colour_lead_candidates and colour_lead_frames must be >= 0")
+        if any(k < 0 for k in self.temporal_lead_candidates) or self.temporal_lead_frames < 0:
+            raise UsageError("temporal_lead_candidates and temporal_lead_frames must be >= 0")
+        if self.temporal_lead_frames and self.filter_mode == "causal":
+            raise UsageError("temporal_lead_frames looks into the future; it needs zero_phase")
         if self.colour_lead_frames and self.filter_mode == "causal":
             raise UsageError("colour_lead_frames looks into the future; it needs zero_phase")
         if self.kalman_em_iter < 0:
@@ -369,6 +389,8 @@ def stream_rows(
     if cfg.spatial_delta_frames > 0:
         Xs = np.concatenate([Xs, _deltas(Xs, ok_s, ranges, cfg)], axis=1)
     Xt = _filtered(Xt, sel & ep.raw.ok_temporal & np.isfinite(Xt).all(axis=1), ranges, ep.fps, cfg)
+    if cfg.temporal_lead_frames > 0:
+        Xt = _lead(Xt, np.isfinite(Xt).all(axis=1), ranges, cfg.temporal_lead_frames)
     Xc = None
     if cfg.colour_map and ep.raw.colour_map is not None:
         Xc = np.full((n, ep.raw.colour_map.shape[1]), np.nan)
@@ -532,6 +554,8 @@ class ForceModel:
                 "colour_deltas": self.config.colour_deltas,
                 "colour_lead_candidates": list(self.config.colour_lead_candidates),
                 "colour_lead_frames": self.config.colour_lead_frames,
+                "temporal_lead_candidates": list(self.config.temporal_lead_candidates),
+                "temporal_lead_frames": self.config.temporal_lead_frames,
                 "spatial_colour_estimate": self.config.spatial_colour_estimate,
                 "spatial_colour_fallback": self.config.spatial_colour_fallback,
                 "label_range_N": self.config.label_range_N,
@@ -624,6 +648,9 @@ class ForceModel:
             colour_deltas=bool(tc.get("colour_deltas", True)),
             colour_lead_candidates=tuple(tc.get("colour_lead_candidates", (0,))),
             colour_lead_frames=int(tc.get("colour_lead_frames", 0)),
+            # models from before this option used the flow of the frame itself
+            temporal_lead_candidates=tuple(tc.get("temporal_lead_candidates", (0,))),
+            temporal_lead_frames=int(tc.get("temporal_lead_frames", 0)),
             spatial_colour_estimate=bool(tc.get("spatial_colour_estimate", False)),
             spatial_colour_fallback=bool(tc.get("spatial_colour_fallback", False)),
             label_range_N=tc["label_range_N"],
@@ -740,9 +767,9 @@ def fit_force_model(
 ) -> ForceModel:
     """Fit the whole estimator on the training ranges of ``episodes`` (never their tests)."""
     say = on_progress or (lambda _m: None)
-    # the colour lead is chosen below among colour_lead_candidates; rows are built without
-    # one (a config passed back in from a fitted model must not add its lead twice)
-    cfg = replace(cfg, colour_lead_frames=0)
+    # the colour and temporal leads are chosen below among their candidates; rows are built
+    # without them (a config passed back in from a fitted model must not add a lead twice)
+    cfg = replace(cfg, colour_lead_frames=0, temporal_lead_frames=0)
     limits = learn_limits(episodes, cfg)
     per_ep_rows = [stream_rows(ep, ep.train, limits, cfg) for ep in episodes]
     common = {
@@ -769,16 +796,41 @@ def fit_force_model(
                 where.append((ei, np.arange(a, b)[m]))
         return np.concatenate(Xl), np.concatenate(yl), np.concatenate(bl), where
 
-    Xt_, yt_, bt_, where_t = gather("t")
-    if yt_.size < 100:
-        raise UsageError(
-            f"too few usable training frames ({yt_.size} temporal); record longer "
-            "sessions or check the episode's valid mask"
+    # the temporal lead by the temporal model's CV (the same rows for every lead: it shifts
+    # within runs)
+    unled_t = [r.X_t for r in per_ep_rows]
+    t_lead_cv: dict[str, float] = {}
+    tm, best_t = None, 0
+    for lead in cfg.temporal_leads:
+        for ei, ep in enumerate(episodes):
+            X = unled_t[ei]
+            per_ep_rows[ei].X_t = (
+                _lead(X, np.isfinite(X).all(axis=1), ep.train, lead) if lead else X
+            )
+        Xt_, yt_, bt_, where = gather("t")
+        if yt_.size < 100:
+            raise UsageError(
+                f"too few usable training frames ({yt_.size} temporal); record longer "
+                "sessions or check the episode's valid mask"
+            )
+        if tm is None:
+            say(f"temporal stream: {yt_.size} frames x {Xt_.shape[1]} features")
+        tag = f"temporal (lead {lead}) " if len(cfg.temporal_leads) > 1 else "temporal "
+        m = StreamModel(**common).fit(
+            Xt_, yt_, bt_, on_progress=lambda msg, tag=tag: say(tag + msg)
         )
-    say(f"temporal stream: {yt_.size} frames x {Xt_.shape[1]} features")
-    tm = StreamModel(**common).fit(
-        Xt_, yt_, bt_, on_progress=lambda m: say(f"temporal {m}")
-    )
+        t_lead_cv[str(lead)] = m.cv_mse_["ensemble"]
+        if tm is None or m.cv_mse_["ensemble"] < tm.cv_mse_["ensemble"]:
+            tm, best_t, where_t, rows_t = m, lead, where, [r.X_t for r in per_ep_rows]
+    for ei, X in enumerate(rows_t):
+        per_ep_rows[ei].X_t = X
+    cfg = replace(cfg, temporal_lead_frames=best_t)
+    if len(t_lead_cv) > 1:
+        say(
+            f"temporal stream: lead {best_t} frames (CV MSE by lead: "
+            + ", ".join(f"{k}: {v:.4f}" for k, v in t_lead_cv.items())
+            + ")"
+        )
     oof_t = _on_frames(tm.oof_, where_t, episodes)
     n_base = per_ep_rows[0].X_s.shape[1]  # the spatial inputs before the temporal integrals
     if cfg.spatial_integral_tau_s:
@@ -964,6 +1016,7 @@ def fit_force_model(
     }
     if cm is not None:
         info["colour_lead_cv_mse"] = lead_cv
+    info["temporal_lead_cv_mse"] = t_lead_cv
     return ForceModel(cfg, limits, sp, tm, fusion, info, cm, sp_alone)
 
 

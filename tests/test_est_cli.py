@@ -138,6 +138,11 @@ def test_a_bad_kalman_input_is_refused_before_any_work(tmp_path: Path, split_fil
     err = capsys.readouterr().err
     assert "kalman_input must be one of spatial, stacked" in err and "Traceback" not in err
     assert not out.exists()
+    assert run(["train", str(split_file), "-o", str(out), "--temporal-leads", "0,x"]) == 2
+    assert "--temporal-leads wants whole frames" in capsys.readouterr().err
+    assert run(["train", str(split_file), "-o", str(out), "--temporal-leads", "0,-2"]) == 2
+    assert "temporal_lead_candidates" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Path,

@@ -87,6 +87,13 @@ def register(app: typer.Typer) -> None:
             "features, the paper's).",
             min=0.0,
         ),
+        temporal_leads: str = typer.Option(
+            "0",
+            "--temporal-leads",
+            help="Offline: the temporal stream's lead candidates, frames, comma-separated "
+            "(frame k uses the flow of k + lead; the CV picks one; 0,1,2,3 searches; forced "
+            "to 0 with --filter causal).",
+        ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
         workers: int = typer.Option(
             0, "--workers", help="Feature extraction processes per video (0: the usable "
@@ -104,6 +111,13 @@ def register(app: typer.Typer) -> None:
         from estimators.train import TrainConfig, train_from_split
 
         try:
+            leads = tuple(int(v) for v in temporal_leads.split(",") if v.strip())
+        except ValueError:
+            raise UsageError(
+                f"bad option: --temporal-leads wants whole frames like 0,1,2,3, got "
+                f"{temporal_leads!r}"
+            ) from None
+        try:
             cfg = TrainConfig(
                 features=FeatureParams(temporal=TemporalParams(method=flow)),
                 filter_mode=filter_mode,
@@ -115,6 +129,7 @@ def register(app: typer.Typer) -> None:
                 kalman_input=kalman_input,
                 colour_map=colour_map,
                 colour_cutoff_hz=colour_cutoff or None,
+                temporal_lead_candidates=leads or (0,),
             )
         except UsageError as exc:
             raise UsageError(f"bad option: {exc}") from exc
