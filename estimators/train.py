@@ -796,41 +796,57 @@ def fit_force_model(
                 where.append((ei, np.arange(a, b)[m]))
         return np.concatenate(Xl), np.concatenate(yl), np.concatenate(bl), where
 
-    # the temporal lead by the temporal model's CV (the same rows for every lead: it shifts
-    # within runs)
-    unled_t = [r.X_t for r in per_ep_rows]
-    t_lead_cv: dict[str, float] = {}
-    tm, best_t = None, 0
-    for lead in cfg.temporal_leads:
-        for ei, ep in enumerate(episodes):
-            X = unled_t[ei]
-            per_ep_rows[ei].X_t = (
-                _lead(X, np.isfinite(X).all(axis=1), ep.train, lead) if lead else X
+    def choose_lead(
+        key: str, leads: tuple[int, ...], title: str, tag: str, candidates: tuple[str, ...],
+        digits: int, min_rows: int = 0,
+    ) -> tuple[StreamModel, int, list, dict[str, float]]:
+        """Fit the stream ``key`` ("t", "c") with its rows led by each of ``leads`` (shifted
+        within runs, so the same rows for every lead), keep the lead with the lowest ensemble
+        CV MSE and leave the rows led by it. Returns (model, lead, where, CV MSE by lead)."""
+        unled = [getattr(r, "X_" + key) for r in per_ep_rows]
+
+        def apply(lead: int) -> None:
+            for ei, ep in enumerate(episodes):
+                X = unled[ei]
+                led = _lead(X, np.isfinite(X).all(axis=1), ep.train, lead) if lead else X
+                setattr(per_ep_rows[ei], "X_" + key, led)
+
+        cv: dict[str, float] = {}
+        best: tuple[StreamModel, int, list] | None = None
+        for lead in leads:
+            apply(lead)
+            X_, y_, b_, where = gather(key)
+            if y_.size < min_rows:
+                raise UsageError(
+                    f"too few usable training frames ({y_.size} {tag}); record longer "
+                    "sessions or check the episode's valid mask"
+                )
+            if best is None:
+                say(f"{title}: {y_.size} frames x {X_.shape[1]} features")
+            pre = f"{tag} (lead {lead}) " if len(leads) > 1 else f"{tag} "
+            m = StreamModel(**{**common, "candidates": candidates}).fit(
+                X_, y_, b_, on_progress=lambda msg, pre=pre: say(pre + msg)
             )
-        Xt_, yt_, bt_, where = gather("t")
-        if yt_.size < 100:
-            raise UsageError(
-                f"too few usable training frames ({yt_.size} temporal); record longer "
-                "sessions or check the episode's valid mask"
+            del X_, y_, b_  # one copy of the rows at a time (the colour map's are wide)
+            cv[str(lead)] = m.cv_mse_["ensemble"]
+            if best is None or cv[str(lead)] < best[0].cv_mse_["ensemble"]:
+                best = (m, lead, where)
+        assert best is not None  # leads is never empty
+        model, lead, where = best
+        apply(lead)
+        if len(cv) > 1:
+            say(
+                f"{title}: lead {lead} frames (CV MSE by lead: "
+                + ", ".join(f"{k}: {v:.{digits}f}" for k, v in cv.items())
+                + ")"
             )
-        if tm is None:
-            say(f"temporal stream: {yt_.size} frames x {Xt_.shape[1]} features")
-        tag = f"temporal (lead {lead}) " if len(cfg.temporal_leads) > 1 else "temporal "
-        m = StreamModel(**common).fit(
-            Xt_, yt_, bt_, on_progress=lambda msg, tag=tag: say(tag + msg)
-        )
-        t_lead_cv[str(lead)] = m.cv_mse_["ensemble"]
-        if tm is None or m.cv_mse_["ensemble"] < tm.cv_mse_["ensemble"]:
-            tm, best_t, where_t, rows_t = m, lead, where, [r.X_t for r in per_ep_rows]
-    for ei, X in enumerate(rows_t):
-        per_ep_rows[ei].X_t = X
+        return model, lead, where, cv
+
+    tm, best_t, where_t, t_lead_cv = choose_lead(
+        "t", cfg.temporal_leads, "temporal stream", "temporal", cfg.candidates, 4, min_rows=100
+    )
     cfg = replace(cfg, temporal_lead_frames=best_t)
-    if len(t_lead_cv) > 1:
-        say(
-            f"temporal stream: lead {best_t} frames (CV MSE by lead: "
-            + ", ".join(f"{k}: {v:.4f}" for k, v in t_lead_cv.items())
-            + ")"
-        )
+    n_rows_t = sum(len(idx) for _, idx in where_t)
     oof_t = _on_frames(tm.oof_, where_t, episodes)
     n_base = per_ep_rows[0].X_s.shape[1]  # the spatial inputs before the temporal integrals
     if cfg.spatial_integral_tau_s:
@@ -855,40 +871,10 @@ def fit_force_model(
                     else ""
                 )
             )
-        # the lead by the colour model's CV (the same rows for every lead: it shifts within runs)
-        unled = [r.X_c for r in per_ep_rows]
-        lead_cv: dict[str, float] = {}
-        cm, best_lead = None, 0
-
-        def set_colour_lead(lead: int) -> None:
-            for ei, ep in enumerate(episodes):
-                X = unled[ei]
-                per_ep_rows[ei].X_c = (
-                    _lead(X, np.isfinite(X).all(axis=1), ep.train, lead) if lead else X
-                )
-
-        for lead in cfg.colour_leads:
-            set_colour_lead(lead)
-            Xc_, yc_, bc_, where_c = gather("c")
-            if cm is None:
-                say(f"colour map: {yc_.size} frames x {Xc_.shape[1]} features")
-            tag = f"colour map (lead {lead}) " if len(cfg.colour_leads) > 1 else "colour map "
-            m = StreamModel(**{**common, "candidates": cfg.colour_candidates}).fit(
-                Xc_, yc_, bc_, on_progress=lambda msg, tag=tag: say(tag + msg)
-            )
-            del Xc_, yc_, bc_  # one copy of the colour rows at a time
-            lead_cv[str(lead)] = m.cv_mse_["ensemble"]
-            if cm is None or m.cv_mse_["ensemble"] < cm.cv_mse_["ensemble"]:
-                cm, best_lead, best_where = m, lead, where_c
-        where_c = best_where
-        set_colour_lead(best_lead)
+        cm, best_lead, where_c, lead_cv = choose_lead(
+            "c", cfg.colour_leads, "colour map", "colour map", cfg.colour_candidates, 3
+        )
         cfg = replace(cfg, colour_lead_frames=best_lead)
-        if len(lead_cv) > 1:
-            say(
-                f"colour map: lead {best_lead} frames (CV MSE by lead: "
-                + ", ".join(f"{k}: {v:.3f}" for k, v in lead_cv.items())
-                + ")"
-            )
         # stacking on the colour model's out-of-fold predictions (honest noise level)
         oof_c = _on_frames(cm.oof_, where_c, episodes)
         for ei, rows in enumerate(per_ep_rows):
@@ -1004,7 +990,7 @@ def fit_force_model(
                 for ep in episodes
             ],
             "rows_spatial": int(ys_.size),
-            "rows_temporal": int(yt_.size),
+            "rows_temporal": n_rows_t,
             "label_range_N": label_range,
             "kalman_em_range": [ei, a, b],
             # the largest force the training rows hold for HOLD_S, and their largest label
