@@ -138,14 +138,20 @@ def test_supervised_covariances_recover_the_noise() -> None:
 
 
 def test_auto_selects_by_the_smoother_for_offline_models() -> None:
-    f, z = _simulate(1500, 7)
+    # a spatial estimate that lags the force by 15 frames (as blanching does) and a good force
+    # difference: the causal filter does better with EM, the smoother with the supervised
+    # covariances, so the two criteria pick differently
+    f, _ = _simulate(1500, 0)
+    rng = np.random.default_rng(0)
     df = np.diff(f, prepend=f[0])
-    args = (z[:1000, 0], z[:1000, 1], f[:1000], df[:1000])
-    kf = fusion.KalmanFusion(scale=(15.0 / 1023) ** 2, select_smooth=True).fit(*args)
-    assert set(kf.train_mse_smooth_) == {"em", "supervised"}
-    assert kf.train_mse_smooth_[kf.method_] == min(kf.train_mse_smooth_.values())
-    # the smoother's training MSE is its own, not the causal filter's
-    for name in kf.train_mse_:
-        assert kf.train_mse_smooth_[name] != kf.train_mse_[name]
-    d = kf.to_dict()
-    assert d["select_smooth"] is True and d["train_mse_smooth"] == kf.train_mse_smooth_
+    f_pred = np.r_[np.full(15, f[0]), f[:-15]] + rng.normal(0, 0.3, f.size)
+    df_pred = df + rng.normal(0, 0.05, f.size)
+    args = (f_pred[:1000], df_pred[:1000], f[:1000], df[:1000])
+    scale = (15.0 / 1023) ** 2
+    causal = fusion.KalmanFusion(scale=scale).fit(*args)
+    smooth = fusion.KalmanFusion(scale=scale, select_smooth=True).fit(*args)
+    assert causal.method_ == "em" and smooth.method_ == "supervised"
+    assert causal.train_mse_ == pytest.approx(smooth.train_mse_)
+    assert smooth.train_mse_smooth_["supervised"] < 0.5 * smooth.train_mse_smooth_["em"]
+    d = smooth.to_dict()
+    assert d["select_smooth"] is True and d["train_mse_smooth"] == smooth.train_mse_smooth_
