@@ -140,19 +140,26 @@ class EpisodeResult:
     spatial_colour_only: int = 0
     # stream -> force_bands() of its scored frames (BAND_STREAMS)
     bands: dict[str, list[dict[str, float]]] | None = None
-    # the largest force the test ranges hold for HOLD_S (sustained_force_N)
+    # the largest force the test ranges hold as long as the training rows' figure was taken
+    # over (training_hold; sustained_force_N)
     sustained_test_N: float = float("nan")
 
 
+def training_hold(model: ForceModel) -> tuple[float | None, float]:
+    """(the largest force the model's training rows held, or None for a model saved before
+    it was recorded; for how long, s)."""
+    tr = model.info.get("training") or {}
+    return tr.get("sustained_force_N"), float(tr.get("hold_s", HOLD_S))
+
+
 def beyond_training(result: EpisodeResult, model: ForceModel) -> str | None:
-    """A one-line note when the episode's test ranges hold a force for ``HOLD_S`` well above
-    anything the model's training rows held that long (the estimate reads low there), else
-    None (also for models saved before the training rows' figure was recorded)."""
-    tr = (model.info.get("training") or {}).get("sustained_force_N")
+    """A one-line note when the episode's test ranges hold a force well above anything the
+    model's training rows held as long (the estimate reads low there), else None (also for
+    models saved before the training rows' figure was recorded)."""
+    tr, hold = training_hold(model)
     te = result.sustained_test_N
     if tr is None or not np.isfinite(te) or te <= tr + max(1.0, 0.1 * tr):
         return None
-    hold = (model.info.get("training") or {}).get("hold_s", HOLD_S)
     return (
         f"{result.name}: the test frames hold {te:.1f} N for {hold:g} s, the training rows "
         f"never more than {tr:.1f} N that long; estimates of sustained strong grips read low "
@@ -212,7 +219,9 @@ def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
         trained[a:b] = True
     y_train = y[trained & ep.usable]
     bands = {k: force_bands(y[use], est[k][use], train_y=y_train) for k in BAND_STREAMS}
-    sustained = sustained_force_N(np.where(ep.usable, y, np.nan), ep.test, ep.fps)
+    sustained = sustained_force_N(
+        np.where(ep.usable, y, np.nan), ep.test, ep.fps, hold_s=training_hold(model)[1]
+    )
     return EpisodeResult(ep.name, t, y, use, est, metrics, only, bands, sustained)
 
 
@@ -247,8 +256,8 @@ def write_report(
         "force_bands": {r.name: r.bands for r in results if r.bands is not None},
         # the largest force held for hold_s: by the model's training rows, by each test block
         "sustained_force_N": {
-            "hold_s": (model.info.get("training") or {}).get("hold_s", HOLD_S),
-            "training": (model.info.get("training") or {}).get("sustained_force_N"),
+            "hold_s": training_hold(model)[1],
+            "training": training_hold(model)[0],
             "test": {r.name: r.sustained_test_N for r in results},
         },
         "models": model.summaries(),

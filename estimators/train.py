@@ -108,7 +108,7 @@ class TrainConfig:
     # so the flow that shows a force change comes a frame or two after it). Chosen among
     # temporal_lead_candidates by the temporal model's time-blocked CV (0 with the causal
     # filter); temporal_lead_frames is the one a fitted model uses. Off by default: it
-    # lowers the temporal CV by 13-21 %, but the fused estimate's training-block MSE rises
+    # lowers the temporal CV by 13-24 %, but the fused estimate's training-block MSE rises
     # (docs/estimators.md); (0, 1, 2, 3) searches
     temporal_lead_candidates: tuple[int, ...] = (0,)
     temporal_lead_frames: int = 0
@@ -145,16 +145,18 @@ class TrainConfig:
     @property
     def colour_leads(self) -> tuple[int, ...]:
         """Colour-model leads to choose from (only 0 with the causal filter)."""
-        if self.filter_mode == "causal":
-            return (0,)
-        return tuple(dict.fromkeys(self.colour_lead_candidates)) or (0,)
+        return self._offline_leads(self.colour_lead_candidates)
 
     @property
     def temporal_leads(self) -> tuple[int, ...]:
         """Temporal-stream leads to choose from (only 0 with the causal filter)."""
+        return self._offline_leads(self.temporal_lead_candidates)
+
+    def _offline_leads(self, candidates: tuple[int, ...]) -> tuple[int, ...]:
+        """``candidates`` without repeats (only 0 with the causal filter: a lead looks ahead)."""
         if self.filter_mode == "causal":
             return (0,)
-        return tuple(dict.fromkeys(self.temporal_lead_candidates)) or (0,)
+        return tuple(dict.fromkeys(candidates)) or (0,)
 
     def colour_filter(self, fps: float) -> TrainConfig:
         """This configuration with the colour map's cut-off as the filter's (at most 0.4 of
