@@ -36,6 +36,8 @@ PAPER_Q_INIT_ADC = np.diag([1.0, 1000.0])
 PAPER_R_FINAL_ADC = np.array([[2523.1, -15.3], [-15.3, 33.9]])
 PAPER_Q_FINAL_ADC = np.array([[1.0, -3.5e-3], [-3.5e-3, 22.3]])
 ADC_FULL_SCALE = 1023.0
+# how Q and R are fitted: "em" (the paper), "supervised" (against the training labels), "auto"
+KALMAN_FITS: tuple[str, ...] = ("auto", "em", "supervised")
 
 _EIG_FLOOR = 1e-12
 
@@ -251,9 +253,9 @@ class KalmanFusion:
         df_true: np.ndarray | None = None,
     ) -> KalmanFusion:
         """Learn Q, R from one training block's predictions (T,), (T,) and labels."""
-        if self.method not in ("auto", "em", "supervised"):
+        if self.method not in KALMAN_FITS:
             raise UsageError(
-                f"Kalman fit method must be auto, em or supervised, got {self.method!r}"
+                f"Kalman fit method must be one of {', '.join(KALMAN_FITS)}, got {self.method!r}"
             )
         Q0, R0 = paper_initial_covariances(self.scale)
         self.Q_init_, self.R_init_ = Q0, R0

@@ -42,7 +42,7 @@ from dataset.jsonutil import json_default
 from estimators.colourmap import colour_features
 from estimators.features import FeatureParams, RawFeatures, reason_code
 from estimators.filtering import FILTER_MODES, lowpass
-from estimators.fusion import ADC_FULL_SCALE, KalmanFusion
+from estimators.fusion import ADC_FULL_SCALE, KALMAN_FITS, KalmanFusion
 from estimators.models import StreamModel
 from estimators.preprocess import HAND_IMPLAUSIBLE
 from estimators.spatial import learn_spatial_limits, spatial_features
@@ -177,8 +177,10 @@ class TrainConfig:
             raise UsageError(f"filter_mode must be one of {FILTER_MODES}, got {self.filter_mode!r}")
         if self.n_folds < 2:
             raise UsageError(f"n_folds must be >= 2, got {self.n_folds}")
-        if self.kalman_fit not in ("auto", "em", "supervised"):
-            raise UsageError(f"kalman_fit must be auto, em or supervised, got {self.kalman_fit!r}")
+        if self.kalman_fit not in KALMAN_FITS:
+            raise UsageError(
+                f"kalman_fit must be one of {', '.join(KALMAN_FITS)}, got {self.kalman_fit!r}"
+            )
         if self.kalman_input not in KALMAN_INPUTS:
             raise UsageError(
                 f"kalman_input must be one of {', '.join(KALMAN_INPUTS)}, got {self.kalman_input!r}"
@@ -873,6 +875,14 @@ def fit_force_model(
                     else ""
                 )
             )
+        capped = sorted({ep.fps for ep in episodes if cfg.colour_filter(ep.fps).cutoff_hz
+                         < (cfg.colour_cutoff_hz or cfg.cutoff_hz)})
+        if capped:
+            say(
+                f"colour map: the cut-off of {cfg.colour_cutoff_hz:g} Hz is above 0.4 of the "
+                f"frame rate at {', '.join(f'{f:.4g}' for f in capped)} fps; those cells are "
+                f"low-passed at {', '.join(f'{0.4 * f:.3g}' for f in capped)} Hz"
+            )
         cm, best_lead, where_c, lead_cv = choose_lead(
             "c", cfg.colour_leads, "colour map", "colour map", cfg.colour_candidates, 3
         )
@@ -955,7 +965,7 @@ def fit_force_model(
     if label_range is None:
         label_range = float(np.ptp(ys_)) or 1.0
     scale = (label_range / ADC_FULL_SCALE) ** 2
-    say("Kalman fusion: EM on out-of-fold training predictions")
+    say(f"Kalman fusion ({cfg.kalman_fit}): Q and R from the out-of-fold training predictions")
     fusion = KalmanFusion(
         scale=scale,
         n_iter=cfg.kalman_em_iter,
@@ -980,6 +990,7 @@ def fit_force_model(
     ei, a, b = best
     rows = per_ep_rows[ei]
     fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_s[a:b], rows.y_t[a:b])
+    say(kalman_choice(fusion, episodes[0].label_units))
     info = {
         "training_data_sha256": training_hash(episodes),
         "training": {
@@ -1006,6 +1017,20 @@ def fit_force_model(
         info["colour_lead_cv_mse"] = lead_cv
     info["temporal_lead_cv_mse"] = t_lead_cv
     return ForceModel(cfg, limits, sp, tm, fusion, info, cm, sp_alone)
+
+
+def kalman_choice(fusion: KalmanFusion, units: str = "N") -> str:
+    """One line on the Kalman fit: the method used and, when ``auto`` compared two, the
+    training-block MSE (in ``units`` squared) that decided."""
+    score = fusion.train_mse_smooth_ if fusion.select_smooth else fusion.train_mse_
+    by = "the RTS smoother's" if fusion.select_smooth else "the causal filter's"
+    line = f"Kalman fusion: Q and R by {fusion.method_}"
+    if len(score) > 1:
+        others = ", ".join(f"{k} {v:.4g}" for k, v in score.items() if k != fusion.method_)
+        line += (
+            f" ({by} training-block MSE {score[fusion.method_]:.4g} {units}^2 against {others})"
+        )
+    return line
 
 
 # ------------------------------------------------------------------------------------------

@@ -131,17 +131,27 @@ def test_bad_model_dir_is_a_usage_error(tmp_path: Path, split_file: Path, capsys
     assert "model directory" in capsys.readouterr().err
 
 
-def test_a_bad_kalman_input_is_refused_before_any_work(tmp_path: Path, split_file: Path,
-                                                      capsys) -> None:
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--kalman-input", "colour"], "--kalman-input takes spatial, stacked, got 'colour'"),
+        (["--kalman-fit", "ml"], "--kalman-fit takes auto, em, supervised, got 'ml'"),
+        (["--filter", "online"], "--filter takes causal, zero_phase, got 'online'"),
+        (["--flow", "lk"], "--flow takes dis, farneback, got 'lk'"),
+        (["--models", "ridge,svm"], "--models takes pls8"),
+        (["--models", "colour_estimate"], "got 'colour_estimate'"),
+        (["--temporal-leads", "0,x"], "--temporal-leads wants whole frames"),
+        (["--temporal-leads", "0,-2"], "--temporal-leads wants whole frames"),
+    ],
+)
+def test_a_bad_train_option_is_refused_by_its_flag_before_any_work(
+    tmp_path: Path, split_file: Path, capsys, args: list[str], message: str
+) -> None:
     out = tmp_path / "m"
-    assert run(["train", str(split_file), "-o", str(out), "--kalman-input", "colour"]) == 2
+    assert run(["train", str(split_file), "-o", str(out), *args]) == 2
     err = capsys.readouterr().err
-    assert "kalman_input must be one of spatial, stacked" in err and "Traceback" not in err
-    assert not out.exists()
-    assert run(["train", str(split_file), "-o", str(out), "--temporal-leads", "0,x"]) == 2
-    assert "--temporal-leads wants whole frames" in capsys.readouterr().err
-    assert run(["train", str(split_file), "-o", str(out), "--temporal-leads", "0,-2"]) == 2
-    assert "temporal_lead_candidates" in capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
     assert not out.exists()
 
 

@@ -73,6 +73,16 @@ def test_a_slow_camera_keeps_the_default_usable() -> None:
     assert cfg.cutoff_hz == pytest.approx(6.0)  # 0.4 x 15 frames/s, under Nyquist (7.5 Hz)
     rows = stream_rows(ep, ep.train, learn_limits([ep], CFG), CFG)
     assert np.isfinite(rows.X_c[100:800]).all()
+    # rig train says so, and says nothing at the usual frame rate
+    msgs: list[str] = []
+    fit_force_model([ep], CFG, on_progress=msgs.append)
+    assert [m for m in msgs if "cut-off" in m] == [
+        "colour map: the cut-off of 10 Hz is above 0.4 of the frame rate at 15 fps; those "
+        "cells are low-passed at 6 Hz"
+    ]
+    msgs.clear()
+    fit_force_model([_wobbling_cells(_episode(2, N), 1.0)], CFG, on_progress=msgs.append)
+    assert not [m for m in msgs if "cut-off" in m]
 
 
 def test_cutoffs_are_validated() -> None:

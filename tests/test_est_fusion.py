@@ -155,3 +155,12 @@ def test_auto_selects_by_the_smoother_for_offline_models() -> None:
     assert smooth.train_mse_smooth_["supervised"] < 0.5 * smooth.train_mse_smooth_["em"]
     d = smooth.to_dict()
     assert d["select_smooth"] is True and d["train_mse_smooth"] == smooth.train_mse_smooth_
+    # what rig train says about it: the method used and the figures that chose it
+    from estimators.train import kalman_choice
+
+    line = kalman_choice(smooth)
+    assert line.startswith("Kalman fusion: Q and R by supervised (the RTS smoother's")
+    assert f"{smooth.train_mse_smooth_['supervised']:.4g} N^2 against em" in line
+    assert "the causal filter's" in kalman_choice(causal) and "by em" in kalman_choice(causal)
+    em_only = fusion.KalmanFusion(scale=scale, method="em").fit(*args)
+    assert kalman_choice(em_only, "counts") == "Kalman fusion: Q and R by em"

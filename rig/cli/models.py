@@ -107,11 +107,32 @@ def register(app: typer.Typer) -> None:
         """
         from dataset.errors import UsageError
         from estimators.features import FeatureParams
-        from estimators.temporal import TemporalParams
-        from estimators.train import TrainConfig, train_from_split
+        from estimators.filtering import FILTER_MODES
+        from estimators.fusion import KALMAN_FITS
+        from estimators.models import candidate_models
+        from estimators.temporal import FLOW_METHODS, TemporalParams
+        from estimators.train import KALMAN_INPUTS, TrainConfig, train_from_split
 
+        families = tuple(m.strip() for m in models.split(",") if m.strip())
+        # the colour model's estimate is offered to the spatial ensemble by itself
+        known = tuple(k for k in candidate_models() if k != "colour_estimate")
+        for flag, values, allowed in (
+            ("--filter", (filter_mode,), FILTER_MODES),
+            ("--flow", (flow,), FLOW_METHODS),
+            ("--kalman-fit", (kalman_fit,), KALMAN_FITS),
+            ("--kalman-input", (kalman_input,), KALMAN_INPUTS),
+            ("--models", families or ("",), known),
+        ):
+            bad = [v for v in values if v not in allowed]
+            if bad:
+                raise UsageError(
+                    f"bad option: {flag} takes {', '.join(allowed)}, got "
+                    + ", ".join(map(repr, bad))
+                )
         try:
             leads = tuple(int(v) for v in temporal_leads.split(",") if v.strip())
+            if any(k < 0 for k in leads):
+                raise ValueError
         except ValueError:
             raise UsageError(
                 f"bad option: --temporal-leads wants whole frames like 0,1,2,3, got "
@@ -122,7 +143,7 @@ def register(app: typer.Typer) -> None:
                 features=FeatureParams(temporal=TemporalParams(method=flow)),
                 filter_mode=filter_mode,
                 kalman_em_iter=em_iter,
-                candidates=tuple(m.strip() for m in models.split(",") if m.strip()),
+                candidates=families,
                 spatial_delta_frames=spatial_delta,
                 spatial_lead_frames=0 if filter_mode == "causal" else spatial_lead,
                 kalman_fit=kalman_fit,
