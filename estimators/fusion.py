@@ -184,10 +184,19 @@ def em(
     return EMResult(Q=Q, R=R, loglik=history)
 
 
-def _initial_state(z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    f0 = z[np.isfinite(z[:, 0]), 0]
+def _initial_state(
+    z: np.ndarray, R: np.ndarray, diffuse_var: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Prior of frame 0: the first force observation, with R's variance when frame 0 has it.
+    When the first frames have no force estimate (a failed spatial stream, the colour map
+    before its reference frame) the force's prior variance is ``diffuse_var``, so that frame
+    0 is not pinned to a later frame's value."""
+    has_f = np.isfinite(z[:, 0])
+    f0 = z[has_f, 0]
     x0 = np.array([f0[0] if f0.size else 0.0, 0.0])
     P0 = np.diag(np.diag(R)).astype(float)
+    if not has_f[0]:
+        P0[0, 0] = max(float(diffuse_var), P0[0, 0])
     return x0, P0
 
 
@@ -263,7 +272,7 @@ class KalmanFusion:
         cands: dict[str, tuple[np.ndarray, np.ndarray, list[float]]] = {}
         if self.method in ("auto", "em"):
             if self.use_em and self.n_iter > 0:
-                x0, P0 = _initial_state(z, R0)
+                x0, P0 = _initial_state(z, R0, self.diffuse_var)
                 out = em(z, Q0, R0, x0, P0, n_iter=self.n_iter)
                 cands["em"] = (out.Q, out.R, out.loglik)
             else:
@@ -280,7 +289,7 @@ class KalmanFusion:
             m = np.isfinite(f_true)
             ft = np.asarray(f_true, float)[m]
             for name, (Q, R, _) in cands.items():
-                x0, P0 = _initial_state(z, R)
+                x0, P0 = _initial_state(z, R, self.diffuse_var)
                 res = kalman_filter(z, Q, R, x0, P0)
                 xs = rts_smooth(res)[0][:, 0]
                 self.train_mse_[name] = float(np.mean((res.x_filt[m, 0] - ft) ** 2))
@@ -294,17 +303,28 @@ class KalmanFusion:
         return self
 
     def fuse(self, f_pred: np.ndarray, df_pred: np.ndarray, *, smooth: bool = False) -> np.ndarray:
-        """Fused state (T, 2) = (force, force difference); causal unless ``smooth``."""
+        """Fused state (T, 2) = (force, force difference); causal unless ``smooth``. The causal
+        force is NaN before the first force estimate (it has no level to give there)."""
         if not hasattr(self, "Q_"):
             raise UsageError("KalmanFusion is not fitted; call fit() first")
         z = np.column_stack([f_pred, df_pred]).astype(float)
         if z.shape[0] == 0:
             return np.zeros((0, 2))
-        x0, P0 = _initial_state(z, self.R_)
+        x0, P0 = _initial_state(z, self.R_, self.diffuse_var)
         res = kalman_filter(z, self.Q_, self.R_, x0, P0)
-        if not smooth:
-            return res.x_filt
-        return rts_smooth(res)[0]
+        if smooth:
+            # frames before the first force estimate get it back through the force differences
+            return rts_smooth(res)[0]
+        # the causal filter knows no force level before its first force estimate
+        x = res.x_filt.copy()
+        seen = np.flatnonzero(np.isfinite(z[:, 0]))
+        x[: seen[0] if seen.size else len(x), 0] = np.nan
+        return x
+
+    @property
+    def diffuse_var(self) -> float:
+        """Prior variance of a force not yet observed: the square of the label range."""
+        return self.scale * ADC_FULL_SCALE**2
 
     def to_dict(self) -> dict:
         """JSON-able parameters for the model manifest."""

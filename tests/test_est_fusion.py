@@ -128,6 +128,31 @@ def test_fusion_beats_spatial_alone(method: str) -> None:
     assert kf.R_[0, 0] == pytest.approx(1.0, rel=0.3)
 
 
+def test_no_force_level_before_the_first_force_estimate() -> None:
+    # the spatial stream starts 40 frames late (the colour map's reference frame), while the
+    # force rises: the causal filter has no level to give there, the smoother carries the
+    # first estimate back through the force differences instead of pinning frame 0 to it
+    f, z = _simulate(2000, 7)
+    df = np.diff(f, prepend=f[0])
+    kf = fusion.KalmanFusion(scale=(15.0 / 1023) ** 2, method="supervised").fit(
+        z[:1000, 0], z[:1000, 1], f[:1000], df[:1000]
+    )
+    zf = z[1000:1300, 0].copy()
+    zf[:40] = np.nan
+    truth = f[1000:1300]
+    assert abs(truth[0] - truth[40]) > 3  # the force moves before the first estimate
+    fused = kf.fuse(zf, z[1000:1300, 1])
+    assert np.isnan(fused[:40, 0]).all() and np.isfinite(fused[40:, 0]).all()
+    assert np.isfinite(fused[:, 1]).all()
+    smooth = kf.fuse(zf, z[1000:1300, 1], smooth=True)[:, 0]
+    assert np.isfinite(smooth).all()
+    # (0.15 N RMSE; 0.36 N with frame 0 pinned to frame 40 at its own variance)
+    assert np.sqrt(np.mean((smooth[:40] - truth[:40]) ** 2)) < 0.25
+    # with the frame-0 prior of a frame that has its own estimate it would stick to frame 40
+    x0, P0 = fusion._initial_state(np.column_stack([zf, z[1000:1300, 1]]), kf.R_, 1.0)
+    assert P0[0, 0] == 1.0 and x0[0] == zf[40]
+
+
 def test_supervised_covariances_recover_the_noise() -> None:
     f, z = _simulate(5000, 6)
     df = np.diff(f, prepend=f[0])
