@@ -14,7 +14,8 @@
    the OOF MSE; the weights are how often each candidate was picked. This contains "the best
    single model" as a special case.
 4. The selected candidates are refitted on all training rows; ``predict`` is the weighted
-   average, clipped to the training labels' range +- 10 % (also inside CV). ``oof_`` keeps
+   average, clipped to the training labels' range +- 10 %, never below 0 when no label is
+   negative (also inside CV). ``oof_`` keeps
    the ensemble's OOF predictions (used to fit the Kalman filter's covariances without
    training-set optimism). ``summary()`` goes into the model manifest.
 """
@@ -184,6 +185,14 @@ def ensemble_selection(
     return {n: float(v) for n, v in zip(names, w, strict=True) if v > 0}
 
 
+def _label_range(y: np.ndarray) -> tuple[float, float]:
+    """The range a prediction is clipped to: the labels' range +- 10 %, but never below 0
+    when no label is negative (a force is not)."""
+    lo, hi = float(y.min()), float(y.max())
+    span = hi - lo
+    return (lo - 0.1 * span if lo < 0 else max(lo - 0.1 * span, 0.0), hi + 0.1 * span)
+
+
 class StreamModel(RegressorMixin, BaseEstimator):
     """Model selection + ensemble for one stream (see the module docstring)."""
 
@@ -237,9 +246,7 @@ class StreamModel(RegressorMixin, BaseEstimator):
             pred = np.full(X.shape[0], np.nan)
             for tr, te in folds:
                 m = clone(pool[name]).fit(X[tr], y[tr])
-                span = float(np.ptp(y[tr]))
-                lo, hi = float(y[tr].min()) - 0.1 * span, float(y[tr].max()) + 0.1 * span
-                pred[te] = np.clip(m.predict(X[te]), lo, hi)
+                pred[te] = np.clip(m.predict(X[te]), *_label_range(y[tr]))
             oof[name] = pred[covered]
             cv_mse[name] = float(np.mean((pred[covered] - y[covered]) ** 2))
         self.weights_ = ensemble_selection(oof, y[covered], self.n_rounds)
@@ -254,8 +261,7 @@ class StreamModel(RegressorMixin, BaseEstimator):
                 on_progress(f"fit {name}")
             self.estimators_[name] = clone(pool[name]).fit(X, y)
         self.n_features_in_ = X.shape[1]
-        lo, hi = float(y.min()), float(y.max())
-        self.y_range_ = (lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo))
+        self.y_range_ = _label_range(y)
         return self
 
     def predict(self, X: np.ndarray) -> np.ndarray:

@@ -101,3 +101,23 @@ def test_last_column_is_the_stacked_input_as_it_is() -> None:
     X[:, -1] = rng.normal(5, 2, 600)  # ...and drops it when it is noise
     sm = StreamModel(candidates=("ridge", "colour_estimate"), n_folds=3, guard=5).fit(X, y)
     assert "colour_estimate" not in sm.weights_
+
+
+def test_a_force_is_never_predicted_below_zero() -> None:
+    # labels >= 0 (a force) with a linear cue that runs below the lowest label on test rows
+    rng = np.random.default_rng(3)
+    x = rng.uniform(0, 10, 600)
+    X = np.column_stack([x, rng.normal(0, 1, 600)])
+    model = StreamModel(candidates=("ridge",), n_folds=3, guard=5).fit(X, x)
+    assert model.y_range_ == pytest.approx((0.0, x.max() + 0.1 * np.ptp(x)))
+    low = model.predict(np.array([[-5.0, 0.0], [-1.0, 0.0], [5.0, 0.0]]))
+    assert low[0] == 0.0 and low[1] == 0.0 and low[2] == pytest.approx(5.0, abs=0.05)
+    assert np.nanmin(model.oof_) >= 0.0
+    # a signed label (the temporal stream's force difference) keeps 10 % below its lowest
+    signed = StreamModel(candidates=("ridge",), n_folds=3, guard=5).fit(X, x - 5)
+    lo, hi = signed.y_range_
+    assert lo == pytest.approx((x - 5).min() - 0.1 * np.ptp(x), rel=1e-9)
+    assert signed.predict(np.array([[-50.0, 0.0]]))[0] == pytest.approx(lo)
+    # labels far from 0 keep their 10 % margin
+    lifted = StreamModel(candidates=("ridge",), n_folds=3, guard=5).fit(X, x + 20)
+    assert lifted.y_range_[0] == pytest.approx((x + 20).min() - 0.1 * np.ptp(x))
