@@ -434,32 +434,33 @@ class ColourStart:
     ref_center: tuple[float, float]
 
 
-def _colour_start(episode: Any, params: FeatureParams, stop: int) -> ColourStart | None:
-    """The colour map's scale and reference exactly as a sequential pass fixes them."""
-    pre = Preprocessor(params.preprocess)
+def _starts(
+    episode: Any, params: FeatureParams, stop: int
+) -> tuple[ColourStart | None, dict | None]:
+    """What a sequential pass fixes in the video's first frames, found in one pass over
+    frames ``[0, stop)``: the colour map's scale and reference (None: no marker seen in time,
+    or the colour map is off) and the skin model's veto table as first learned (None: not
+    learned in time, or the table is off)."""
+    p = params.preprocess
+    want_colour = params.colour.enabled
+    want_table = p.adaptive_skin and p.hand_check
+    colour: ColourStart | None = None
+    table: dict | None = None
+    if not (want_colour or want_table):
+        return None, None
+    pre = Preprocessor(p)
     ex = ColourMapExtractor(params.colour)
     for i, frame in episode.iter_frames(0, stop):
         g = pre.process(frame)
-        if np.all(np.isfinite(g.m1_px)):
+        if want_colour and colour is None and np.all(np.isfinite(g.m1_px)):
             ex.scale_for(g.marker_radius_px)
             if ex.px_per_mm is not None:
-                return ColourStart(ex.px_per_mm, int(i), (float(g.m1_px[0]), float(g.m1_px[1])))
-    return None
-
-
-def _table_start(episode: Any, params: FeatureParams, stop: int) -> dict | None:
-    """The veto table exactly as a sequential pass first learns it (None: never, before
-    ``stop``, or the table is off)."""
-    p = params.preprocess
-    if not (p.adaptive_skin and p.hand_check):
-        return None
-    pre = Preprocessor(p)
-    for _, frame in episode.iter_frames(0, stop):
-        pre.process(frame)
-        state = pre.table_state()
-        if state is not None:
-            return state
-    return None
+                colour = ColourStart(ex.px_per_mm, int(i), (float(g.m1_px[0]), float(g.m1_px[1])))
+        if want_table and table is None:
+            table = pre.table_state()
+        if (colour is not None or not want_colour) and (table is not None or not want_table):
+            break
+    return colour, table
 
 
 def _extract_part(
@@ -532,18 +533,15 @@ def _extract_parallel(
     from dataset.errors import GripforceError
 
     n = len(episode)
-    start = None
-    if params.colour.enabled:
-        start = _colour_start(episode, params, parts[1][0])
-        if start is None:
-            return None
+    start, table = _starts(episode, params, parts[1][0])
+    if params.colour.enabled and start is None:
+        return None
     base = Path(h5.filename)
     paths = [base.with_name(f"{base.name}.part{k}") for k in range(len(parts))]
     table_path = base.with_name(f"{base.name}.table.npz")
     for q in (*paths, table_path):
         if q.exists():
             q.unlink()
-    table = _table_start(episode, params, parts[1][0])
     if table is not None:
         np.savez(table_path, **table)
     pj = json.dumps(params.to_dict(), sort_keys=True)
