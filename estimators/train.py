@@ -513,6 +513,9 @@ class ForceModel:
             out["fused_N"][a:b] = x[:, 0]
             out["fused_dN"][a:b] = x[:, 1]
             out["fused_smooth_N"][a:b] = xs[:, 0]
+        if self.spatial.y_range_[0] >= 0:  # no training force was negative (models.py)
+            for key in ("fused_N", "fused_smooth_N"):
+                np.maximum(out[key], 0.0, out=out[key])
         return out
 
     def summaries(self) -> dict[str, dict[str, Any]]:

@@ -93,10 +93,20 @@ def test_the_kalman_filter_observes_the_stream_it_is_told_to(tmp_path) -> None:
         force = p["spatial_N" if which == "spatial" else "stacked_N"][a:b]
         other = p["stacked_N" if which == "spatial" else "spatial_N"][a:b]
         assert not np.allclose(force, other)
+        assert model.spatial.y_range_[0] < 0  # these labels go below 0: no floor
         want = model.fusion.fuse(force, p["temporal_dN"][a:b])
         assert np.allclose(p["fused_N"][a:b], want[:, 0])
         smooth = model.fusion.fuse(force, p["temporal_dN"][a:b], smooth=True)
         assert np.allclose(p["fused_smooth_N"][a:b], smooth[:, 0])
+        # had no training label been below 0, no stream or fused force would be
+        lo, hi = model.spatial.y_range_
+        model.spatial.y_range_ = (0.0, hi)
+        q = model.predict_episode(ep, ep.test)
+        raw = model.fusion.fuse(q[f"{which}_N"][a:b], q["temporal_dN"][a:b])[:, 0]
+        assert raw.min() < 0 and np.nanmin(q["stacked_N"]) >= 0
+        assert np.allclose(q["fused_N"][a:b], np.maximum(raw, 0))
+        assert np.nanmin(q["fused_smooth_N"]) >= 0
+        model.spatial.y_range_ = (lo, hi)
         back = ForceModel.load(model.save(tmp_path / which))
         assert back.config.kalman_input == which
         assert np.array_equal(back.predict_episode(ep, ep.test)["fused_N"], p["fused_N"],
