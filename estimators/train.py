@@ -466,7 +466,8 @@ class ForceModel:
         filter), ``fused_smooth_N`` (RTS), ``fused_dN``, ``colour_N`` (the colour-map model
         alone, NaN without one), ``spatial_colour_only`` (bool: the frame's spatial estimates
         are the colour model's, because the fingertip ROI had no skin); each range is
-        filtered independently.
+        filtered independently. No force is below 0 N when no training label was; the causal
+        ``fused_N`` is NaN before a range's first force estimate.
         """
         if self.colour is not None and ep.raw.colour_map is None:
             raise UsageError(
