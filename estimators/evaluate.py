@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from estimators.fusion import selection_note
 from estimators.train import HOLD_S, EpisodeData, ForceModel, sustained_force_N
 
 STREAMS = ("spatial", "temporal_cumsum", "stacked", "fused", "fused_smooth")
@@ -378,6 +379,7 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
         wt = ", ".join(f"{k} {v:.2f}" for k, v in sm["ensemble_weights"].items())
         lines.append(f"- {s}: ensemble weights {wt}; time-blocked CV MSE: {cv}")
     k = model.fusion.to_dict()
+    units = model.info.get("label_units", "N")
     lines += [
         f"- Kalman: Q = {np.round(np.array(k['Q']), 6).tolist()}, "
         f"R = {np.round(np.array(k['R']), 6).tolist()} ("
@@ -387,25 +389,13 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
             else "measured against the training labels"
         )
         + " on out-of-fold predictions"
-        + _kalman_choice(k)
+        + (f"; {note}" if (note := selection_note(k, units)) else "")
         + ")",
         "",
         "Plots: `time_<episode>.png` (truth vs each stream vs fused), `scatter_<episode>.png`.",
         "",
     ]
     return "\n".join(lines)
-
-
-def _kalman_choice(k: dict) -> str:
-    """'; chosen by ...' when the fit compared EM with the supervised covariances."""
-    smooth = bool(k.get("select_smooth"))
-    score = k.get("train_mse_smooth" if smooth else "train_mse") or {}
-    if len(score) < 2:
-        return ""
-    which = "RTS smoother" if smooth else "causal filter"
-    return f"; chosen by the {which}'s training-block MSE: " + ", ".join(
-        f"{name} {v:.4g}" for name, v in score.items()
-    )
 
 
 def _plots(results: list[EpisodeResult], out: Path) -> None:

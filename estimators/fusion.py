@@ -200,6 +200,20 @@ def _initial_state(
     return x0, P0
 
 
+def selection_note(k: dict, units: str = "N") -> str:
+    """"chosen by the RTS smoother's training-block MSE (N^2): em 0.9563, supervised 1.329"
+    when the fit compared EM with the supervised covariances, "" otherwise; ``k`` is
+    ``KalmanFusion.to_dict()`` (a model manifest keeps it)."""
+    smooth = bool(k.get("select_smooth"))
+    score = k.get("train_mse_smooth" if smooth else "train_mse") or {}
+    if len(score) < 2:
+        return ""
+    which = "RTS smoother" if smooth else "causal filter"
+    return f"chosen by the {which}'s training-block MSE ({units}^2): " + ", ".join(
+        f"{name} {v:.4g}" for name, v in score.items()
+    )
+
+
 def supervised_covariances(
     f_pred: np.ndarray, df_pred: np.ndarray, f_true: np.ndarray, df_true: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -42,7 +42,7 @@ from dataset.jsonutil import json_default
 from estimators.colourmap import colour_features
 from estimators.features import FeatureParams, RawFeatures, reason_code
 from estimators.filtering import FILTER_MODES, lowpass
-from estimators.fusion import ADC_FULL_SCALE, KALMAN_FITS, KalmanFusion
+from estimators.fusion import ADC_FULL_SCALE, KALMAN_FITS, KalmanFusion, selection_note
 from estimators.models import StreamModel
 from estimators.preprocess import HAND_IMPLAUSIBLE
 from estimators.spatial import learn_spatial_limits, spatial_features
@@ -1026,15 +1026,8 @@ def fit_force_model(
 def kalman_choice(fusion: KalmanFusion, units: str = "N") -> str:
     """One line on the Kalman fit: the method used and, when ``auto`` compared two, the
     training-block MSE (in ``units`` squared) that decided."""
-    score = fusion.train_mse_smooth_ if fusion.select_smooth else fusion.train_mse_
-    by = "the RTS smoother's" if fusion.select_smooth else "the causal filter's"
-    line = f"Kalman fusion: Q and R by {fusion.method_}"
-    if len(score) > 1:
-        others = ", ".join(f"{k} {v:.4g}" for k, v in score.items() if k != fusion.method_)
-        line += (
-            f" ({by} training-block MSE {score[fusion.method_]:.4g} {units}^2 against {others})"
-        )
-    return line
+    note = selection_note(fusion.to_dict(), units)
+    return f"Kalman fusion: Q and R by {fusion.method_}" + (f" ({note})" if note else "")
 
 
 # ------------------------------------------------------------------------------------------

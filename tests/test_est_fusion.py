@@ -184,8 +184,11 @@ def test_auto_selects_by_the_smoother_for_offline_models() -> None:
     from estimators.train import kalman_choice
 
     line = kalman_choice(smooth)
-    assert line.startswith("Kalman fusion: Q and R by supervised (the RTS smoother's")
-    assert f"{smooth.train_mse_smooth_['supervised']:.4g} N^2 against em" in line
+    mse = smooth.train_mse_smooth_
+    assert line == (
+        "Kalman fusion: Q and R by supervised (chosen by the RTS smoother's training-block "
+        f"MSE (N^2): em {mse['em']:.4g}, supervised {mse['supervised']:.4g})"
+    )
     assert "the causal filter's" in kalman_choice(causal) and "by em" in kalman_choice(causal)
     em_only = fusion.KalmanFusion(scale=scale, method="em").fit(*args)
     assert kalman_choice(em_only, "counts") == "Kalman fusion: Q and R by em"
