@@ -200,6 +200,12 @@ def _initial_state(
     return x0, P0
 
 
+def _first_force(z: np.ndarray) -> int:
+    """Index of the first row of ``z`` with a force observation (len(z) if none)."""
+    seen = np.flatnonzero(np.isfinite(z[:, 0]))
+    return int(seen[0]) if seen.size else len(z)
+
+
 def selection_note(k: dict, units: str = "N") -> str:
     """"chosen by the RTS smoother's training-block MSE (N^2): em 0.9563, supervised 1.329"
     when the fit compared EM with the supervised covariances, "" otherwise; ``k`` is
@@ -301,13 +307,15 @@ class KalmanFusion:
         self.train_mse_smooth_: dict[str, float] = {}
         if has_labels:
             m = np.isfinite(f_true)
-            ft = np.asarray(f_true, float)[m]
+            ft = np.asarray(f_true, float)
+            # scored as fuse() gives them: the causal force only from the first force estimate
+            mc = m & (np.arange(len(z)) >= _first_force(z))
             for name, (Q, R, _) in cands.items():
                 x0, P0 = _initial_state(z, R, self.diffuse_var)
                 res = kalman_filter(z, Q, R, x0, P0)
                 xs = rts_smooth(res)[0][:, 0]
-                self.train_mse_[name] = float(np.mean((res.x_filt[m, 0] - ft) ** 2))
-                self.train_mse_smooth_[name] = float(np.mean((xs[m] - ft) ** 2))
+                self.train_mse_[name] = float(np.mean((res.x_filt[mc, 0] - ft[mc]) ** 2))
+                self.train_mse_smooth_[name] = float(np.mean((xs[m] - ft[m]) ** 2))
         if len(cands) == 1:
             self.method_ = next(iter(cands))
         else:
@@ -331,8 +339,7 @@ class KalmanFusion:
             return rts_smooth(res)[0]
         # the causal filter knows no force level before its first force estimate
         x = res.x_filt.copy()
-        seen = np.flatnonzero(np.isfinite(z[:, 0]))
-        x[: seen[0] if seen.size else len(x), 0] = np.nan
+        x[: _first_force(z), 0] = np.nan
         return x
 
     @property

@@ -151,6 +151,13 @@ def test_no_force_level_before_the_first_force_estimate() -> None:
     # with the frame-0 prior of a frame that has its own estimate it would stick to frame 40
     x0, P0 = fusion._initial_state(np.column_stack([zf, z[1000:1300, 1]]), kf.R_, 1.0)
     assert P0[0, 0] == 1.0 and x0[0] == zf[40]
+    # the training-block MSE that picks the fit scores the causal force as fuse() gives it
+    args = (zf, z[1000:1300, 1], truth, df[1000:1300])
+    for name in ("em", "supervised"):
+        fit = fusion.KalmanFusion(scale=(15.0 / 1023) ** 2, method=name).fit(*args)
+        got = fit.fuse(zf, z[1000:1300, 1])[:, 0]
+        ok = np.isfinite(got)
+        assert fit.train_mse_[name] == pytest.approx(np.mean((got[ok] - truth[ok]) ** 2))
 
 
 def test_supervised_covariances_recover_the_noise() -> None:
