@@ -161,9 +161,10 @@ def beyond_training(result: EpisodeResult, model: ForceModel) -> str | None:
     te = result.sustained_test_N
     if tr is None or not np.isfinite(te) or te <= tr + max(1.0, 0.1 * tr):
         return None
+    u = model.info.get("label_units", "N")
     return (
-        f"{result.name}: the test frames hold {te:.1f} N for {hold:g} s, the training rows "
-        f"never more than {tr:.1f} N that long; estimates of sustained strong grips read low "
+        f"{result.name}: the test frames hold {te:.1f} {u} for {hold:g} s, the training rows "
+        f"never more than {tr:.1f} {u} that long; estimates of sustained strong grips read low "
         "(see the error by force band)"
     )
 
@@ -256,11 +257,10 @@ def write_report(
         "spatial_colour_only_frames": {r.name: r.spatial_colour_only for r in results},
         "force_bands": {r.name: r.bands for r in results if r.bands is not None},
         # the largest force held for hold_s: by the model's training rows, by each test block
-        "sustained_force_N": {
-            "hold_s": training_hold(model)[1],
-            "training": training_hold(model)[0],
-            "test": {r.name: r.sustained_test_N for r in results},
-        },
+        "sustained_force_N": dict(
+            zip(("training", "hold_s"), training_hold(model), strict=True),
+            test={r.name: r.sustained_test_N for r in results},
+        ),
         "models": model.summaries(),
         "kalman": model.fusion.to_dict(),
     }
@@ -282,19 +282,22 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
     lines += ["## The paper's table (MSE in N^2, r2)", ""]
     head = "| |" + "|".join(f" {n} MSE | {n} r2 " for n in names) + "|"
     lines += [head, "|---|" + "---|---|" * len(names)]
+    # no integrals (or a model from before the split): the stacked row is the spatial one
+    has_stacked = model.spatial_alone is not None
+    observes_stacked = has_stacked and model.config.kalman_input == "stacked"
     for k in STREAMS:
-        if k == "stacked" and model.spatial_alone is None:
-            continue  # no integrals (or a model from before the split): the spatial row
+        if k == "stacked" and not has_stacked:
+            continue
         cells = "|".join(
             f" {_fmt(r.metrics[k]['mse_N2'], 4)} | {_fmt(r.metrics[k]['r2'])} " for r in results
         )
         title = STREAM_TITLES[k]
-        if k == "stacked" and model.config.kalman_input == "stacked":
+        if k == "stacked" and observes_stacked:
             title = "Spatial + temporal integrals (stacked; what the Kalman filter observes)"
         lines.append(f"| {title} |{cells}|")
     observed = (
         "the stacked model (spatial + temporal integrals)"
-        if model.config.kalman_input == "stacked" and model.spatial_alone is not None
+        if observes_stacked
         else "the spatial stream"
     )
     lines += [

@@ -913,6 +913,7 @@ def fit_force_model(
                 "skin); keep skin-coloured surfaces away from the hand or cover them"
             )
     # sustained strong grips in the training rows (the colour of one needs time to settle)
+    units = episodes[0].label_units
     labels = [np.where(ep.usable, ep.force_mean_N, np.nan) for ep in episodes]
     sustained = max(
         sustained_force_N(y, ep.train, ep.fps) for y, ep in zip(labels, episodes, strict=True)
@@ -928,10 +929,10 @@ def fit_force_model(
     )
     if peak > 0 and sustained < 0.75 * peak:
         say(
-            f"training rows: no grip above {sustained:.1f} N is held for {HOLD_S:g} s (their "
-            f"peaks reach {peak:.1f} N); the skin's colour lags force, so a sustained strong "
-            "grip will read low. Record a few holds of a few seconds near the top of the "
-            "force range"
+            f"training rows: no grip above {sustained:.1f} {units} is held for {HOLD_S:g} s "
+            f"(their peaks reach {peak:.1f} {units}); the skin's colour lags force, so a "
+            "sustained strong grip will read low. Record a few holds of a few seconds near the "
+            "top of the force range"
         )
     Xs_, ys_, bs_, where_s = gather("s")
     if ys_.size < 100:
@@ -969,7 +970,6 @@ def fit_force_model(
     if label_range is None:
         label_range = float(np.ptp(ys_)) or 1.0
     scale = (label_range / ADC_FULL_SCALE) ** 2
-    say(f"Kalman fusion ({cfg.kalman_fit}): Q and R from the out-of-fold training predictions")
     fusion = KalmanFusion(
         scale=scale,
         n_iter=cfg.kalman_em_iter,
@@ -994,7 +994,7 @@ def fit_force_model(
     ei, a, b = best
     rows = per_ep_rows[ei]
     fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_s[a:b], rows.y_t[a:b])
-    say(kalman_choice(fusion, episodes[0].label_units))
+    say(kalman_choice(fusion, units))
     info = {
         "training_data_sha256": training_hash(episodes),
         "training": {

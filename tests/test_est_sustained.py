@@ -57,6 +57,11 @@ def test_training_without_a_strong_hold_is_named() -> None:
     model = fit_force_model(held, CFG, on_progress=msgs.append)
     assert not [m for m in msgs if "is held for" in m]
     assert model.info["training"]["sustained_force_N"] == 13.0
+    # ... and the message gives the labels' units
+    msgs.clear()
+    fit_force_model([replace(ep, label_units="counts") for ep in eps], CFG,
+                    on_progress=msgs.append)
+    assert [m for m in msgs if "no grip above" in m and "14.0 counts" in m]
 
 
 def _result(sustained: float) -> EpisodeResult:
@@ -72,3 +77,6 @@ def test_a_test_block_beyond_the_training_holds_is_named() -> None:
     assert beyond_training(_result(float("nan")), model) is None
     # a model saved before the figure was recorded says nothing
     assert beyond_training(_result(14.3), SimpleNamespace(info={"training": {}})) is None
+    # labels in sensor counts (an episode built without a calibration) say so
+    counts = SimpleNamespace(info={**model.info, "label_units": "counts"})
+    assert "14.3 counts for 1 s" in beyond_training(_result(14.3), counts)
