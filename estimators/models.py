@@ -185,6 +185,16 @@ def ensemble_selection(
     return {n: float(v) for n, v in zip(names, w, strict=True) if v > 0}
 
 
+def _predict(est: BaseEstimator, X: np.ndarray) -> np.ndarray:
+    """``est.predict(X)`` in one thread: a forest predicting in parallel adds its trees up in
+    whichever order the threads finish, so the last bits of its estimates, and with them the
+    ensemble selection's near-ties, changed from one training to the next (fitting in
+    parallel is reproducible: every tree has its own seed)."""
+    if "n_jobs" in est.get_params(deep=False):
+        est.set_params(n_jobs=1)
+    return est.predict(X)
+
+
 def _label_range(y: np.ndarray) -> tuple[float, float]:
     """The range a prediction is clipped to: the labels' range +- 10 %, but never below 0
     when no label is negative (a force is not)."""
@@ -246,7 +256,7 @@ class StreamModel(RegressorMixin, BaseEstimator):
             pred = np.full(X.shape[0], np.nan)
             for tr, te in folds:
                 m = clone(pool[name]).fit(X[tr], y[tr])
-                pred[te] = np.clip(m.predict(X[te]), *_label_range(y[tr]))
+                pred[te] = np.clip(_predict(m, X[te]), *_label_range(y[tr]))
             oof[name] = pred[covered]
             cv_mse[name] = float(np.mean((pred[covered] - y[covered]) ** 2))
         self.weights_ = ensemble_selection(oof, y[covered], self.n_rounds)
@@ -271,7 +281,9 @@ class StreamModel(RegressorMixin, BaseEstimator):
         out = np.full(X.shape[0], np.nan)
         ok = np.isfinite(X).all(axis=1)
         if ok.any():
-            out[ok] = sum(w * self.estimators_[n].predict(X[ok]) for n, w in self.weights_.items())
+            out[ok] = sum(
+                w * _predict(self.estimators_[n], X[ok]) for n, w in self.weights_.items()
+            )
         # never extrapolate beyond the training labels' range (+-10 %): a linear model on
         # histogram bins that were almost always empty in training can explode on a test frame
         return np.clip(out, *self.y_range_)

@@ -121,3 +121,18 @@ def test_a_force_is_never_predicted_below_zero() -> None:
     # labels far from 0 keep their 10 % margin
     lifted = StreamModel(candidates=("ridge",), n_folds=3, guard=5).fit(X, x + 20)
     assert lifted.y_range_[0] == pytest.approx((x + 20).min() - 0.1 * np.ptp(x))
+
+
+def test_a_forest_gives_the_same_bits_every_training() -> None:
+    # a forest predicting in parallel added its trees up in the threads' finishing order, so
+    # the out-of-fold estimates (and with them the ensemble's near-ties) moved between runs
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(3000, 20))
+    y = X[:, 0] + np.sin(X[:, 1]) + rng.normal(0, 0.3, 3000)
+    fits = [
+        StreamModel(candidates=("extra_trees", "ridge"), n_folds=3, guard=5, n_jobs=2).fit(X, y)
+        for _ in range(4)
+    ]
+    for other in fits[1:]:
+        assert np.array_equal(other.oof_, fits[0].oof_)
+        assert np.array_equal(other.predict(X[:500]), fits[0].predict(X[:500]))
