@@ -216,3 +216,50 @@ def test_a_failing_worker_is_reported_and_leaves_no_files(split_file: Path, tmp_
         F.extract_episode(Episode.open(tmp_path / "ep1.h5"), F.FeatureParams(), workers=2)
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == ["ep1.h5", "s1"]  # no cache, no temporary or part files
+
+
+def test_ceiling_physics_inverse_recovers_the_force() -> None:
+    """benchmarks/bench_ceiling.py: the scene's lag and saturation, undone, give the force."""
+    from bench_ceiling import physics_inverse
+    from scipy.signal import lfilter
+
+    from rig.sim.scene import blanch_response
+
+    fps, tau, f0 = 60000 / 1001, 0.3, 8.0
+    t = np.arange(0, 20, 1 / fps)
+    f = 7 + 6 * np.sin(2 * np.pi * 0.3 * t) * np.sin(2 * np.pi * 0.07 * t)
+    a = 1 - np.exp(-1 / (tau * fps))
+    g = blanch_response(np.stack([f, 0.8 * f], axis=1), f0)
+    s, _ = lfilter([a], [1, -(1 - a)], g, axis=0, zi=(1 - a) * g[:1])
+    est = physics_inverse(s, fps, tau, f0)
+    want = 0.9 * f
+    assert np.sqrt(np.mean((est - want)[60:-60] ** 2)) < 0.15
+    # without the lag inverted it reads late and far off: the inverse is what recovers it
+    lagged = (-f0 * np.log1p(-s)).mean(axis=1)
+    assert np.sqrt(np.mean((lagged - want)[60:-60] ** 2)) > 0.5
+
+
+def test_ceiling_benchmark_runs_on_a_split(split_file: Path, capsys) -> None:
+    from bench_ceiling import main
+
+    assert main([str(split_file.parent)]) == 0
+    out = capsys.readouterr().out
+    assert "1. the label" in out and "2. the scene's physics" in out and "3. the same" in out
+    # every block gets every figure, and each is a number (this tiny split's test blocks
+    # hold steady grips, so their r2 says little: test_ceiling_physics_inverse_recovers_the_force
+    # checks the inverse itself)
+    lines = [ln for ln in out.splitlines() if ln.startswith("   ep")]
+    assert len(lines) == 6, out
+    for ln in lines:
+        figures = [float(w.rstrip(",;")) for w in ln.split()
+                   if w.rstrip(",;").lstrip("+-").replace(".", "", 1).isdigit()]
+        assert figures and all(np.isfinite(figures)), ln
+
+
+def test_ceiling_benchmark_refuses_a_folder_without_a_split(tmp_path: Path, capsys) -> None:
+    from bench_ceiling import main
+
+    with pytest.raises(SystemExit) as e:
+        main([str(tmp_path)])
+    assert e.value.code == 2
+    assert "split.json not found" in capsys.readouterr().err

@@ -1,0 +1,177 @@
+"""What the synthetic scene lets an estimator reach on a split's test blocks: ceilings
+measured from the scene's truth (``truth.h5``), which no user has.
+
+Reads a ``rig demo`` output folder (``split.json``, its episodes, each session's
+``truth.h5`` one folder down, and the episodes' feature caches, which ``rig train`` leaves
+there) and prints, per test block,
+r2 against the episode's force label (the usable frames):
+
+1. **The paper's low-pass alone**: the label itself through the Butterworth filter (order 1,
+   3 Hz), zero phase and causal. What filtering costs an estimate that is otherwise perfect.
+2. **The scene's physics on its true states**: each fingertip's halo blanching state (the
+   only cue that still grows above 8 N; ``truth.h5`` ``frames/blanch``), with white or slow
+   (0.5 Hz) noise of the given RMS added, low-passed (order 2, 3 Hz, zero phase), its
+   first-order perfusion lag inverted (``g = s + tau ds/dt``) and its saturation inverted
+   (``F = -F0 ln(1 - g)``), F0 and tau read from the truth file's scene parameters.
+3. **The same physics on the states as the pixels give them**: a linear model (PLS, 16
+   components, standardised inputs) of the hand-stabilised colour map, trained on the
+   *true* states of the training rows (an oracle: users have force labels, not states),
+   read on the test rows. Printed: the read's RMS error, its mean error on the test frames
+   whose true state lies above every training frame's, and r2 of the physics inverse.
+
+    .venv/bin/python benchmarks/bench_ceiling.py demo-output/<stamp>
+
+Part 3 needs the colour map (the default features); it is skipped with a message when the
+cache has none.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import NoReturn
+
+import h5py
+import numpy as np
+from scipy.signal import butter, filtfilt, lfilter
+
+NOISE_RMS = (0.0, 0.02, 0.04)
+
+
+def r2(y: np.ndarray, p: np.ndarray) -> float:
+    return float(1.0 - np.mean((y - p) ** 2) / np.var(y))
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    m = np.concatenate([[0], np.asarray(mask, np.int8), [0]])
+    e = np.flatnonzero(np.diff(m))
+    return list(zip(e[::2].tolist(), e[1::2].tolist(), strict=True))
+
+
+def physics_inverse(states: np.ndarray, fps: float, tau_s: float, f0_N: float) -> np.ndarray:
+    """(n, fingers) halo states of one contiguous run -> (n,) mean force, N."""
+    b, a = butter(2, 3.0 / (fps / 2))
+    s = filtfilt(b, a, states, axis=0) if len(states) > 3 * 3 else states
+    g = np.clip(s + tau_s * np.gradient(s, 1.0 / fps, axis=0), 0.0, 0.999)
+    return (-f0_N * np.log1p(-g)).mean(axis=1)
+
+
+def fail(message: str) -> NoReturn:
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def truth_for(episode, demo: Path) -> Path:
+    t = np.asarray(episode.t_video_s, float)
+    for p in sorted(demo.glob("*/truth.h5")):
+        with h5py.File(p, "r") as f:
+            tt = f["frames/t_video_s"][:]
+        if tt.shape == t.shape and np.allclose(tt, t, atol=1e-6):
+            return p
+    fail(f"no */truth.h5 under {demo} has the frame times of {episode.path}; give a "
+         "`rig demo` output folder")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("demo", type=Path, help="a `rig demo` output folder")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the added noise")
+    args = ap.parse_args(argv)
+    from dataset.episode import Episode
+    from dataset.split import Split
+    from estimators.train import usable_mask
+
+    split_path = args.demo / "split.json"
+    if not split_path.is_file():
+        fail(f"{split_path} not found; give a `rig demo` output folder")
+    split = Split.load(split_path, verify=True)
+    rng = np.random.default_rng(args.seed)
+    blocks = []  # per episode: name, test mask, label, truth states, scene constants
+    for es in split.episodes:
+        ep = Episode.open(es.path)
+        tp = truth_for(ep, args.demo)
+        with h5py.File(tp, "r") as f:
+            halo = f["frames/blanch"][:, :, 1]
+            scene = json.loads(f.attrs["scene_params"])
+        y = np.asarray(ep.force_mean_N, float)
+        test = np.zeros(y.size, bool)
+        for a, b in es.test:
+            test[a:b] = True
+        train = np.zeros(y.size, bool)
+        for a, b in es.train:
+            train[a:b] = True
+        use = usable_mask(ep.valid, ep.invalid_reason, y)  # the frames `rig evaluate` scores
+        blocks.append((Path(es.path).stem, test & use, train & use, y, halo, scene,
+                       float(ep.fps), [tuple(r) for r in es.test]))
+
+    print("1. the label through the paper's low-pass (order 1, 3 Hz), r2")
+    for name, test, _, y, _, _, fps, _ in blocks:
+        b, a = butter(1, 3.0 / (fps / 2))
+        yz = np.nan_to_num(y)
+        print(f"   {name}: zero phase {r2(y[test], filtfilt(b, a, yz)[test]):.4f}, "
+              f"causal {r2(y[test], lfilter(b, a, yz)[test]):.4f}")
+
+    print("2. the scene's physics on its true halo states plus noise, r2")
+    for name, test, _, y, halo, scene, fps, ranges in blocks:
+        tau, f0 = float(scene["blanch_tau_s"]), float(scene["blanch_halo_force_N"])
+        parts = []
+        for rms in NOISE_RMS:
+            for kind in ("white", "slow") if rms else ("none",):
+                n = rng.normal(0.0, 1.0, halo.shape)
+                if kind == "slow":
+                    bb, aa = butter(2, 0.5 / (fps / 2))
+                    n = filtfilt(bb, aa, n, axis=0)
+                    n /= n.std()
+                f = np.full(y.size, np.nan)
+                for a, e in ranges:
+                    f[a:e] = physics_inverse(halo[a:e] + rms * n[a:e], fps, tau, f0)
+                parts.append(f"{kind} {rms:.2f}: {r2(y[test], f[test]):.4f}")
+        print(f"   {name}: " + ", ".join(parts))
+
+    print("3. the same physics on the states a linear model reads from the colour map "
+          "(trained on the true states of the training rows)")
+    from sklearn.cross_decomposition import PLSRegression
+    from sklearn.preprocessing import StandardScaler
+
+    from estimators.train import TrainConfig, learn_limits, load_split_episodes, stream_rows
+
+    cfg = TrainConfig()
+    eps = load_split_episodes(split_path, cfg.features)
+    if eps[0].raw.colour_map is None:
+        print("   skipped: these features have no colour map")
+        return 0
+    limits = learn_limits(eps, cfg)
+    fit_X, fit_S, reads = [], [], []
+    for ep, (name, test, train, y, halo, scene, fps, _) in zip(eps, blocks, strict=True):
+        Xtr = stream_rows(ep, ep.train, limits, cfg, labels=False).X_c
+        Xte = stream_rows(ep, ep.test, limits, cfg, labels=False).X_c
+        tr = train & np.isfinite(Xtr).all(axis=1)
+        te = np.isfinite(Xte).all(axis=1)  # read on every test row, scored on `test`
+        fit_X.append(Xtr[tr])
+        fit_S.append(halo[tr])
+        reads.append((name, te, test & te, Xte, y, halo, scene, fps, halo[tr].max(axis=0)))
+    sc = StandardScaler().fit(np.concatenate(fit_X))
+    pls = PLSRegression(n_components=16, scale=False).fit(
+        sc.transform(np.concatenate(fit_X)), np.concatenate(fit_S))
+    for name, te, scored, Xte, y, halo, scene, fps, top in reads:
+        tau, f0 = float(scene["blanch_tau_s"]), float(scene["blanch_halo_force_N"])
+        s_hat = np.full(halo.shape, np.nan)
+        s_hat[te] = pls.predict(sc.transform(Xte[te]))
+        f = np.full(y.size, np.nan)
+        for a, e in runs(te):
+            f[a:e] = physics_inverse(s_hat[a:e], fps, tau, f0)
+        err = s_hat[scored] - halo[scored]
+        above = halo[scored] > top
+        bias = float(err[above].mean()) if above.any() else float("nan")
+        n_above = int(above.any(axis=1).sum())
+        print(f"   {name}: read RMS {np.sqrt(np.mean(err ** 2)):.3f}; {n_above}"
+              f" test frames with a state above the training rows' largest "
+              f"({', '.join(f'{v:.3f}' for v in top)}), read {bias:+.3f} there; "
+              f"r2 {r2(y[scored], f[scored]):.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
