@@ -32,7 +32,7 @@ def demo(
     resolution: str = typer.Option(
         "", "--resolution", help="Video size WxH (default 640x360; 1920x1080 with --full)."),
     full: bool = typer.Option(False, "--full", help="Full HD 1920x1080 video, like the paper "
-                              "(takes about 10x longer)."),
+                              "(about 3x longer: 20-30 minutes on 2 cores)."),
     seed: int = typer.Option(1, "--seed", help="Seed of the first session (the second: +1)."),
     rig_seed: int = typer.Option(7, "--rig-seed", help="Seed of the virtual rig's FSR parts."),
     live: bool = typer.Option(False, "--live", help="Only stream live samples from the virtual "
