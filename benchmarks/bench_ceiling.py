@@ -21,8 +21,7 @@ r2 against the episode's force label (the usable frames):
 
     .venv/bin/python benchmarks/bench_ceiling.py demo-output/<stamp>
 
-Part 3 needs the colour map (the default features); it is skipped with a message when the
-cache has none.
+Features missing from the cache are extracted first, as `rig train` would.
 """
 
 from __future__ import annotations
@@ -30,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NoReturn
 
@@ -44,18 +44,27 @@ def r2(y: np.ndarray, p: np.ndarray) -> float:
     return float(1.0 - np.mean((y - p) ** 2) / np.var(y))
 
 
-def runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    m = np.concatenate([[0], np.asarray(mask, np.int8), [0]])
-    e = np.flatnonzero(np.diff(m))
-    return list(zip(e[::2].tolist(), e[1::2].tolist(), strict=True))
-
-
 def physics_inverse(states: np.ndarray, fps: float, tau_s: float, f0_N: float) -> np.ndarray:
     """(n, fingers) halo states of one contiguous run -> (n,) mean force, N."""
     b, a = butter(2, 3.0 / (fps / 2))
-    s = filtfilt(b, a, states, axis=0) if len(states) > 3 * 3 else states
+    s = filtfilt(b, a, states, axis=0) if len(states) > 9 else states  # filtfilt pads 9 rows
     g = np.clip(s + tau_s * np.gradient(s, 1.0 / fps, axis=0), 0.0, 0.999)
     return (-f0_N * np.log1p(-g)).mean(axis=1)
+
+
+@dataclass
+class Block:
+    """One episode's test block and what the ceilings need of it (F frames)."""
+
+    name: str
+    test: np.ndarray  # (F,) bool: scored frames of the test block (the usable ones)
+    train: np.ndarray  # (F,) bool: usable training frames
+    y: np.ndarray  # (F,) force label, N
+    halo: np.ndarray  # (F, 2) true halo state of index finger and thumb
+    tau_s: float  # perfusion lag
+    f0_N: float  # halo saturation force
+    fps: float
+    ranges: list[tuple[int, int]]  # the split's test ranges
 
 
 def fail(message: str) -> NoReturn:
@@ -75,6 +84,15 @@ def truth_for(episode, demo: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dataset.errors import GripforceError
+
+    try:
+        return _main(argv)
+    except GripforceError as e:  # a split, episode or cache that is not what it should be
+        fail(str(e))
+
+
+def _main(argv: list[str] | None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("demo", type=Path, help="a `rig demo` output folder")
     ap.add_argument("--seed", type=int, default=0, help="seed of the added noise")
@@ -88,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"{split_path} not found; give a `rig demo` output folder")
     split = Split.load(split_path, verify=True)
     rng = np.random.default_rng(args.seed)
-    blocks = []  # per episode: name, test mask, label, truth states, scene constants
+    blocks: list[Block] = []
     for es in split.episodes:
         ep = Episode.open(es.path)
         tp = truth_for(ep, args.demo)
@@ -103,73 +121,70 @@ def main(argv: list[str] | None = None) -> int:
         for a, b in es.train:
             train[a:b] = True
         use = usable_mask(ep.valid, ep.invalid_reason, y)  # the frames `rig evaluate` scores
-        blocks.append((Path(es.path).stem, test & use, train & use, y, halo, scene,
-                       float(ep.fps), [tuple(r) for r in es.test]))
+        blocks.append(Block(Path(es.path).stem, test & use, train & use, y, halo,
+                            float(scene["blanch_tau_s"]), float(scene["blanch_halo_force_N"]),
+                            float(ep.fps), [tuple(r) for r in es.test]))
 
     print("1. the label through the paper's low-pass (order 1, 3 Hz), r2")
-    for name, test, _, y, _, _, fps, _ in blocks:
-        b, a = butter(1, 3.0 / (fps / 2))
-        yz = np.nan_to_num(y)
-        print(f"   {name}: zero phase {r2(y[test], filtfilt(b, a, yz)[test]):.4f}, "
-              f"causal {r2(y[test], lfilter(b, a, yz)[test]):.4f}")
+    for k in blocks:
+        b, a = butter(1, 3.0 / (k.fps / 2))
+        yz, t = np.nan_to_num(k.y), k.test
+        print(f"   {k.name}: zero phase {r2(k.y[t], filtfilt(b, a, yz)[t]):.4f}, "
+              f"causal {r2(k.y[t], lfilter(b, a, yz)[t]):.4f}")
 
     print("2. the scene's physics on its true halo states plus noise, r2")
-    for name, test, _, y, halo, scene, fps, ranges in blocks:
-        tau, f0 = float(scene["blanch_tau_s"]), float(scene["blanch_halo_force_N"])
+    for k in blocks:
         parts = []
         for rms in NOISE_RMS:
             for kind in ("white", "slow") if rms else ("none",):
-                n = rng.normal(0.0, 1.0, halo.shape)
+                n = rng.normal(0.0, 1.0, k.halo.shape)
                 if kind == "slow":
-                    bb, aa = butter(2, 0.5 / (fps / 2))
+                    bb, aa = butter(2, 0.5 / (k.fps / 2))
                     n = filtfilt(bb, aa, n, axis=0)
                     n /= n.std()
-                f = np.full(y.size, np.nan)
-                for a, e in ranges:
-                    f[a:e] = physics_inverse(halo[a:e] + rms * n[a:e], fps, tau, f0)
-                parts.append(f"{kind} {rms:.2f}: {r2(y[test], f[test]):.4f}")
-        print(f"   {name}: " + ", ".join(parts))
+                f = np.full(k.y.size, np.nan)
+                for a, e in k.ranges:
+                    f[a:e] = physics_inverse(k.halo[a:e] + rms * n[a:e], k.fps, k.tau_s, k.f0_N)
+                parts.append(f"{kind} {rms:.2f}: {r2(k.y[k.test], f[k.test]):.4f}")
+        print(f"   {k.name}: " + ", ".join(parts))
 
     print("3. the same physics on the states a linear model reads from the colour map "
           "(trained on the true states of the training rows)")
     from sklearn.cross_decomposition import PLSRegression
     from sklearn.preprocessing import StandardScaler
 
-    from estimators.train import TrainConfig, learn_limits, load_split_episodes, stream_rows
+    from estimators.train import TrainConfig, learn_limits, load_split_episodes, runs, stream_rows
 
     cfg = TrainConfig()
     eps = load_split_episodes(split_path, cfg.features)
-    if eps[0].raw.colour_map is None:
-        print("   skipped: these features have no colour map")
-        return 0
     limits = learn_limits(eps, cfg)
     fit_X, fit_S, reads = [], [], []
-    for ep, (name, test, train, y, halo, scene, fps, _) in zip(eps, blocks, strict=True):
+    for ep, k in zip(eps, blocks, strict=True):
         Xtr = stream_rows(ep, ep.train, limits, cfg, labels=False).X_c
         Xte = stream_rows(ep, ep.test, limits, cfg, labels=False).X_c
-        tr = train & np.isfinite(Xtr).all(axis=1)
-        te = np.isfinite(Xte).all(axis=1)  # read on every test row, scored on `test`
+        tr = k.train & np.isfinite(Xtr).all(axis=1)
+        te = np.isfinite(Xte).all(axis=1)  # read on every test row, scored on k.test
         fit_X.append(Xtr[tr])
-        fit_S.append(halo[tr])
-        reads.append((name, te, test & te, Xte, y, halo, scene, fps, halo[tr].max(axis=0)))
+        fit_S.append(k.halo[tr])
+        reads.append((k, te, Xte, k.halo[tr].max(axis=0)))
     sc = StandardScaler().fit(np.concatenate(fit_X))
     pls = PLSRegression(n_components=16, scale=False).fit(
         sc.transform(np.concatenate(fit_X)), np.concatenate(fit_S))
-    for name, te, scored, Xte, y, halo, scene, fps, top in reads:
-        tau, f0 = float(scene["blanch_tau_s"]), float(scene["blanch_halo_force_N"])
-        s_hat = np.full(halo.shape, np.nan)
+    for k, te, Xte, top in reads:
+        scored = k.test & te
+        s_hat = np.full(k.halo.shape, np.nan)
         s_hat[te] = pls.predict(sc.transform(Xte[te]))
-        f = np.full(y.size, np.nan)
-        for a, e in runs(te):
-            f[a:e] = physics_inverse(s_hat[a:e], fps, tau, f0)
-        err = s_hat[scored] - halo[scored]
-        above = halo[scored] > top
+        f = np.full(k.y.size, np.nan)
+        for a, e in runs(te, 0, te.size):
+            f[a:e] = physics_inverse(s_hat[a:e], k.fps, k.tau_s, k.f0_N)
+        err = s_hat[scored] - k.halo[scored]
+        above = k.halo[scored] > top
         bias = float(err[above].mean()) if above.any() else float("nan")
         n_above = int(above.any(axis=1).sum())
-        print(f"   {name}: read RMS {np.sqrt(np.mean(err ** 2)):.3f}; {n_above}"
+        print(f"   {k.name}: read RMS {np.sqrt(np.mean(err ** 2)):.3f}; {n_above}"
               f" test frames with a state above the training rows' largest "
               f"({', '.join(f'{v:.3f}' for v in top)}), read {bias:+.3f} there; "
-              f"r2 {r2(y[scored], f[scored]):.4f}")
+              f"r2 {r2(k.y[scored], f[scored]):.4f}")
     return 0
 
 

@@ -263,3 +263,14 @@ def test_ceiling_benchmark_refuses_a_folder_without_a_split(tmp_path: Path, caps
         main([str(tmp_path)])
     assert e.value.code == 2
     assert "split.json not found" in capsys.readouterr().err
+
+
+def test_ceiling_benchmark_refuses_a_broken_split_in_one_line(tmp_path: Path, capsys) -> None:
+    from bench_ceiling import main
+
+    (tmp_path / "split.json").write_text("{}")
+    with pytest.raises(SystemExit) as e:
+        main([str(tmp_path)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
