@@ -166,11 +166,14 @@ def _main(argv: list[str] | None) -> int:
         te = np.isfinite(Xte).all(axis=1)  # read on every test row, scored on k.test
         fit_X.append(Xtr[tr])
         fit_S.append(k.halo[tr])
-        reads.append((k, te, Xte, k.halo[tr].max(axis=0)))
+        reads.append((k, te, Xte))
+    # the largest state of each finger over the training rows of every episode (the model
+    # learns from them all)
+    top = np.concatenate(fit_S).max(axis=0)
     sc = StandardScaler().fit(np.concatenate(fit_X))
     pls = PLSRegression(n_components=16, scale=False).fit(
         sc.transform(np.concatenate(fit_X)), np.concatenate(fit_S))
-    for k, te, Xte, top in reads:
+    for k, te, Xte in reads:
         scored = k.test & te
         s_hat = np.full(k.halo.shape, np.nan)
         s_hat[te] = pls.predict(sc.transform(Xte[te]))
@@ -179,11 +182,11 @@ def _main(argv: list[str] | None) -> int:
             f[a:e] = physics_inverse(s_hat[a:e], k.fps, k.tau_s, k.f0_N)
         err = s_hat[scored] - k.halo[scored]
         above = k.halo[scored] > top
-        bias = float(err[above].mean()) if above.any() else float("nan")
+        bias = f"{err[above].mean():+.3f}" if above.any() else "n/a"
         n_above = int(above.any(axis=1).sum())
         print(f"   {k.name}: read RMS {np.sqrt(np.mean(err ** 2)):.3f}; {n_above}"
               f" test frames with a state above the training rows' largest "
-              f"({', '.join(f'{v:.3f}' for v in top)}), read {bias:+.3f} there; "
+              f"({', '.join(f'{v:.3f}' for v in top)}), read {bias} there; "
               f"r2 {r2(k.y[scored], f[scored]):.4f}")
     return 0
 

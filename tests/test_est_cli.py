@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -251,8 +252,7 @@ def test_ceiling_benchmark_runs_on_a_split(split_file: Path, capsys) -> None:
     lines = [ln for ln in out.splitlines() if ln.startswith("   ep")]
     assert len(lines) == 6, out
     for ln in lines:
-        figures = [float(w.rstrip(",;")) for w in ln.split()
-                   if w.rstrip(",;").lstrip("+-").replace(".", "", 1).isdigit()]
+        figures = [float(w) for w in re.findall(r"[-+]?(?:\d+\.\d+|nan|inf)", ln)]
         assert figures and all(np.isfinite(figures)), ln
 
 
