@@ -29,8 +29,15 @@ pytestmark = pytest.mark.cad
 
 CAD_DIR = Path(__file__).resolve().parents[1] / "cad"
 OPENSCAD = shutil.which("openscad")
-if OPENSCAD is None:  # pragma: no cover - CI installs it through `make install`
-    raise RuntimeError("openscad not found: run `make install` (Debian package openscad)")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _openscad_installed() -> None:
+    """Every test here renders with OpenSCAD: without it, each fails with what to install
+    (the rest of the suite still runs)."""
+    if OPENSCAD is None:
+        pytest.fail("openscad not found: run `make install` (Debian package openscad)",
+                    pytrace=False)
 
 # Print orientation rules checked on every part
 MAX_OVERHANG_DEG = 45.0  # from vertical; only the bed face may point further down

@@ -17,9 +17,7 @@ import pytest
 from dataset.build import build_episode
 from dataset.episode import Episode
 from dataset.labels import frame_labels
-
-session = pytest.importorskip("rig.sim.session")
-camera = pytest.importorskip("rig.sim.camera")
+from rig.sim import camera, session
 
 
 @pytest.mark.slow

@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+import pykalman
 import pytest
 from filterpy.kalman import KalmanFilter
 
@@ -83,7 +84,6 @@ def test_skipped_stream_matches_one_row_update() -> None:
 
 
 def test_em_matches_pykalman() -> None:
-    pykalman = pytest.importorskip("pykalman")
     _, z = _simulate(300, 4)
     Q0, R0 = fusion.paper_initial_covariances((15.0 / 1023) ** 2)
     x0, P0 = np.array([z[0, 0], 0.0]), np.diag(np.diag(R0))
