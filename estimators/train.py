@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from dataset import labels
 from dataset.errors import FormatError, UsageError
 from dataset.jsonutil import json_default
 from estimators.colourmap import colour_features
@@ -54,10 +55,10 @@ MODEL_SCHEMA_VERSION = 1
 #: the spatial model with the temporal stream's integrals stacked in.
 KALMAN_INPUTS: tuple[str, ...] = ("spatial", "stacked")
 
-# invalid_reason bits (dataset.labels) that do not disqualify a frame's label
-_BELOW_BREAK = 4
-_OUT_OF_RANGE = 32
-_NO_DIFF = 16
+# invalid_reason bits that do not disqualify a frame's label
+_BELOW_BREAK = labels.BELOW_BREAK
+_OUT_OF_RANGE = labels.OUT_OF_RANGE
+_NO_DIFF = labels.NO_DIFF
 
 
 @dataclass(frozen=True, kw_only=True)
