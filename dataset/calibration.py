@@ -495,6 +495,157 @@ def _saturation_counts(
     return float(grid[idx[0]]) if idx.size else float(circuit.adc_max)
 
 
+@dataclass(frozen=True)
+class _LoadTable:
+    """The readings grouped by load: per distinct load (ascending) the mean counts of the up
+    and down passes (NaN where a pass has none), their midline, and the largest spread."""
+
+    loads: np.ndarray
+    up: np.ndarray
+    down: np.ndarray
+    mid: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def of(cls, points: Sequence[LoadPoint]) -> _LoadTable:
+        groups = _group_points(points)
+        up = np.array([_mean_counts(g["up"]) if g["up"] else np.nan for g in groups.values()])
+        down = np.array([_mean_counts(g["down"]) if g["down"] else np.nan
+                         for g in groups.values()])
+        return cls(
+            loads=np.array(list(groups), dtype=np.float64),
+            up=up,
+            down=down,
+            mid=np.where(np.isnan(up), down, np.where(np.isnan(down), up, (up + down) / 2.0)),
+            std=np.array([max(p.counts_std for ps in g.values() for p in ps)
+                          for g in groups.values()]),
+        )
+
+
+def _break_threshold(t: _LoadTable, sensor: str) -> tuple[float, np.ndarray]:
+    """The break threshold (counts) and the mask of loads that read above it.
+
+    An FSR below its break force is open: the no-load level (plus 4 standard deviations)
+    is the threshold. Raises CalibrationError when too few loads respond."""
+    zero = t.loads <= 1e-9
+    if zero.any():
+        floor = float(np.max(np.fmax(t.up[zero], np.nan_to_num(t.down[zero], nan=-1.0))))
+        floor += 4.0 * float(np.max(t.std[zero])) + 1.0
+    else:
+        floor = 1.0
+    loaded = ~zero
+    if not loaded.any():
+        raise CalibrationError(
+            f"too few loads for the {sensor} sensor: only 0 N; need at least {MIN_LOADS} "
+            "distinct loads above the break force, e.g. --loads 0,0.5,1,2,5,10,15"
+        )
+    peak = float(np.nanmax(t.mid[loaded]))
+    if peak < max(floor, 3.0) + 2.0:
+        raise CalibrationError(
+            f"the {sensor} sensor never responded: it read {np.nanmin(t.mid):.0f}..{peak:.0f} "
+            f"counts for loads up to {t.loads.max():g} N; check that the FSR and the 10 kOhm "
+            f"resistor are wired to A{SENSOR_CHANNEL[sensor]} and that the load sits on the "
+            "active area"
+        )
+    break_counts = float(min(floor, 0.5 * peak))
+    responding = loaded & (t.mid > break_counts)
+    if responding.sum() < MIN_LOADS:
+        got = ", ".join(f"{v:g}" for v in t.loads[responding]) or "none"
+        raise CalibrationError(
+            f"too few loads for the {sensor} sensor: {int(responding.sum())} distinct loads "
+            f"above the break force ({got} N); need at least {MIN_LOADS}, spanning the range "
+            "you will measure, e.g. --loads 0,0.5,1,2,5,10,15"
+        )
+    # Loads that gave no reading above the no-load level must all lie below the responding ones.
+    dead = loaded & ~responding
+    if dead.any() and t.loads[dead].max() > t.loads[responding].min():
+        bad = t.loads[dead].max()
+        raise CalibrationError(
+            f"non-monotone data for the {sensor} sensor: {bad:g} N read at the no-load level "
+            f"but {t.loads[responding].min():g} N did not; the load slipped off the sensor: "
+            "redo that load"
+        )
+    return break_counts, responding
+
+
+def _check_monotone(t: _LoadTable, responding: np.ndarray, sensor: str) -> None:
+    """Readings must rise with load, on the midline and on each pass (a load that slipped on
+    the way down shows on the down pass alone). Raises CalibrationError."""
+    fl, fc = t.loads[responding], t.mid[responding]
+    tol = np.maximum(0.25, 0.5 * t.std[responding])
+    for i in range(1, len(fc)):
+        if fc[i] - fc[i - 1] < tol[i]:
+            raise CalibrationError(
+                f"non-monotone data for the {sensor} sensor: {fc[i - 1]:.1f} counts at "
+                f"{fl[i - 1]:g} N but {fc[i]:.1f} counts at {fl[i]:g} N (readings must rise "
+                "with load); the load probably slipped or was off-centre, or the sensor is "
+                "saturated: redo the calibration, or drop loads above the sensor's range"
+            )
+    for name, arr in (("up", t.up), ("down", t.down)):
+        ok = ~np.isnan(arr[responding])
+        a, la, sa = arr[responding][ok], fl[ok], t.std[responding][ok]
+        drop = np.flatnonzero(np.diff(a) < -np.maximum(1.0, 3.0 * sa[1:]))
+        if drop.size:
+            i = int(drop[0])
+            raise CalibrationError(
+                f"non-monotone data for the {sensor} sensor on the {name} pass: "
+                f"{a[i]:.1f} counts at {la[i]:g} N but {a[i + 1]:.1f} at {la[i + 1]:g} N; "
+                "redo the calibration"
+            )
+
+
+def _select_model(
+    models: Sequence[str], fl: np.ndarray, fc: np.ndarray, circuit: Circuit
+) -> tuple[str, dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """Fit every candidate model; choose the one with the least leave-one-load-out RMS error.
+    Returns (chosen, fitted params per model, LOLO errors per model)."""
+    lolo: dict[str, dict[str, Any]] = {}
+    fitted: dict[str, dict[str, Any]] = {}
+    for m in models:
+        fitted[m] = _fit_model(m, fl, fc, circuit)
+        e = _lolo_errors(m, fl, fc, circuit)
+        lolo[m] = {
+            "rms_N": float(np.sqrt(np.mean(e**2))),
+            "max_abs_N": float(np.max(np.abs(e))),
+            "errors_N": [float(v) for v in e],
+        }
+    return min(models, key=lambda m: lolo[m]["rms_N"]), fitted, lolo
+
+
+def _hysteresis(
+    fl: np.ndarray, up: np.ndarray, down: np.ndarray, f_up: np.ndarray, f_down: np.ndarray,
+    full_scale: float,
+) -> dict[str, Any]:
+    """Hysteresis (down - up, in N) at every load above the break, and its summaries."""
+    per_load = []
+    for i, load in enumerate(fl):
+        entry: dict[str, Any] = {
+            "load_N": float(load),
+            "counts_up": _f(up[i]),
+            "counts_down": _f(down[i]),
+            "force_up_N": _f(f_up[i]),
+            "force_down_N": _f(f_down[i]),
+        }
+        if not (np.isnan(f_up[i]) or np.isnan(f_down[i])):
+            entry["diff_N"] = float(f_down[i] - f_up[i])
+            entry["fraction"] = float((f_down[i] - f_up[i]) / load)
+        per_load.append(entry)
+    diffs = np.array([e["diff_N"] for e in per_load if "diff_N" in e])
+    fracs = np.array([e["fraction"] for e in per_load if "fraction" in e])
+    return {
+        "measured": bool(diffs.size),
+        "per_load": per_load,
+        "max_N": float(np.max(np.abs(diffs))) if diffs.size else None,
+        "max_fraction": float(np.max(np.abs(fracs))) if fracs.size else None,
+        "mean_fraction": float(np.mean(fracs)) if fracs.size else None,
+        "max_fraction_of_full_scale": (
+            float(np.max(np.abs(diffs)) / full_scale) if diffs.size else None
+        ),
+        # Half the up/down difference: the error band of a reading whose history is unknown.
+        "band_N": float(np.max(np.abs(diffs)) / 2.0) if diffs.size else None,
+    }
+
+
 def fit_sensor(
     points: Sequence[LoadPoint],
     *,
@@ -521,88 +672,13 @@ def fit_sensor(
             raise UsageError(f"unknown calibration model {m!r}; known: {', '.join(MODELS)}")
     if not points:
         raise CalibrationError(f"{sensor} sensor: no calibration readings")
-    groups = _group_points(points)
-    loads = np.array(list(groups), dtype=np.float64)
-    up = np.array([_mean_counts(g["up"]) if g["up"] else np.nan for g in groups.values()])
-    down = np.array([_mean_counts(g["down"]) if g["down"] else np.nan for g in groups.values()])
-    mid = np.where(np.isnan(up), down, np.where(np.isnan(down), up, (up + down) / 2.0))
-    std = np.array([max(p.counts_std for ps in g.values() for p in ps) for g in groups.values()])
+    t = _LoadTable.of(points)
+    break_counts, responding = _break_threshold(t, sensor)
+    _check_monotone(t, responding, sensor)
+    fl, fc = t.loads[responding], t.mid[responding]
+    up, down = t.up[responding], t.down[responding]
 
-    # No-load level -> break threshold (counts). An FSR below its break force is open.
-    zero = loads <= 1e-9
-    if zero.any():
-        floor = float(np.max(np.fmax(up[zero], np.nan_to_num(down[zero], nan=-1.0))))
-        floor += 4.0 * float(np.max(std[zero])) + 1.0
-    else:
-        floor = 1.0
-    loaded = ~zero
-    if not loaded.any():
-        raise CalibrationError(
-            f"too few loads for the {sensor} sensor: only 0 N; need at least {MIN_LOADS} "
-            "distinct loads above the break force, e.g. --loads 0,0.5,1,2,5,10,15"
-        )
-    peak = float(np.nanmax(mid[loaded]))
-    if peak < max(floor, 3.0) + 2.0:
-        raise CalibrationError(
-            f"the {sensor} sensor never responded: it read {np.nanmin(mid):.0f}..{peak:.0f} "
-            f"counts for loads up to {loads.max():g} N; check that the FSR and the 10 kOhm "
-            f"resistor are wired to A{SENSOR_CHANNEL[sensor]} and that the load sits on the "
-            "active area"
-        )
-    break_counts = float(min(floor, 0.5 * peak))
-    responding = loaded & (mid > break_counts)
-    if responding.sum() < MIN_LOADS:
-        got = ", ".join(f"{v:g}" for v in loads[responding]) or "none"
-        raise CalibrationError(
-            f"too few loads for the {sensor} sensor: {int(responding.sum())} distinct loads "
-            f"above the break force ({got} N); need at least {MIN_LOADS}, spanning the range "
-            "you will measure, e.g. --loads 0,0.5,1,2,5,10,15"
-        )
-    # Loads that gave no reading above the no-load level must all lie below the responding ones.
-    dead = loaded & ~responding
-    if dead.any() and loads[dead].max() > loads[responding].min():
-        bad = loads[dead].max()
-        raise CalibrationError(
-            f"non-monotone data for the {sensor} sensor: {bad:g} N read at the no-load level "
-            f"but {loads[responding].min():g} N did not; the load slipped off the sensor: redo "
-            "that load"
-        )
-    fl = loads[responding]
-    fc = mid[responding]
-    tol = np.maximum(0.25, 0.5 * std[responding])
-    for i in range(1, len(fc)):
-        if fc[i] - fc[i - 1] < tol[i]:
-            raise CalibrationError(
-                f"non-monotone data for the {sensor} sensor: {fc[i - 1]:.1f} counts at "
-                f"{fl[i - 1]:g} N but {fc[i]:.1f} counts at {fl[i]:g} N (readings must rise "
-                "with load); the load probably slipped or was off-centre, or the sensor is "
-                "saturated: redo the calibration, or drop loads above the sensor's range"
-            )
-    # The two passes must each be monotone too (a load that slipped on the way down).
-    for name, arr in (("up", up), ("down", down)):
-        ok = ~np.isnan(arr[responding])
-        a, la, sa = arr[responding][ok], fl[ok], std[responding][ok]
-        drop = np.flatnonzero(np.diff(a) < -np.maximum(1.0, 3.0 * sa[1:]))
-        if drop.size:
-            i = int(drop[0])
-            raise CalibrationError(
-                f"non-monotone data for the {sensor} sensor on the {name} pass: "
-                f"{a[i]:.1f} counts at {la[i]:g} N but {a[i + 1]:.1f} at {la[i + 1]:g} N; "
-                "redo the calibration"
-            )
-
-    # Fit every candidate and choose by leave-one-load-out error.
-    lolo: dict[str, dict[str, Any]] = {}
-    fitted: dict[str, dict[str, Any]] = {}
-    for m in models:
-        fitted[m] = _fit_model(m, fl, fc, circuit)
-        e = _lolo_errors(m, fl, fc, circuit)
-        lolo[m] = {
-            "rms_N": float(np.sqrt(np.mean(e**2))),
-            "max_abs_N": float(np.max(np.abs(e))),
-            "errors_N": [float(v) for v in e],
-        }
-    chosen = min(models, key=lambda m: lolo[m]["rms_N"])
+    chosen, fitted, lolo = _select_model(models, fl, fc, circuit)
     params = fitted[chosen]
     full_scale = float(fl.max())
 
@@ -612,44 +688,15 @@ def fit_sensor(
     sat = _saturation_counts(chosen, params, circuit, float(fc[-1]), full_scale)
     sat = min(max(sat, float(fc[-1]) + 0.5), float(circuit.adc_max))
 
-    # Residuals (fit) and hysteresis (down - up, in N) at every load above the break.
-    f_mid = f_of(fc)
-    f_up = f_of(up[responding])
-    f_down = f_of(down[responding])
-    per_load = []
-    for i, load in enumerate(fl):
-        entry: dict[str, Any] = {
-            "load_N": float(load),
-            "counts_up": _f(up[responding][i]),
-            "counts_down": _f(down[responding][i]),
-            "force_up_N": _f(f_up[i]),
-            "force_down_N": _f(f_down[i]),
-        }
-        if not (np.isnan(f_up[i]) or np.isnan(f_down[i])):
-            entry["diff_N"] = float(f_down[i] - f_up[i])
-            entry["fraction"] = float((f_down[i] - f_up[i]) / load)
-        per_load.append(entry)
-    diffs = np.array([e["diff_N"] for e in per_load if "diff_N" in e])
-    fracs = np.array([e["fraction"] for e in per_load if "fraction" in e])
+    f_up, f_down = f_of(up), f_of(down)
     both = np.concatenate([f_up[~np.isnan(f_up)] - fl[~np.isnan(f_up)],
                            f_down[~np.isnan(f_down)] - fl[~np.isnan(f_down)]])
-    hysteresis: dict[str, Any] = {
-        "measured": bool(diffs.size),
-        "per_load": per_load,
-        "max_N": float(np.max(np.abs(diffs))) if diffs.size else None,
-        "max_fraction": float(np.max(np.abs(fracs))) if fracs.size else None,
-        "mean_fraction": float(np.mean(fracs)) if fracs.size else None,
-        "max_fraction_of_full_scale": (
-            float(np.max(np.abs(diffs)) / full_scale) if diffs.size else None
-        ),
-        # Half the up/down difference: the error band of a reading whose history is unknown.
-        "band_N": float(np.max(np.abs(diffs)) / 2.0) if diffs.size else None,
-    }
-    r = f_mid - fl
+    r = f_of(fc) - fl
     info: dict[str, Any] = {
         "method": method,
         "full_scale_N": full_scale,
-        "break_force_N": _break_force(chosen, params, circuit, break_counts, loads, responding),
+        "break_force_N": _break_force(chosen, params, circuit, break_counts, t.loads,
+                                      responding),
         "points": [p.to_dict() for p in points],
         "residuals": {
             "load_N": [float(v) for v in fl],
@@ -665,7 +712,7 @@ def fit_sensor(
             "chosen": chosen,
             "candidates": {m: fitted[m] for m in models},
         },
-        "hysteresis": hysteresis,
+        "hysteresis": _hysteresis(fl, up, down, f_up, f_down, full_scale),
     }
     return SensorCurve(
         sensor=sensor,
