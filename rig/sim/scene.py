@@ -775,68 +775,86 @@ class Scene:
         One silhouette (union of palm, knuckles, index and thumb, smoothed so the joins look
         organic); one height field (max of the parts' rounded profiles + knuckle bumps and
         tendons) gives the shading; texture, creases, nails and veins are painted on top.
+        The steps draw from ``rng`` in a fixed order (skin texture, creases, veins), so a seed
+        gives the same hand.
         """
         w, h = self.size
         mm = self.ppmm
         mr, mv = int(math.ceil(60 * mm)), int(math.ceil(25 * mm))
-        cw, ch = w + mr, h + 2 * mv
+        shape = (h + 2 * mv, w + mr)
         self._canvas_off = (0, mv)
-
-        def C(x_mm, y_mm):
-            p = self.px(x_mm, y_mm)
-            return (p[0], p[1] + mv)
-
         g = self._hand_geometry()
         self.hand_geometry = g
-        skin = self.look.skin_bgr
-        light = self.look.light_dir
-        face = g["face"]
-        hs = self.look.hand_scale
-        # --- masks of the parts
-        palm_m = np.zeros((ch, cw), np.uint8)
+        palm_m, fingers, union = self._hand_masks(g, shape)
+        n = _normals(self._hand_height(g, shape, palm_m, fingers, union))
+        col = self._skin_colour(rng, g, shape, fingers, n)
+        col = self._skin_marks(rng, g, shape, palm_m, fingers, col)
+        col = self._nails(fingers, union, n, col)
+        self._composite_hand(col, union.astype(np.float32) / 255.0)
+        self._build_force_layers()
+
+    def _canvas_px(self, x_mm: float, y_mm: float) -> tuple:
+        """A point in mm -> its pixel on the hand canvas (the frame plus margins)."""
+        p = self.px(x_mm, y_mm)
+        return (p[0], p[1] + self._canvas_off[1])
+
+    def _hand_masks(self, g: dict, shape: tuple[int, int]) -> tuple[np.ndarray, dict, np.ndarray]:
+        """The palm mask, each finger's (mask, centre line, radii, dorsal sign), and the
+        smoothed union silhouette with the pads cut flat at the tool's faces."""
+        C, mm, hs = self._canvas_px, self.ppmm, self.look.hand_scale
+        palm_m = np.zeros(shape, np.uint8)
         _poly(palm_m, [C(*p) for p in g["palm"]], 255)
         for k, kp in enumerate(g["knuckles"]):
             _circle(palm_m, C(*kp), (9.5 - 1.0 * k) * mm * hs, 255)
         fingers = {}
         for name, pts, radii, sgn in (("index", g["index"], g["ri"], -1),
                                       ("thumb", g["thumb"], g["rt"], 1)):
-            m = np.zeros((ch, cw), np.uint8)
+            m = np.zeros(shape, np.uint8)
             cp = [C(*p) for p in pts]
             _capsule_chain(m, cp, [r * mm for r in radii])
             fingers[name] = (m, cp, radii, sgn)
         union = np.maximum(palm_m, np.maximum(fingers["index"][0], fingers["thumb"][0]))
         union = (_blur(union.astype(np.float32), 1.5 * mm) > 110).astype(np.uint8) * 255
         # the pads pressed flat on the sensors: cut at the face lines near the tool
+        face = g["face"]
         xcut = C(TOOL_TIP_MM + 4, 0)[0]
         y_up, y_dn = C(0, -face)[1], C(0, face)[1]
-        cut = np.zeros((ch, cw), np.uint8)
+        cut = np.zeros(shape, np.uint8)
         _poly(cut, [(0, y_up), (xcut, y_up), (xcut, y_dn), (0, y_dn)], 255, aa=False)
         union = cv2.subtract(union, cut)
-        union = cv2.GaussianBlur(union, (0, 0), 0.5)
-        ua = union.astype(np.float32) / 255.0
-        # --- height field
+        return palm_m, fingers, cv2.GaussianBlur(union, (0, 0), 0.5)
+
+    def _hand_height(self, g: dict, shape: tuple[int, int], palm_m: np.ndarray, fingers: dict,
+                     union: np.ndarray) -> np.ndarray:
+        """The height field: rounded parts, knuckle bumps and tendons, fingers standing proud."""
+        C, mm = self._canvas_px, self.ppmm
         hgt = _height_from_mask(palm_m, 22.0 * mm)
         for kp_i, kp in enumerate(g["knuckles"]):
-            b = np.zeros((ch, cw), np.float32)
+            b = np.zeros(shape, np.float32)
             _circle(b, C(kp[0] + 2, kp[1] + 3), 6 * mm, 1.0)
             hgt += _blur(b, 3.5 * mm) * (5.0 - 0.6 * kp_i) * mm
-            tl = np.zeros((ch, cw), np.float32)
+            tl = np.zeros(shape, np.float32)
             _line(tl, [C(kp[0] + 6, kp[1] + 6), C(165, -6 + 4 * kp_i)], 1.0, 2.5 * mm)
             hgt += _blur(tl, 2.0 * mm) * 1.0 * mm
         for m, _cp, radii, _sgn in fingers.values():
             hf = _height_from_mask(m, float(np.mean(radii[:3])) * mm)
             hf += 0.35 * float(np.mean(radii)) * mm * (m > 0)  # fingers stand proud
             hgt = np.maximum(hgt, hf)
-        hgt = _blur(hgt, 0.7 * mm) * (union > 0)
-        n = _normals(hgt)
+        return _blur(hgt, 0.7 * mm) * (union > 0)
+
+    def _skin_colour(self, rng, g: dict, shape: tuple[int, int], fingers: dict,
+                     n: np.ndarray) -> np.ndarray:
+        """Lit skin colour (float BGR): blotches, fine texture, pores, redder pulp and knuckles,
+        subsurface-warm shadows and a little specular sheen."""
+        C, mm, skin, light = self._canvas_px, self.ppmm, self.look.skin_bgr, self.look.light_dir
+        ch, cw = shape
         lit = 0.30 + 0.78 * _lambert(n, light, wrap=0.35)
         spec = _specular(n, light, 18)
-        # --- skin colour and texture
         blot = _fbm(rng, ch, cw, 9 * mm, 3)
         fine = _fbm(rng, ch, cw, 0.45 * mm, 2)
         pores = (rng.random((ch, cw)) < 0.012).astype(np.float32)
         pores = _blur(pores, 0.12 * mm) * 3
-        red = np.zeros((ch, cw), np.float32)  # redder: fingertip pulp, knuckles
+        red = np.zeros(shape, np.float32)  # redder: fingertip pulp, knuckles
         for _name, (_m, cp, radii, _sgn) in fingers.items():
             _circle(red, cp[0], radii[0] * mm * 1.2, 1.0)
         for kp in g["knuckles"]:
@@ -850,11 +868,18 @@ class Scene:
         gamma = np.array([1.25, 1.12, 0.88], np.float32)  # subsurface: shadows go warm
         col = col * (lit[..., None] ** gamma) * self.look.light_bgr
         col += (0.06 * spec)[..., None]
+        return col
+
+    def _skin_marks(self, rng, g: dict, shape: tuple[int, int], palm_m: np.ndarray,
+                    fingers: dict, col: np.ndarray) -> np.ndarray:
+        """Darken ``col`` by the creases at the knuckles and finger joints and by the veins on
+        the dorsum."""
+        C, mm = self._canvas_px, self.ppmm
 
         def creases(center, axis_dir, width_mm, n_lines, spacing_mm, side, dorsal=None):
             """Skin creases across a finger at a joint: a few irregular soft arcs, on the
             dorsal half when ``dorsal`` (unit vector towards the dorsal side) is given."""
-            cm = np.zeros((ch, cw), np.float32)
+            cm = np.zeros(shape, np.float32)
             u = np.asarray(axis_dir, float) / np.linalg.norm(axis_dir)
             nv = np.array([-u[1], u[0]])
             if dorsal is not None and nv @ dorsal < 0:
@@ -870,7 +895,7 @@ class Scene:
                 _line(cm, pts, rng.uniform(0.5, 1.0), max(1.0, 0.18 * mm))
             return _blur(cm, 0.3 * mm)
 
-        dark = np.zeros((ch, cw), np.float32)
+        dark = np.zeros(shape, np.float32)
         for kp in g["knuckles"]:
             dark += 0.24 * creases(C(kp[0] + 4, kp[1] + 6), (1, 0.9), 3.5, 3, 1.2, 1)
         for _name, (m, cp, radii, sgn) in fingers.items():
@@ -880,7 +905,7 @@ class Scene:
                 axis = np.subtract(cp[j + 1], cp[j - 1])
                 dark += 0.34 * creases(cp[j], axis, radii[j], 3, 0.9, -sgn, dorsal) * mf
         # veins on the dorsum
-        vm = np.zeros((ch, cw), np.float32)
+        vm = np.zeros(shape, np.float32)
         for k in range(3):
             y0 = -22 + 15 * k + rng.uniform(-4, 4)
             pts = [C(95 + t, y0 + 5 * math.sin(t / 17 + k) + 0.08 * t) for t in range(0, 150, 5)]
@@ -888,10 +913,16 @@ class Scene:
         vm = _blur(vm, 1.0 * mm) * (palm_m.astype(np.float32) / 255.0) * 0.12
         col *= (1 - dark)[..., None]
         col *= 1 - vm[..., None] * np.array([0.2, 0.9, 1.0], np.float32)
-        # nails along the dorsal edge of each distal phalanx (seen from the side)
+        return col
+
+    def _nails(self, fingers: dict, union: np.ndarray, n: np.ndarray,
+               col: np.ndarray) -> np.ndarray:
+        """Paint the nails along the dorsal edge of each distal phalanx (seen from the side)
+        and keep each finger's mask for the force layers (``_finger_masks``)."""
+        mm, skin, light = self.ppmm, self.look.skin_bgr, self.look.light_dir
         self._finger_masks = {}
         for name, (m, cp, radii, sgn) in fingers.items():
-            nail = np.zeros((ch, cw), np.uint8)
+            nail = np.zeros(union.shape, np.uint8)
             r0 = radii[0] * mm
             ax = np.subtract(cp[1], cp[0])
             ax /= np.linalg.norm(ax)
@@ -906,7 +937,7 @@ class Scene:
             nf = _blur(nail.astype(np.float32) / 255.0, 0.25 * mm)
             # nail plate: pinker and glossier than the skin, whiter free edge at the tip end
             nail_col = skin * 0.78 + np.array([0.08, 0.10, 0.17], np.float32)
-            free = np.zeros((ch, cw), np.float32)
+            free = np.zeros(union.shape, np.float32)
             _circle(free, np.asarray(cp[0]) - ax * r0 * 0.95 + nv * r0 * 0.5, 1.6 * mm, 1.0)
             free = _blur(free, 0.5 * mm)[..., None]
             ncol = nail_col * (0.6 + 0.45 * _lambert(n, light))[..., None]
@@ -915,9 +946,13 @@ class Scene:
             col = col * (1 - nf[..., None]) + ncol * nf[..., None]
             fm = cv2.bitwise_and(m, union)
             self._finger_masks[name] = (fm, cp, radii, nf, sgn)
-        alpha = ua
+        return col
 
-        # cast shadow of the whole hand on the desk/tool (black, in the alpha only)
+    def _composite_hand(self, col: np.ndarray, alpha: np.ndarray) -> None:
+        """The canvas: the hand through the camera's blur, premultiplied, over its cast shadow
+        on the desk and tool (black, in the alpha only)."""
+        mm = self.ppmm
+        ch, cw = alpha.shape
         ofs = self._shadow_offset(14.0)
         sh = cv2.warpAffine(alpha, np.float32([[1, 0, ofs[0]], [0, 1, ofs[1]]]), (cw, ch))
         sh = _blur(sh, 6 * mm) * 0.5
@@ -929,7 +964,6 @@ class Scene:
         self._hand_alpha = alpha_b
         prem = np.clip(col * alpha_b[..., None] * 255.0, 0, 255)
         self.canvas = np.dstack([prem, np.clip(a_tot * 255.0, 0, 255)]).astype(np.uint8)
-        self._build_force_layers()
 
     def _build_force_layers(self) -> None:
         """Blanching colour deltas and compression displacement fields around the fingers."""
