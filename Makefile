@@ -10,7 +10,7 @@ PIP       := $(VENV)/bin/pip
 APT_PKGS  := gcc-avr avr-libc binutils-avr arduino-core-avr simavr libsimavr-dev libelf-dev \
              pkgconf openscad xvfb xauth ffmpeg
 
-.PHONY: install system-deps firmware cad test lint demo clean
+.PHONY: install system-deps firmware cad test check lint demo clean
 
 install: system-deps $(VENV)/.installed
 
@@ -35,6 +35,11 @@ lint: install
 
 test: install firmware lint
 	$(PY) -m pytest
+
+# The fast lane for the edit-test loop: ruff and every test not marked slow, firmware or cad.
+# `make test` (what CI runs) stays the whole suite.
+check: install lint
+	$(PY) -m pytest -q -m "not slow and not firmware and not cad"
 
 demo: install
 	$(VENV)/bin/rig demo

@@ -16,21 +16,13 @@ hobbyist_counts_to_newtons), in N and in % of full scale (15 N).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dataset.calibration import (  # noqa: E402
-    SettleCriterion,
-    counts_to_newtons,
-    fit_sensor,
-    hobbyist_counts_to_newtons,
-)
-from rig.sim.fsr import FSRParams, FSRSensor, settled_load_points  # noqa: E402
+from dataset.calibration import counts_to_newtons, fit_sensor, hobbyist_counts_to_newtons
+from dataset.settling import SettleCriterion
+from rig.sim.fsr import FSRParams, FSRSensor, settled_load_points
 
 LOADS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 15.0)
 TEST_LOADS = (0.7, 1.5, 3.0, 4.0, 7.0, 8.5, 12.0, 13.5)

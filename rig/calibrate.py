@@ -37,16 +37,18 @@ from dataset.calibration import (
     Circuit,
     LoadPoint,
     SensorCurve,
+    fit_sensor,
+    newtons_to_grams,
+    utc_now,
+)
+from dataset.errors import CalibrationError, FormatError, UsageError
+from dataset.settling import (
     SettleCriterion,
     align_reference,
     find_settled_window,
-    fit_sensor,
-    newtons_to_grams,
     reference_points,
-    utc_now,
     window_is_settled,
 )
-from dataset.errors import CalibrationError, FormatError, UsageError
 from rig.errors import RigTimeoutError
 
 # --------------------------------------------------------------------------------------------

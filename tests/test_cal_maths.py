@@ -21,17 +21,14 @@ from dataset.calibration import (
     Calibration,
     Circuit,
     LoadPoint,
-    SettleCriterion,
-    align_reference,
     conductance_to_counts,
     counts_to_conductance_S,
     counts_to_newtons,
-    find_settled_window,
     fit_sensor,
     hobbyist_counts_to_newtons,
-    reference_points,
 )
 from dataset.errors import CalibrationError, FormatError, UsageError
+from dataset.settling import SettleCriterion, align_reference, find_settled_window, reference_points
 from rig.sim.fsr import (
     FSRParams,
     FSRSensor,

@@ -12,8 +12,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dataset.calibration import SettleCriterion, counts_to_newtons
+from dataset.calibration import counts_to_newtons
 from dataset.errors import CalibrationError, UsageError
+from dataset.settling import SettleCriterion
 from rig.calibrate import (
     PromptRequest,
     SessionConfig,

@@ -11,8 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dataset.calibration import SettleCriterion, counts_to_newtons, hobbyist_counts_to_newtons
+from dataset.calibration import counts_to_newtons, hobbyist_counts_to_newtons
 from dataset.errors import CalibrationError
+from dataset.settling import SettleCriterion
 from rig.calibrate import PromptRequest, SessionConfig, calibrate_port, measure, run_session
 from rig.device import Rig
 from rig.sim.firmware import VirtualFirmware

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import typer
 
-from dataset.calibration import SENSOR_NAMES, Calibration, SettleCriterion
+from dataset.calibration import SENSOR_NAMES, Calibration
 from dataset.errors import UsageError
+from dataset.settling import SettleCriterion
 from rig.cli._common import err, print_json, say
 
 calibrate_app = typer.Typer(

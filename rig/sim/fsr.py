@@ -235,10 +235,11 @@ def settled_load_points(sensor: FSRSensor, steps: Any, *, t0_s: float = 0.0,
                         dur_s: float = 4.0, gap_s: float = 0.01,
                         criterion: Any = None) -> tuple[list, float]:
     """Hold each ``(load_N, direction)`` of ``steps`` on ``sensor`` for ``dur_s``, sampled at
-    100 Hz, and keep its settled window (``dataset.calibration.find_settled_window``), as a
+    100 Hz, and keep its settled window (``dataset.settling.find_settled_window``), as a
     calibration session does: the ``LoadPoint`` list and the time after the last step (plus
     ``gap_s``). For benchmarks and tests of the calibration maths without a port."""
-    from dataset.calibration import LoadPoint, SettleCriterion, find_settled_window
+    from dataset.calibration import LoadPoint
+    from dataset.settling import SettleCriterion, find_settled_window
 
     crit = criterion if criterion is not None else SettleCriterion(window_s=2.0)
     pts, t = [], float(t0_s)
