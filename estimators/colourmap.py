@@ -42,7 +42,7 @@ import numpy as np
 
 from dataset.errors import UsageError
 from dataset.jsonutil import dataclass_dict
-from estimators.preprocess import Pyramid, pyramid_for
+from estimators.resample import Pyramid, pyramid_for
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -42,15 +42,8 @@ import numpy as np
 
 from dataset.errors import FormatError, UsageError
 from estimators.colourmap import ColourMapExtractor, ColourMapParams
-from estimators.preprocess import (
-    HAND_IMPLAUSIBLE,
-    FrameGeometry,
-    Preprocessor,
-    PreprocessParams,
-    Pyramid,
-    norm_box,
-    pyramid_for,
-)
+from estimators.preprocess import HAND_IMPLAUSIBLE, FrameGeometry, Preprocessor, PreprocessParams
+from estimators.resample import Pyramid, norm_box, pyramid_for
 from estimators.spatial import N_FINE_TOTAL, SpatialParams, roi_ranges, spatial_fine
 from estimators.temporal import TemporalFineExtractor, TemporalParams
 

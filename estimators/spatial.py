@@ -25,7 +25,8 @@ import numpy as np
 
 from dataset.errors import UsageError
 from dataset.jsonutil import dataclass_dict
-from estimators.preprocess import FrameGeometry, Pyramid, warp_to_norm
+from estimators.preprocess import FrameGeometry
+from estimators.resample import Pyramid, warp_to_norm
 
 N_FINE = (180, 256, 256)
 N_FINE_TOTAL = sum(N_FINE)

@@ -14,8 +14,8 @@ from estimators.preprocess import (
     find_marker,
     shrink,
     similarity_to_norm,
-    warp_to_norm,
 )
+from estimators.resample import warp_to_norm
 
 
 def test_marker_subpixel_on_rendered_circles() -> None:
@@ -109,7 +109,7 @@ def test_warp_to_norm_puts_points_where_they_belong(ppu: float) -> None:
 
 
 def test_shared_pyramid_resamples_like_the_per_roi_path() -> None:
-    from estimators.preprocess import Pyramid, norm_box, pyramid_for
+    from estimators.resample import Pyramid, norm_box, pyramid_for
 
     rng = np.random.default_rng(5)
     img = cv2.GaussianBlur(rng.integers(0, 256, (1080, 1920, 3), dtype=np.uint8), (0, 0), 3)
@@ -134,7 +134,7 @@ def test_shared_pyramid_resamples_like_the_per_roi_path() -> None:
 
 
 def test_skin_lookup_table_matches_the_per_pixel_distance() -> None:
-    from estimators.preprocess import SkinModel
+    from estimators.skin import SkinModel
 
     rng = np.random.default_rng(6)
     sm = SkinModel(60)
@@ -151,7 +151,7 @@ def test_skin_lookup_table_matches_the_per_pixel_distance() -> None:
 
 
 def test_skin_model_ignores_a_seed_spread_over_another_material() -> None:
-    from estimators.preprocess import SkinModel
+    from estimators.skin import SkinModel
 
     rng = np.random.default_rng(7)
 
