@@ -35,7 +35,7 @@ from dataset.errors import FormatError, SyncError, UsageError
 
 #: BT.601 luma weights in B, G, R order. The trace is the region's luma: H.264 stores luma at
 #: full resolution and quantises it more finely than chroma, so partially lit frames keep their
-#: level better than in the green channel alone (measured: edge errors about 3x smaller). The
+#: level better than in the green channel alone (smaller edge errors; docs/results.md). The
 #: search uses the green channel to tell the LED from other things that brighten.
 LUMA_BGR = np.array([0.114, 0.587, 0.299])
 

@@ -207,7 +207,7 @@ def _first_force(z: np.ndarray) -> int:
 
 
 def selection_note(k: dict, units: str = "N") -> str:
-    """"chosen by the RTS smoother's training-block MSE (N^2): em 0.9563, supervised 1.329"
+    """"chosen by the RTS smoother's training-block MSE (N^2): em <mse>, supervised <mse>"
     when the fit compared EM with the supervised covariances, "" otherwise; ``k`` is
     ``KalmanFusion.to_dict()`` (a model manifest keeps it)."""
     smooth = bool(k.get("select_smooth"))

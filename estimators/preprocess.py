@@ -18,7 +18,7 @@ Per frame (``Preprocessor.process``):
    for which nothing passes is marked (``HAND_IMPLAUSIBLE``). The veto table (``hand_table``),
    learned from the hands that pass, vetoes the colours much more frequent in the rest of the
    hand disc than in the hand (a leak inside the disc, which the rim does not see).
-   docs/estimators.md has the measurements.
+   docs/results.md has the measurements.
 3. Marker 1: the yellow marker, HSV threshold + opening, the roundest sufficiently large blob
    (fill ratio of its enclosing circle), then a sub-pixel centre on the full frame: the centroid
    of a soft "yellowness" weight, calibrated between the marker interior and its surroundings

@@ -95,7 +95,7 @@ class TrainConfig:
     # features hold a colour map; False: ignored
     colour_map: bool = True
     # also give the colour model the cells' changes over spatial_delta_frames (off: the
-    # time-blocked CV of the hand-stabilised map is better without them, 1.67 vs 2.2 N^2)
+    # time-blocked CV of the hand-stabilised map is better without them; docs/results.md)
     colour_deltas: bool = False
     # the colour model's inputs: frame k uses the cells of frame k + lead (offline only, like
     # spatial_lead_frames: the fingertip outline follows force through the tissue's lag). The
@@ -108,8 +108,8 @@ class TrainConfig:
     # so the flow that shows a force change comes a frame or two after it). Chosen among
     # temporal_lead_candidates by the temporal model's time-blocked CV (0 with the causal
     # filter); temporal_lead_frames is the one a fitted model uses. Off by default: it
-    # lowers the temporal CV by 13-24 %, but the fused estimate's training-block MSE rises
-    # (docs/estimators.md); (0, 1, 2, 3) searches
+    # lowers the temporal CV, but the fused estimate's training-block MSE rises
+    # (docs/results.md); (0, 1, 2, 3) searches
     temporal_lead_candidates: tuple[int, ...] = (0,)
     temporal_lead_frames: int = 0
     # the spatial ensemble may also take the colour model's estimate as it is (ensemble
@@ -124,7 +124,7 @@ class TrainConfig:
     # less smoothing than the paper's histograms: at 3 Hz (filtfilt, order 1) a 2-3 Hz clench
     # reaches the model at 0.69-0.50 of its size (0.97-0.93 at 10 Hz), while the label is not
     # filtered. Chosen by the colour model's time-blocked CV on the training rows
-    # (docs/estimators.md)
+    # (docs/results.md)
     colour_cutoff_hz: float | None = 10.0
     # model families searched for the colour map (thousands of correlated inputs: PLS)
     colour_candidates: tuple[str, ...] = ("pls8", "pls16", "pls8_sat", "pls16_sat")
@@ -135,7 +135,7 @@ class TrainConfig:
     kalman_fit: str = "auto"
     # what the Kalman filter observes as force: "stacked" (the spatial model with the temporal
     # integrals; its training CV is the lower on every set measured) or "spatial" (the
-    # spatial stream alone, the paper's fusion; docs/estimators.md compares the two)
+    # spatial stream alone, the paper's fusion; docs/results.md compares the two)
     kalman_input: str = "stacked"
     # label range for scaling the paper's covariances (None: the training label range)
     label_range_N: float | None = None
