@@ -12,7 +12,7 @@ import traceback
 import typer
 
 from dataset.errors import GripforceError
-from rig.cli import _common
+from rig.cli import _common, _help
 from rig.cli import calibrate as _calibrate
 from rig.cli import dataset as _dataset
 from rig.cli import demo as _demo
@@ -42,6 +42,10 @@ def _root(
 
 for _module in (_hw, _simulate_session, _record, _calibrate, _dataset, _models, _flash, _demo):
     _module.register(app)
+
+# after every command is registered: docstring paragraphs become one line each, so rich
+# wraps them at the terminal's width instead of keeping the source's line breaks
+_help.reflow_app(app)
 
 
 def run(argv: list[str] | None = None) -> int:
