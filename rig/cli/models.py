@@ -193,7 +193,7 @@ def register(app: typer.Typer) -> None:
         ),
         json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
     ) -> None:
-        """Score a model on the test ranges: report.md, metrics.csv, plots.
+        """Score a model on the test ranges: report.md, metrics.csv, metrics.json, plots.
 
         Example: rig evaluate model/ split.json -o report/
         """
