@@ -178,3 +178,30 @@ def _help_examples() -> list[tuple[str, str]]:
 @pytest.mark.parametrize(("where", "line"), _help_examples())
 def test_a_help_example_names_real_commands_and_flags(where: str, line: str) -> None:
     assert check_command_line(line) == [], where
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_relative_links_and_anchors_of_the_docs_resolve() -> None:
+    problems = []
+    for path in DOC_FILES:
+        text = path.read_text(encoding="utf-8")
+        for target, anchor in re.findall(r"\]\(([^)#\s:]*)(?:#([^)\s]+))?\)", text):
+            if not target and not anchor:
+                continue
+            dest = (path.parent / target).resolve() if target else path
+            if not dest.exists():
+                problems.append(f"{path.relative_to(ROOT)}: {target} does not exist")
+                continue
+            if anchor and dest.suffix == ".md":
+                heads = {
+                    _slug(line.lstrip("#"))
+                    for line in dest.read_text(encoding="utf-8").splitlines()
+                    if line.startswith("#")
+                }
+                if anchor not in heads:
+                    problems.append(f"{path.relative_to(ROOT)}: no heading for #{anchor}")
+    assert problems == []
