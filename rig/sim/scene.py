@@ -29,6 +29,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from dataset.errors import UsageError
+from rig.sim import draw
 from rig.sim.camera import CameraParams, NoiseBank, exposure_overlap, flicker_gain
 
 #: Image scale at 1920x1080: pixels per millimetre at the tool's distance.
@@ -277,108 +278,6 @@ def build_timeline(params: SceneParams, camera: CameraParams, *, seed: int,
                          hand=hand, camera=cam, gain_bgr=gain, led=led)
 
 
-# --------------------------------------------------------------------------------------------
-# drawing helpers
-# --------------------------------------------------------------------------------------------
-
-_SHIFT = 4
-_ONE = 1 << _SHIFT
-
-
-def _ip(pt) -> tuple[int, int]:
-    return (int(round(pt[0] * _ONE)), int(round(pt[1] * _ONE)))
-
-
-def _poly(img, pts, color, aa: bool = True) -> None:
-    arr = np.round(np.asarray(pts, dtype=np.float64) * _ONE).astype(np.int32)
-    cv2.fillPoly(img, [arr], color, cv2.LINE_AA if aa else cv2.LINE_8, _SHIFT)
-
-
-def _circle(img, c, r, color, thickness=-1) -> None:
-    cv2.circle(img, _ip(c), int(round(r * _ONE)), color, thickness, cv2.LINE_AA, _SHIFT)
-
-
-def _line(img, pts, color, thickness: float) -> None:
-    arr = np.round(np.asarray(pts, dtype=np.float64) * _ONE).astype(np.int32)
-    cv2.polylines(img, [arr], False, color, max(1, int(round(thickness))), cv2.LINE_AA, _SHIFT)
-
-
-def _noise(rng: np.random.Generator, h: int, w: int, cell: float) -> np.ndarray:
-    """Smooth value noise, zero mean, unit-ish std, feature size ``cell`` px. (h,w) float32."""
-    gh = max(2, int(math.ceil(h / max(cell, 1.0))) + 3)
-    gw = max(2, int(math.ceil(w / max(cell, 1.0))) + 3)
-    g = rng.standard_normal((gh, gw)).astype(np.float32)
-    big = cv2.resize(g, (int(gw * cell), int(gh * cell)) if cell > 1 else (w, h),
-                     interpolation=cv2.INTER_CUBIC)
-    return np.ascontiguousarray(big[:h, :w])
-
-
-def _fbm(rng, h, w, cell, octaves=4, gain=0.5) -> np.ndarray:
-    out = np.zeros((h, w), np.float32)
-    a, tot = 1.0, 0.0
-    for _ in range(octaves):
-        out += a * _noise(rng, h, w, cell)
-        tot += a * a
-        a *= gain
-        cell /= 2
-    return out / math.sqrt(tot)
-
-
-def _blur(img, sigma: float):
-    if sigma <= 0.05:
-        return img
-    return cv2.GaussianBlur(img, (0, 0), sigma)
-
-
-def _capsule_chain(mask, pts, radii, value=255) -> None:
-    """Draw a chain of tapered capsules (circles joined by tangent quads) into ``mask``."""
-    for i in range(len(pts) - 1):
-        p, q = np.asarray(pts[i], float), np.asarray(pts[i + 1], float)
-        rp, rq = radii[i], radii[i + 1]
-        d = q - p
-        L = float(np.hypot(*d))
-        if L < 1e-6:
-            continue
-        u = d / L
-        nrm = np.array([-u[1], u[0]])
-        # tangent points of the outer tangents of two circles
-        sa = (rp - rq) / L
-        ca = math.sqrt(max(0.0, 1 - sa * sa))
-        t1 = u * sa + nrm * ca
-        t2 = u * sa - nrm * ca
-        quad = [p + t1 * rp, q + t1 * rq, q + t2 * rq, p + t2 * rp]
-        _poly(mask, quad, value)
-    for c, r in zip(pts, radii, strict=True):
-        _circle(mask, c, r, value)
-
-
-def _height_from_mask(mask_u8: np.ndarray, radius_px: float) -> np.ndarray:
-    """Rounded height field (px) of a blob: a cylinder-like profile of the given radius."""
-    binm = (mask_u8 > 127).astype(np.uint8)
-    d = cv2.distanceTransform(binm, cv2.DIST_L2, 5)
-    x = np.clip(d / max(radius_px, 1.0), 0.0, 1.0)
-    h = np.sqrt(np.clip(1.0 - (1.0 - x) ** 2, 0.0, 1.0)) * radius_px
-    return _blur(h.astype(np.float32), max(0.6, radius_px * 0.08))
-
-
-def _normals(h: np.ndarray) -> np.ndarray:
-    gx = cv2.Sobel(h, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(h, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    n = np.dstack([-gx, -gy, np.ones_like(h)])
-    return n / np.linalg.norm(n, axis=2, keepdims=True)
-
-
-def _lambert(n: np.ndarray, light: np.ndarray, wrap: float = 0.0) -> np.ndarray:
-    d = n @ light.astype(np.float32)
-    return np.clip((d + wrap) / (1 + wrap), 0.0, 1.0)
-
-
-def _specular(n: np.ndarray, light: np.ndarray, power: float) -> np.ndarray:
-    hv = light + np.array([0.0, 0.0, 1.0])
-    hv = (hv / np.linalg.norm(hv)).astype(np.float32)
-    return np.clip(n @ hv, 0.0, 1.0) ** power
-
-
 @dataclass
 class _Look:
     """Per-seed appearance choices."""
@@ -479,7 +378,7 @@ class Scene:
         bg = self._desk(rng)
         self._clutter(bg, rng)
         self._tool(bg)
-        bg = _blur(bg, self.camera.blur_sigma_px)
+        bg = draw.blur(bg, self.camera.blur_sigma_px)
         self.background = np.clip(bg * 255.0, 0, 255).astype(np.uint8)
         self._hand(rng)
         self._led_layers()
@@ -495,19 +394,19 @@ class Scene:
             c1, c2 = {"oak": ((0.42, 0.60, 0.76), (0.30, 0.46, 0.63)),
                       "walnut": ((0.20, 0.28, 0.38), (0.12, 0.18, 0.26)),
                       "birch": ((0.62, 0.76, 0.86), (0.50, 0.64, 0.76))}[kind]
-            warp = _fbm(rng, h, w, 260 * s, 3) * 40 * s
-            period = 26 * s * (1 + 0.3 * _noise(rng, h, w, 400 * s))
+            warp = draw.fbm(rng, h, w, 260 * s, 3) * 40 * s
+            period = 26 * s * (1 + 0.3 * draw.noise(rng, h, w, 400 * s))
             ang = rng.uniform(-0.15, 0.15)
             v = (yy * math.cos(ang) - xx * math.sin(ang)) + warp
             grain = 0.5 + 0.5 * np.sin(2 * math.pi * v / period)
             grain = grain ** 1.6
             streak = cv2.resize(rng.standard_normal((max(2, h // 2), max(2, w // 60)))
                                 .astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-            t = np.clip(0.65 * grain + 0.12 * streak + 0.1 * _fbm(rng, h, w, 80 * s), 0, 1)
+            t = np.clip(0.65 * grain + 0.12 * streak + 0.1 * draw.fbm(rng, h, w, 80 * s), 0, 1)
             img = np.dstack([c1[c] * (1 - t) + c2[c] * t for c in range(3)])
         else:
             base = {"grey": (0.47, 0.47, 0.45), "white": (0.80, 0.81, 0.79)}[kind]
-            t = 0.025 * _fbm(rng, h, w, 6 * s, 2) + 0.03 * _fbm(rng, h, w, 300 * s, 2)
+            t = 0.025 * draw.fbm(rng, h, w, 6 * s, 2) + 0.03 * draw.fbm(rng, h, w, 300 * s, 2)
             img = np.dstack([np.full((h, w), base[c], np.float32) + t for c in range(3)])
         # illumination: gradient from the light direction + vignette
         ld = self.look.light_dir
@@ -520,7 +419,7 @@ class Scene:
         m = mask_u8.astype(np.float32) / 255.0
         mat = np.float32([[1, 0, offset_px[0]], [0, 1, offset_px[1]]])
         sh = cv2.warpAffine(m, mat, (m.shape[1], m.shape[0]))
-        sh = _blur(sh, sigma) * strength
+        sh = draw.blur(sh, sigma) * strength
         img *= (1 - sh)[..., None]
 
     def _shadow_offset(self, height_mm: float) -> tuple[float, float]:
@@ -540,10 +439,10 @@ class Scene:
 
     def _shade_flat(self, mask_u8, color, bevel_mm=1.0, spec=0.15, tex=None):
         """Colour image of a flat-topped object with bevelled edges (plastic/metal look)."""
-        h = _height_from_mask(mask_u8, bevel_mm * self.ppmm)
-        n = _normals(h)
-        lit = 0.55 + 0.5 * _lambert(n, self.look.light_dir)
-        sp = spec * _specular(n, self.look.light_dir, 20)
+        h = draw.height_from_mask(mask_u8, bevel_mm * self.ppmm)
+        n = draw.normals(h)
+        lit = 0.55 + 0.5 * draw.lambert(n, self.look.light_dir)
+        sp = spec * draw.specular(n, self.look.light_dir, 20)
         col = np.empty(mask_u8.shape + (3,), np.float32)
         col[:] = color
         if tex is not None:
@@ -563,7 +462,7 @@ class Scene:
         corners = [(cx + dx * math.cos(ang) - dy * math.sin(ang),
                     cy + dx * math.sin(ang) + dy * math.cos(ang))
                    for dx, dy in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))]
-        _poly(m, corners, 255)
+        draw.poly(m, corners, 255)
         col = np.empty((h, w, 3), np.float32)
         col[:] = np.array([0.90, 0.91, 0.90]) * self.look.light_bgr
         ink = np.zeros((h, w), np.uint8)
@@ -578,9 +477,9 @@ class Scene:
                       cy + a[0] * math.sin(ang) + a[1] * math.cos(ang))
                 pb = (cx + b[0] * math.cos(ang) - b[1] * math.sin(ang),
                       cy + b[0] * math.sin(ang) + b[1] * math.cos(ang))
-                _line(ink, [pa, pb], 255, max(1.0, 0.8 * mm))
+                draw.line(ink, [pa, pb], 255, max(1.0, 0.8 * mm))
                 x += wl + rng.uniform(1.5, 3) * mm
-        inkf = _blur(ink.astype(np.float32) / 255.0, 0.3 * mm) * 0.45
+        inkf = draw.blur(ink.astype(np.float32) / 255.0, 0.3 * mm) * 0.45
         col *= (1 - inkf)[..., None]
         self._paste(img, m, col, shadow_mm=0.6, shadow_sigma_mm=1.0, shadow_strength=0.25)
 
@@ -590,8 +489,8 @@ class Scene:
             kind = "cork" if rng.random() < 0.5 else "cardboard"
             if kind == "cork":
                 c = P(rng.uniform(40, 70), rng.uniform(55, 62))
-                _circle(m, c, 24 * mm, 255)
-                tex = 1 + 0.18 * _fbm(rng, h, w, 1.2 * mm, 3)
+                draw.circle(m, c, 24 * mm, 255)
+                tex = 1 + 0.18 * draw.fbm(rng, h, w, 1.2 * mm, 3)
                 color = np.array([0.36, 0.52, 0.70]) * self.look.skin_bgr.mean() / 0.6
                 col = self._shade_flat(m, np.clip(color, 0.15, 0.9), 0.8, 0.03, tex)
                 self._paste(img, m, col, 2.5, 1.5, 0.4)
@@ -602,8 +501,8 @@ class Scene:
                 pts = [(c[0] + dx * math.cos(ang) - dy * math.sin(ang),
                         c[1] + dx * math.sin(ang) + dy * math.cos(ang))
                        for dx, dy in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))]
-                _poly(m, pts, 255)
-                tex = 1 + 0.05 * _fbm(rng, h, w, 3 * mm, 2)
+                draw.poly(m, pts, 255)
+                tex = 1 + 0.05 * draw.fbm(rng, h, w, 3 * mm, 2)
                 col = self._shade_flat(m, (0.38, 0.55, 0.72), 1.5, 0.05, tex)
                 self._paste(img, m, col, 6.0, 3.0, 0.5)
             self.look.extras["skin_like_object"] = kind
@@ -612,10 +511,10 @@ class Scene:
         m = np.zeros((h, w), np.uint8)
         ux, uy = P(-118 + rng.uniform(-5, 5), -62 + rng.uniform(-4, 4))
         bw, bh = 68.6 * mm, 53.3 * mm
-        _poly(m, [(ux - bw / 2, uy - bh / 2), (ux + bw / 2, uy - bh / 2),
+        draw.poly(m, [(ux - bw / 2, uy - bh / 2), (ux + bw / 2, uy - bh / 2),
                   (ux + bw / 2, uy + bh / 2), (ux - bw / 2, uy + bh / 2)], 255)
         col = self._shade_flat(m, (0.52, 0.42, 0.05), 0.5, 0.25,
-                               1 + 0.04 * _fbm(rng, h, w, 2 * mm, 2))
+                               1 + 0.04 * draw.fbm(rng, h, w, 2 * mm, 2))
         self._paste(img, m, col, 3.0, 2.0, 0.5)
         parts = [((-20, -22), (30, 3), (0.08, 0.08, 0.08), 8),     # header top
                  ((-5, 22), (24, 3), (0.08, 0.08, 0.08), 8),        # header bottom
@@ -625,9 +524,9 @@ class Scene:
         for (dx, dy), (pw, ph), pc, height in parts:
             m = np.zeros((h, w), np.uint8)
             x0, y0 = ux + dx * mm, uy + dy * mm
-            _poly(m, [(x0 - pw * mm / 2, y0 - ph * mm / 2), (x0 + pw * mm / 2, y0 - ph * mm / 2),
-                      (x0 + pw * mm / 2, y0 + ph * mm / 2), (x0 - pw * mm / 2, y0 + ph * mm / 2)],
-                  255)
+            half_w, half_h = pw * mm / 2, ph * mm / 2
+            draw.poly(m, [(x0 - half_w, y0 - half_h), (x0 + half_w, y0 - half_h),
+                          (x0 + half_w, y0 + half_h), (x0 - half_w, y0 + half_h)], 255)
             col = self._shade_flat(m, pc, 0.6, 0.35)
             self._paste(img, m, col, height * 0.5, 1.0, 0.5)
         # breadboard strip under the wires, and wires from the tool and the LED to the board
@@ -642,7 +541,7 @@ class Scene:
             tt = np.linspace(0, 1, 60)[:, None]
             curve = ((1 - tt) ** 3 * p0 + 3 * (1 - tt) ** 2 * tt * p1
                      + 3 * (1 - tt) * tt ** 2 * p2 + tt ** 3 * p3)
-            _line(m, curve, 255, 1.6 * mm)
+            draw.line(m, curve, 255, 1.6 * mm)
             col = self._shade_flat(m, color, 0.8, 0.4)
             self._paste(img, m, col, 4.0, 1.5, 0.45)
         # a pen (top, right of centre)
@@ -650,19 +549,19 @@ class Scene:
         a = np.array(P(rng.uniform(10, 40), -66 + rng.uniform(-3, 3)))
         ang = math.radians(rng.uniform(-12, 12))
         b = a + np.array([math.cos(ang), math.sin(ang)]) * 135 * mm
-        _capsule_chain(m, [a, b], [4.2 * mm, 4.2 * mm])
+        draw.capsule_chain(m, [a, b], [4.2 * mm, 4.2 * mm])
         pen = [(0.55, 0.18, 0.05), (0.1, 0.1, 0.1), (0.15, 0.12, 0.6)][int(rng.integers(3))]
         col = self._shade_flat(m, pen, 4.0, 0.5)
         self._paste(img, m, col, 4.0, 2.0, 0.5)
         # a mug in the upper right corner, mostly out of frame
         m = np.zeros((h, w), np.uint8)
         mc = P(150 + rng.uniform(-5, 10), -75 + rng.uniform(-4, 4))
-        _circle(m, mc, 42 * mm, 255)
+        draw.circle(m, mc, 42 * mm, 255)
         mug = [(0.85, 0.85, 0.85), (0.25, 0.2, 0.55), (0.5, 0.35, 0.15)][int(rng.integers(3))]
         col = self._shade_flat(m, mug, 6.0, 0.3)
         inner = np.zeros((h, w), np.uint8)
-        _circle(inner, mc, 37 * mm, 255)
-        fi = (_blur(inner.astype(np.float32), 1.0 * mm) / 255.0)[..., None]
+        draw.circle(inner, mc, 37 * mm, 255)
+        fi = (draw.blur(inner.astype(np.float32), 1.0 * mm) / 255.0)[..., None]
         coffee = np.array([0.05, 0.09, 0.14], np.float32)
         col = col * (1 - fi) + coffee * fi
         self._paste(img, m, col, 18.0, 6.0, 0.55)
@@ -674,20 +573,20 @@ class Scene:
         mm = self.ppmm
         # stand post holding the rear end
         m = np.zeros((h, w), np.uint8)
-        _poly(m, [P(-66, -17), P(-46, -17), P(-46, 17), P(-66, 17)], 255)
+        draw.poly(m, [P(-66, -17), P(-46, -17), P(-46, 17), P(-66, 17)], 255)
         col = self._shade_flat(m, (0.30, 0.31, 0.33), 1.5, 0.4,
-                               1 + 0.03 * _fbm(np.random.default_rng(1), h, w, 1 * mm, 2))
+                               1 + 0.03 * draw.fbm(np.random.default_rng(1), h, w, 1 * mm, 2))
         self._paste(img, m, col, 25.0, 5.0, 0.55)
         # tool body: 75 x 20 mm, rounded corners, with the window in the rear half
         body = np.zeros((h, w), np.uint8)
         r = 3.0
         x0, x1, y0, y1 = TOOL_REAR_MM, TOOL_TIP_MM, -HALF_GRIP_MM, HALF_GRIP_MM
-        _poly(body, [P(x0 + r, y0), P(x1 - r, y0), P(x1, y0 + r), P(x1, y1 - r),
+        draw.poly(body, [P(x0 + r, y0), P(x1 - r, y0), P(x1, y0 + r), P(x1, y1 - r),
                      P(x1 - r, y1), P(x0 + r, y1), P(x0, y1 - r), P(x0, y0 + r)], 255)
         for cx, cy in ((x0 + r, y0 + r), (x1 - r, y0 + r), (x1 - r, y1 - r), (x0 + r, y1 - r)):
-            _circle(body, P(cx, cy), r * mm, 255)
+            draw.circle(body, P(cx, cy), r * mm, 255)
         win = np.zeros((h, w), np.uint8)
-        _poly(win, [P(-35, -6), P(-17, -6), P(-17, 6), P(-35, 6)], 255)
+        draw.poly(win, [P(-35, -6), P(-17, -6), P(-17, 6), P(-35, 6)], 255)
         body = cv2.subtract(body, win)
         tex = 1 + 0.025 * np.sin(np.arange(h, dtype=np.float32)[:, None] * 2 * math.pi
                                  / max(2.5, 0.25 * mm * 4)) * np.ones((1, w), np.float32)
@@ -696,42 +595,43 @@ class Scene:
         # mount screws (M3 heads) in the rear
         for sx in (-50.0, -40.0):
             m = np.zeros((h, w), np.uint8)
-            _circle(m, P(sx, 0), 2.8 * mm, 255)
+            draw.circle(m, P(sx, 0), 2.8 * mm, 255)
             col = self._shade_flat(m, (0.55, 0.56, 0.58), 1.0, 0.6)
             self._paste(img, m, col, 0.5, 0.4, 0.4)
-            _line(img, [P(sx - 1.5, 0), P(sx + 1.5, 0)], (0.1, 0.1, 0.1), 0.5 * mm)
+            draw.line(img, [P(sx - 1.5, 0), P(sx + 1.5, 0)], (0.1, 0.1, 0.1), 0.5 * mm)
         # FSR 402 edges on both faces (0.45 mm, black), and their tails to the rear
         for sgn in (-1, 1):
             m = np.zeros((h, w), np.uint8)
             yf = sgn * HALF_GRIP_MM
             yo = sgn * (HALF_GRIP_MM + FSR_MM + 0.25)
-            _poly(m, [P(-9.4, yf), P(9.4, yf), P(9.4, yo), P(-9.4, yo)], 255)
-            _poly(m, [P(-40, yf), P(-9, yf), P(-9, yf + sgn * 0.3), P(-40, yf + sgn * 0.3)], 255)
+            draw.poly(m, [P(-9.4, yf), P(9.4, yf), P(9.4, yo), P(-9.4, yo)], 255)
+            draw.poly(m, [P(-40, yf), P(-9, yf), P(-9, yf + sgn * 0.3), P(-40, yf + sgn * 0.3)],
+                      255)
             col = np.empty((h, w, 3), np.float32)
             col[:] = (0.07, 0.07, 0.07)
             self._paste(img, m, col, 0.3, 0.3, 0.3)
         # marker recess: round yellow disc
         m = np.zeros((h, w), np.uint8)
-        _circle(m, P(0, 0), MARKER_R_MM * mm, 255)
+        draw.circle(m, P(0, 0), MARKER_R_MM * mm, 255)
         yel = self._shade_flat(m, (0.08, 0.80, 0.93), 0.6, 0.35,
-                               1 + 0.02 * _fbm(np.random.default_rng(2), h, w, 1 * mm, 2))
+                               1 + 0.02 * draw.fbm(np.random.default_rng(2), h, w, 1 * mm, 2))
         ring = np.zeros((h, w), np.uint8)
-        _circle(ring, P(0, 0), (MARKER_R_MM + 0.35) * mm, 255)
+        draw.circle(ring, P(0, 0), (MARKER_R_MM + 0.35) * mm, 255)
         dark = np.empty((h, w, 3), np.float32)
         dark[:] = np.array(self.look.tool_bgr) * 0.5
         self._paste(img, ring, dark, 0, 0, 0)
         self._paste(img, m, yel, 0, 0, 0)
         # LED body (5 mm dome, translucent green; its light is added per frame)
         m = np.zeros((h, w), np.uint8)
-        _circle(m, P(LED_X_MM, 0), (LED_R_MM + 0.4) * mm, 255)
+        draw.circle(m, P(LED_X_MM, 0), (LED_R_MM + 0.4) * mm, 255)
         col = self._shade_flat(m, (0.30, 0.45, 0.30), 0.5, 0.3)
         self._paste(img, m, col, 4.0, 1.5, 0.5)
         m = np.zeros((h, w), np.uint8)
-        _circle(m, P(LED_X_MM, 0), LED_R_MM * mm, 255)
-        hgt = _height_from_mask(m, LED_R_MM * mm)
-        n = _normals(hgt)
-        dome = (np.array([0.22, 0.50, 0.25], np.float32) * (0.5 + 0.5 * _lambert(
-            n, self.look.light_dir))[..., None] + 0.9 * _specular(n, self.look.light_dir, 60)
+        draw.circle(m, P(LED_X_MM, 0), LED_R_MM * mm, 255)
+        hgt = draw.height_from_mask(m, LED_R_MM * mm)
+        n = draw.normals(hgt)
+        dome = (np.array([0.22, 0.50, 0.25], np.float32) * (0.5 + 0.5 * draw.lambert(
+            n, self.look.light_dir))[..., None] + 0.9 * draw.specular(n, self.look.light_dir, 60)
             [..., None])
         self._paste(img, m, dome, 0, 0, 0)
 
@@ -786,7 +686,7 @@ class Scene:
         g = self._hand_geometry()
         self.hand_geometry = g
         palm_m, fingers, union = self._hand_masks(g, shape)
-        n = _normals(self._hand_height(g, shape, palm_m, fingers, union))
+        n = draw.normals(self._hand_height(g, shape, palm_m, fingers, union))
         col = self._skin_colour(rng, g, shape, fingers, n)
         col = self._skin_marks(rng, g, shape, palm_m, fingers, col)
         col = self._nails(fingers, union, n, col)
@@ -803,24 +703,24 @@ class Scene:
         smoothed union silhouette with the pads cut flat at the tool's faces."""
         C, mm, hs = self._canvas_px, self.ppmm, self.look.hand_scale
         palm_m = np.zeros(shape, np.uint8)
-        _poly(palm_m, [C(*p) for p in g["palm"]], 255)
+        draw.poly(palm_m, [C(*p) for p in g["palm"]], 255)
         for k, kp in enumerate(g["knuckles"]):
-            _circle(palm_m, C(*kp), (9.5 - 1.0 * k) * mm * hs, 255)
+            draw.circle(palm_m, C(*kp), (9.5 - 1.0 * k) * mm * hs, 255)
         fingers = {}
         for name, pts, radii, sgn in (("index", g["index"], g["ri"], -1),
                                       ("thumb", g["thumb"], g["rt"], 1)):
             m = np.zeros(shape, np.uint8)
             cp = [C(*p) for p in pts]
-            _capsule_chain(m, cp, [r * mm for r in radii])
+            draw.capsule_chain(m, cp, [r * mm for r in radii])
             fingers[name] = (m, cp, radii, sgn)
         union = np.maximum(palm_m, np.maximum(fingers["index"][0], fingers["thumb"][0]))
-        union = (_blur(union.astype(np.float32), 1.5 * mm) > 110).astype(np.uint8) * 255
+        union = (draw.blur(union.astype(np.float32), 1.5 * mm) > 110).astype(np.uint8) * 255
         # the pads pressed flat on the sensors: cut at the face lines near the tool
         face = g["face"]
         xcut = C(TOOL_TIP_MM + 4, 0)[0]
         y_up, y_dn = C(0, -face)[1], C(0, face)[1]
         cut = np.zeros(shape, np.uint8)
-        _poly(cut, [(0, y_up), (xcut, y_up), (xcut, y_dn), (0, y_dn)], 255, aa=False)
+        draw.poly(cut, [(0, y_up), (xcut, y_up), (xcut, y_dn), (0, y_dn)], 255, aa=False)
         union = cv2.subtract(union, cut)
         return palm_m, fingers, cv2.GaussianBlur(union, (0, 0), 0.5)
 
@@ -828,19 +728,19 @@ class Scene:
                      union: np.ndarray) -> np.ndarray:
         """The height field: rounded parts, knuckle bumps and tendons, fingers standing proud."""
         C, mm = self._canvas_px, self.ppmm
-        hgt = _height_from_mask(palm_m, 22.0 * mm)
+        hgt = draw.height_from_mask(palm_m, 22.0 * mm)
         for kp_i, kp in enumerate(g["knuckles"]):
             b = np.zeros(shape, np.float32)
-            _circle(b, C(kp[0] + 2, kp[1] + 3), 6 * mm, 1.0)
-            hgt += _blur(b, 3.5 * mm) * (5.0 - 0.6 * kp_i) * mm
+            draw.circle(b, C(kp[0] + 2, kp[1] + 3), 6 * mm, 1.0)
+            hgt += draw.blur(b, 3.5 * mm) * (5.0 - 0.6 * kp_i) * mm
             tl = np.zeros(shape, np.float32)
-            _line(tl, [C(kp[0] + 6, kp[1] + 6), C(165, -6 + 4 * kp_i)], 1.0, 2.5 * mm)
-            hgt += _blur(tl, 2.0 * mm) * 1.0 * mm
+            draw.line(tl, [C(kp[0] + 6, kp[1] + 6), C(165, -6 + 4 * kp_i)], 1.0, 2.5 * mm)
+            hgt += draw.blur(tl, 2.0 * mm) * 1.0 * mm
         for m, _cp, radii, _sgn in fingers.values():
-            hf = _height_from_mask(m, float(np.mean(radii[:3])) * mm)
+            hf = draw.height_from_mask(m, float(np.mean(radii[:3])) * mm)
             hf += 0.35 * float(np.mean(radii)) * mm * (m > 0)  # fingers stand proud
             hgt = np.maximum(hgt, hf)
-        return _blur(hgt, 0.7 * mm) * (union > 0)
+        return draw.blur(hgt, 0.7 * mm) * (union > 0)
 
     def _skin_colour(self, rng, g: dict, shape: tuple[int, int], fingers: dict,
                      n: np.ndarray) -> np.ndarray:
@@ -848,18 +748,18 @@ class Scene:
         subsurface-warm shadows and a little specular sheen."""
         C, mm, skin, light = self._canvas_px, self.ppmm, self.look.skin_bgr, self.look.light_dir
         ch, cw = shape
-        lit = 0.30 + 0.78 * _lambert(n, light, wrap=0.35)
-        spec = _specular(n, light, 18)
-        blot = _fbm(rng, ch, cw, 9 * mm, 3)
-        fine = _fbm(rng, ch, cw, 0.45 * mm, 2)
+        lit = 0.30 + 0.78 * draw.lambert(n, light, wrap=0.35)
+        spec = draw.specular(n, light, 18)
+        blot = draw.fbm(rng, ch, cw, 9 * mm, 3)
+        fine = draw.fbm(rng, ch, cw, 0.45 * mm, 2)
         pores = (rng.random((ch, cw)) < 0.012).astype(np.float32)
-        pores = _blur(pores, 0.12 * mm) * 3
+        pores = draw.blur(pores, 0.12 * mm) * 3
         red = np.zeros(shape, np.float32)  # redder: fingertip pulp, knuckles
         for _name, (_m, cp, radii, _sgn) in fingers.items():
-            _circle(red, cp[0], radii[0] * mm * 1.2, 1.0)
+            draw.circle(red, cp[0], radii[0] * mm * 1.2, 1.0)
         for kp in g["knuckles"]:
-            _circle(red, C(kp[0] + 2, kp[1] + 3), 5 * mm, 0.6)
-        red = _blur(red, 3 * mm) * 1.5 + 0.12 * blot
+            draw.circle(red, C(kp[0] + 2, kp[1] + 3), 5 * mm, 0.6)
+        red = draw.blur(red, 3 * mm) * 1.5 + 0.12 * blot
         col = np.dstack([
             skin[0] * (1 + 0.05 * fine - 0.10 * pores + 0.02 * blot - 0.03 * red),
             skin[1] * (1 + 0.05 * fine - 0.09 * pores + 0.01 * blot - 0.05 * red),
@@ -892,8 +792,8 @@ class Scene:
                 bend = rng.uniform(0.4, 1.0) * side
                 pts = [cc + nv * t * width_mm * mm + u * bend * mm * t ** 2
                        for t in np.linspace(lo, hi, 9)]
-                _line(cm, pts, rng.uniform(0.5, 1.0), max(1.0, 0.18 * mm))
-            return _blur(cm, 0.3 * mm)
+                draw.line(cm, pts, rng.uniform(0.5, 1.0), max(1.0, 0.18 * mm))
+            return draw.blur(cm, 0.3 * mm)
 
         dark = np.zeros(shape, np.float32)
         for kp in g["knuckles"]:
@@ -909,8 +809,8 @@ class Scene:
         for k in range(3):
             y0 = -22 + 15 * k + rng.uniform(-4, 4)
             pts = [C(95 + t, y0 + 5 * math.sin(t / 17 + k) + 0.08 * t) for t in range(0, 150, 5)]
-            _line(vm, pts, 1.0, 1.5 * mm)
-        vm = _blur(vm, 1.0 * mm) * (palm_m.astype(np.float32) / 255.0) * 0.12
+            draw.line(vm, pts, 1.0, 1.5 * mm)
+        vm = draw.blur(vm, 1.0 * mm) * (palm_m.astype(np.float32) / 255.0) * 0.12
         col *= (1 - dark)[..., None]
         col *= 1 - vm[..., None] * np.array([0.2, 0.9, 1.0], np.float32)
         return col
@@ -932,17 +832,17 @@ class Scene:
             npts = [base_pt + ax * t * mm + nv * (0.5 * r0 * (1 - (t / 11 - 0.5) ** 2 * 1.2))
                     for t in np.linspace(0, 11, 8)]
             npts += [base_pt + ax * t * mm for t in np.linspace(11, 0, 8)]
-            _poly(nail, npts, 255)
+            draw.poly(nail, npts, 255)
             nail = cv2.bitwise_and(nail, union)
-            nf = _blur(nail.astype(np.float32) / 255.0, 0.25 * mm)
+            nf = draw.blur(nail.astype(np.float32) / 255.0, 0.25 * mm)
             # nail plate: pinker and glossier than the skin, whiter free edge at the tip end
             nail_col = skin * 0.78 + np.array([0.08, 0.10, 0.17], np.float32)
             free = np.zeros(union.shape, np.float32)
-            _circle(free, np.asarray(cp[0]) - ax * r0 * 0.95 + nv * r0 * 0.5, 1.6 * mm, 1.0)
-            free = _blur(free, 0.5 * mm)[..., None]
-            ncol = nail_col * (0.6 + 0.45 * _lambert(n, light))[..., None]
+            draw.circle(free, np.asarray(cp[0]) - ax * r0 * 0.95 + nv * r0 * 0.5, 1.6 * mm, 1.0)
+            free = draw.blur(free, 0.5 * mm)[..., None]
+            ncol = nail_col * (0.6 + 0.45 * draw.lambert(n, light))[..., None]
             ncol = ncol * (1 - 0.5 * free) + 0.5 * free * np.array([0.75, 0.78, 0.82], np.float32)
-            ncol += (0.22 * _specular(n, light, 40))[..., None]
+            ncol += (0.22 * draw.specular(n, light, 40))[..., None]
             col = col * (1 - nf[..., None]) + ncol * nf[..., None]
             fm = cv2.bitwise_and(m, union)
             self._finger_masks[name] = (fm, cp, radii, nf, sgn)
@@ -955,10 +855,10 @@ class Scene:
         ch, cw = alpha.shape
         ofs = self._shadow_offset(14.0)
         sh = cv2.warpAffine(alpha, np.float32([[1, 0, ofs[0]], [0, 1, ofs[1]]]), (cw, ch))
-        sh = _blur(sh, 6 * mm) * 0.5
+        sh = draw.blur(sh, 6 * mm) * 0.5
         a_tot = alpha + (1 - alpha) * sh
-        col = _blur(col, self.camera.blur_sigma_px)
-        alpha_b = _blur(alpha, self.camera.blur_sigma_px)
+        col = draw.blur(col, self.camera.blur_sigma_px)
+        alpha_b = draw.blur(alpha, self.camera.blur_sigma_px)
         a_tot = np.maximum(a_tot, alpha_b)
         self._hand_col = col  # float colour (not premultiplied), for blanching deltas
         self._hand_alpha = alpha_b
@@ -1020,7 +920,7 @@ class Scene:
             wc = wa * (near * squash + (1 - near))
             # the field reaches a little beyond the silhouette so the outline itself moves
             kd = max(3, int(round(3.0 * mm)) | 1)
-            support = _blur(cv2.dilate(mf, cv2.getStructuringElement(
+            support = draw.blur(cv2.dilate(mf, cv2.getStructuringElement(
                 cv2.MORPH_ELLIPSE, (kd, kd))), 1.0 * mm)
             fld = (wc * np.clip(support * 1.5, 0, 1) * self.s).astype(np.float32)
             # displacement towards the middle line: index (+y), thumb (-y)
@@ -1036,11 +936,11 @@ class Scene:
             dx_mm = (xx - xs) / mm
             core = (np.clip(1 - dist_face / (3.0 * mm), 0, 1)
                     * np.clip(1 - (np.abs(dx_mm) / 9.0) ** 2, 0, 1))
-            core = _blur(core.astype(np.float32), 0.8 * mm) * mf
+            core = draw.blur(core.astype(np.float32), 0.8 * mm) * mf
             core = np.maximum(core, 0.8 * nf[y0:y1, x0:x1])
             halo = (np.clip(1 - dist_face / (8.0 * mm), 0, 1)
                     * np.clip(1 - (np.abs(dx_mm + 2.0) / 16.0) ** 2, 0, 1))
-            halo = _blur(halo.astype(np.float32), 2.0 * mm) * mf
+            halo = draw.blur(halo.astype(np.float32), 2.0 * mm) * mf
             halo = np.clip(halo - core, 0, 1) * 0.8
             # keep only the bounding box where the blanching zones are non-zero
             zone = np.maximum(core, halo) > 1e-3
