@@ -451,10 +451,20 @@ class Scene:
         return col
 
     def _clutter(self, img, rng) -> None:
+        """The props on the desk around the rig, each drawing from ``rng`` in turn."""
+        self._paper(img, rng)
+        if self.params.skin_like_object:
+            self._skin_like_object(img, rng)
+        self._arduino(img, rng)
+        self._wires(img, rng)
+        self._pen(img, rng)
+        self._mug(img, rng)
+
+    def _paper(self, img, rng) -> None:
+        """A sheet of paper with printed lines (lower left)."""
         w, h = self.size
         P = self.px
         mm = self.ppmm
-        # sheet of paper with printed lines (lower left)
         m = np.zeros((h, w), np.uint8)
         cx, cy = P(-95 + rng.uniform(-8, 8), 48 + rng.uniform(-6, 6))
         ang = math.radians(rng.uniform(-14, 4))
@@ -483,31 +493,38 @@ class Scene:
         col *= (1 - inkf)[..., None]
         self._paste(img, m, col, shadow_mm=0.6, shadow_sigma_mm=1.0, shadow_strength=0.25)
 
-        # the object whose hue is close to skin: a cork coaster or a cardboard box corner
-        if self.params.skin_like_object:
-            m = np.zeros((h, w), np.uint8)
-            kind = "cork" if rng.random() < 0.5 else "cardboard"
-            if kind == "cork":
-                c = P(rng.uniform(40, 70), rng.uniform(55, 62))
-                draw.circle(m, c, 24 * mm, 255)
-                tex = 1 + 0.18 * draw.fbm(rng, h, w, 1.2 * mm, 3)
-                color = np.array([0.36, 0.52, 0.70]) * self.look.skin_bgr.mean() / 0.6
-                col = self._shade_flat(m, np.clip(color, 0.15, 0.9), 0.8, 0.03, tex)
-                self._paste(img, m, col, 2.5, 1.5, 0.4)
-            else:
-                c = P(rng.uniform(-10, 30), rng.uniform(52, 62))
-                ang = math.radians(rng.uniform(-20, 20))
-                hw, hh = 45 * mm, 30 * mm
-                pts = [(c[0] + dx * math.cos(ang) - dy * math.sin(ang),
-                        c[1] + dx * math.sin(ang) + dy * math.cos(ang))
-                       for dx, dy in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))]
-                draw.poly(m, pts, 255)
-                tex = 1 + 0.05 * draw.fbm(rng, h, w, 3 * mm, 2)
-                col = self._shade_flat(m, (0.38, 0.55, 0.72), 1.5, 0.05, tex)
-                self._paste(img, m, col, 6.0, 3.0, 0.5)
-            self.look.extras["skin_like_object"] = kind
+    def _skin_like_object(self, img, rng) -> None:
+        """The object whose hue is close to skin: a cork coaster or a cardboard box corner."""
+        w, h = self.size
+        P = self.px
+        mm = self.ppmm
+        m = np.zeros((h, w), np.uint8)
+        kind = "cork" if rng.random() < 0.5 else "cardboard"
+        if kind == "cork":
+            c = P(rng.uniform(40, 70), rng.uniform(55, 62))
+            draw.circle(m, c, 24 * mm, 255)
+            tex = 1 + 0.18 * draw.fbm(rng, h, w, 1.2 * mm, 3)
+            color = np.array([0.36, 0.52, 0.70]) * self.look.skin_bgr.mean() / 0.6
+            col = self._shade_flat(m, np.clip(color, 0.15, 0.9), 0.8, 0.03, tex)
+            self._paste(img, m, col, 2.5, 1.5, 0.4)
+        else:
+            c = P(rng.uniform(-10, 30), rng.uniform(52, 62))
+            ang = math.radians(rng.uniform(-20, 20))
+            hw, hh = 45 * mm, 30 * mm
+            pts = [(c[0] + dx * math.cos(ang) - dy * math.sin(ang),
+                    c[1] + dx * math.sin(ang) + dy * math.cos(ang))
+                   for dx, dy in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))]
+            draw.poly(m, pts, 255)
+            tex = 1 + 0.05 * draw.fbm(rng, h, w, 3 * mm, 2)
+            col = self._shade_flat(m, (0.38, 0.55, 0.72), 1.5, 0.05, tex)
+            self._paste(img, m, col, 6.0, 3.0, 0.5)
+        self.look.extras["skin_like_object"] = kind
 
-        # Arduino UNO partly in view (upper left)
+    def _arduino(self, img, rng) -> None:
+        """An Arduino UNO partly in view (upper left)."""
+        w, h = self.size
+        P = self.px
+        mm = self.ppmm
         m = np.zeros((h, w), np.uint8)
         ux, uy = P(-118 + rng.uniform(-5, 5), -62 + rng.uniform(-4, 4))
         bw, bh = 68.6 * mm, 53.3 * mm
@@ -529,7 +546,12 @@ class Scene:
                           (x0 + half_w, y0 + half_h), (x0 - half_w, y0 + half_h)], 255)
             col = self._shade_flat(m, pc, 0.6, 0.35)
             self._paste(img, m, col, height * 0.5, 1.0, 0.5)
-        # breadboard strip under the wires, and wires from the tool and the LED to the board
+
+    def _wires(self, img, rng) -> None:
+        """A breadboard strip under the wires, and wires from the tool and the LED to the board."""
+        w, h = self.size
+        P = self.px
+        mm = self.ppmm
         wires = [((0.1, 0.1, 0.75), (-40, -10.2)), ((0.12, 0.12, 0.12), (-40, 10.2)),
                  ((0.15, 0.55, 0.15), (-52, -2)), ((0.7, 0.45, 0.1), (-52, 2))]
         for color, (sx, sy) in wires:
@@ -544,7 +566,12 @@ class Scene:
             draw.line(m, curve, 255, 1.6 * mm)
             col = self._shade_flat(m, color, 0.8, 0.4)
             self._paste(img, m, col, 4.0, 1.5, 0.45)
-        # a pen (top, right of centre)
+
+    def _pen(self, img, rng) -> None:
+        """A pen (top, right of centre)."""
+        w, h = self.size
+        P = self.px
+        mm = self.ppmm
         m = np.zeros((h, w), np.uint8)
         a = np.array(P(rng.uniform(10, 40), -66 + rng.uniform(-3, 3)))
         ang = math.radians(rng.uniform(-12, 12))
@@ -553,7 +580,12 @@ class Scene:
         pen = [(0.55, 0.18, 0.05), (0.1, 0.1, 0.1), (0.15, 0.12, 0.6)][int(rng.integers(3))]
         col = self._shade_flat(m, pen, 4.0, 0.5)
         self._paste(img, m, col, 4.0, 2.0, 0.5)
-        # a mug in the upper right corner, mostly out of frame
+
+    def _mug(self, img, rng) -> None:
+        """A mug in the upper right corner, mostly out of frame."""
+        w, h = self.size
+        P = self.px
+        mm = self.ppmm
         m = np.zeros((h, w), np.uint8)
         mc = P(150 + rng.uniform(-5, 10), -75 + rng.uniform(-4, 4))
         draw.circle(m, mc, 42 * mm, 255)
