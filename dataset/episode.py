@@ -244,6 +244,40 @@ class Episode:
         with h5py.File(self.path, "r") as fh:
             return {k: np.asarray(v[()]) for k, v in fh["raw"].items()}
 
+    def summary(self) -> dict[str, Any]:
+        """A JSON-able summary: sync result, label ranges, validity (what ``rig dataset
+        inspect`` prints)."""
+        from dataset.labels import REASON_NAMES
+
+        v = self.valid
+        fm = self.force_mean_N[v]
+        reasons = {name: int(((self.invalid_reason & bit) > 0).sum()) for bit, name in
+                   REASON_NAMES.items()}
+        rng = [float(np.nanmin(fm)), float(np.nanmax(fm))] if fm.size else [None, None]
+        return {
+            "path": str(self.path),
+            "n_frames": len(self),
+            "fps": self.fps,
+            "exposure_s": self.exposure_s,
+            "duration_s": float(self.t_video_s[-1] - self.t_video_s[0] + 1 / self.fps),
+            "n_valid": int(v.sum()),
+            "invalid_frames": reasons,
+            "label_units": self.label_units,
+            "force_mean_range": rng,
+            "force_range": [
+                [float(np.nanmin(self.force_N[v, i])), float(np.nanmax(self.force_N[v, i]))]
+                if v.any() else [None, None] for i in range(2)
+            ],
+            "dforce_range": [float(np.nanmin(self.dforce_N[v])), float(np.nanmax(self.dforce_N[v]))]
+            if v.any() else [None, None],
+            "sync": self.sync,
+            "led_roi": self.led.get("roi"),
+            "video": str(self.video_path),
+            "video_sha256": self.video_sha256,
+            "content_sha256": self.content_sha256,
+            "warnings": self.attrs.get("warnings", "[]"),
+        }
+
     def verify_content(self) -> None:
         """Recompute content_sha256 from the arrays; FormatError if it differs."""
         got = content_sha256(self.video_sha256, self.arrays)

@@ -79,77 +79,6 @@ def build(
         print_json(res.summary())
 
 
-def _inspect_dict(ep) -> dict:
-    import numpy as np
-
-    from dataset.labels import REASON_NAMES
-
-    v = ep.valid
-    fm = ep.force_mean_N[v]
-    reasons = {name: int(((ep.invalid_reason & bit) > 0).sum()) for bit, name in
-               REASON_NAMES.items()}
-    rng = [float(np.nanmin(fm)), float(np.nanmax(fm))] if fm.size else [None, None]
-    return {
-        "path": str(ep.path),
-        "n_frames": len(ep),
-        "fps": ep.fps,
-        "exposure_s": ep.exposure_s,
-        "duration_s": float(ep.t_video_s[-1] - ep.t_video_s[0] + 1 / ep.fps),
-        "n_valid": int(v.sum()),
-        "invalid_frames": reasons,
-        "label_units": ep.label_units,
-        "force_mean_range": rng,
-        "force_range": [
-            [float(np.nanmin(ep.force_N[v, i])), float(np.nanmax(ep.force_N[v, i]))]
-            if v.any() else [None, None] for i in range(2)
-        ],
-        "dforce_range": [float(np.nanmin(ep.dforce_N[v])), float(np.nanmax(ep.dforce_N[v]))]
-        if v.any() else [None, None],
-        "sync": ep.sync,
-        "led_roi": ep.led.get("roi"),
-        "video": str(ep.video_path),
-        "video_sha256": ep.video_sha256,
-        "content_sha256": ep.content_sha256,
-        "warnings": ep.attrs.get("warnings", "[]"),
-    }
-
-
-def _plot(ep, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    t = ep.t_video_s
-    b = ep.arrays.get("led_brightness")
-    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
-    ax = axes[0]
-    if b is not None:
-        ax.plot(t, b, lw=0.8, color="g")
-    for key, style in (("led_on_video_s", "--"), ("led_off_video_s", ":")):
-        x = ep.sync.get(key)
-        if x is not None:
-            for a in axes:
-                a.axvline(x, color="k", ls=style, lw=0.8)
-    ax.set_ylabel("LED region luma")
-    ax.set_title(f"{ep.path.name}: sync {ep.sync.get('mode')}, drift "
-                 f"{ep.sync.get('drift_ppm', 0):+.1f} ppm")
-    u = ep.label_units
-    for i, name in enumerate(("left", "right")):
-        axes[1].plot(t, ep.force_N[:, i], lw=0.8, label=name)
-    valid_mean = np.where(ep.valid, ep.force_mean_N, np.nan)
-    axes[1].plot(t, valid_mean, lw=1.0, color="k", label="mean (valid)")
-    axes[1].set_ylabel(f"force [{u}]")
-    axes[1].legend(loc="upper right", fontsize=8)
-    axes[2].plot(t, ep.dforce_N, lw=0.8, color="tab:purple")
-    axes[2].set_ylabel(f"filtered dforce [{u}/frame]")
-    axes[2].set_xlabel("video time [s]")
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-
-
 @dataset_app.command("inspect")
 def inspect(
     episode: Path = typer.Argument(..., help="Episode file (.h5)."),
@@ -161,13 +90,14 @@ def inspect(
     Example: rig dataset inspect ep01.h5 --plot ep01.png
     """
     from dataset.episode import Episode
+    from dataset.plots import plot_episode
 
     ep = Episode.open(episode)
-    d = _inspect_dict(ep)
+    d = ep.summary()
     if plot is not None:
         if plot.exists():
             raise UsageError(f"{plot} already exists; choose another name or delete it")
-        _plot(ep, plot)
+        plot_episode(ep, plot)
         err(f"wrote {plot}")
     if as_json:
         print_json(d)
