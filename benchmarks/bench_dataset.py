@@ -1,7 +1,7 @@
 """Dataset builder benchmark: sync accuracy and build time.
 
 1. Sync accuracy over seeds x MCU clock error x camera head start, on 100 s synthetic sessions
-   with known truth (tests/test_ds_synth.py's renderer; plus rig.sim.session sessions with
+   with known truth (rig/sim/minisession.py; plus rig.sim.session sessions with
    --scene if that module is available): LED edge time error, drift error, per-frame label
    error (pipeline only = true per-sample force through the fitted sync and the exposure
    averaging; full = through the ADC and the calibration).
@@ -16,19 +16,16 @@ from __future__ import annotations
 
 import argparse
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from dataset.build import build_episode
+from rig.sim.minisession import make_session, score
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-from test_ds_synth import make_session, score  # noqa: E402
-
-from dataset.build import build_episode  # noqa: E402
 
 T = 1001 / 60000
 

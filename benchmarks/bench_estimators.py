@@ -27,14 +27,8 @@ LOADS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 15.0)
 
 def calibrate_memory(seed: int, path: Path) -> Path:
     """A calibration file for ``make_sensor_pair(seed)`` (the session's sensors)."""
-    from dataset.calibration import (
-        Calibration,
-        LoadPoint,
-        SettleCriterion,
-        find_settled_window,
-        fit_sensor,
-        utc_now,
-    )
+    from dataset.calibration import Calibration, LoadPoint, fit_sensor, utc_now
+    from dataset.settling import SettleCriterion, find_settled_window
     from rig.sim.fsr import make_sensor_pair
 
     if path.exists():

@@ -11,9 +11,9 @@ frames can only be placed in the gap (error up to a quarter frame).
 from __future__ import annotations
 
 import pytest
-from test_ds_synth import make_session, score
 
 from dataset.build import build_episode
+from rig.sim.minisession import make_session, score
 
 T = 1001 / 60000
 CASES = [(21, -500.0, 1.0), (22, 500.0, 10.0)]

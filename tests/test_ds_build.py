@@ -9,13 +9,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from test_ds_synth import make_session, write_calibration
 
 from dataset.build import build_episode
 from dataset.episode import Episode
 from dataset.errors import FormatError
 from dataset.split import Split
 from rig.cli import run
+from rig.sim.minisession import make_session, write_calibration
 
 E_FULL = 1001 / 60000
 

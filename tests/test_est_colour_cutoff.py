@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_est_split_discipline import _episode
+from helpers.estimators import synthetic_episode
 
 from dataset.errors import UsageError
 from estimators.features import RawFeatures
@@ -46,8 +46,8 @@ def _amplitude(x: np.ndarray) -> float:
 
 
 def test_the_colour_cutoff_filters_the_colour_cells_only() -> None:
-    ep = _wobbling_cells(_episode(1, N), 6.0)
-    still = _wobbling_cells(_episode(1, N), 6.0, levels=0.0)  # the same cells, no wobble
+    ep = _wobbling_cells(synthetic_episode(1, N), 6.0)
+    still = _wobbling_cells(synthetic_episode(1, N), 6.0, levels=0.0)  # the same cells, no wobble
     limits = learn_limits([ep], CFG)
     amp = {}
     for cut in (None, 10.0):
@@ -68,7 +68,7 @@ def test_the_colour_cutoff_filters_the_colour_cells_only() -> None:
 
 
 def test_a_slow_camera_keeps_the_default_usable() -> None:
-    ep = _wobbling_cells(_episode(2, N), 1.0, fps=15.0)
+    ep = _wobbling_cells(synthetic_episode(2, N), 1.0, fps=15.0)
     cfg = CFG.colour_filter(15.0)
     assert cfg.cutoff_hz == pytest.approx(6.0)  # 0.4 x 15 frames/s, under Nyquist (7.5 Hz)
     rows = stream_rows(ep, ep.train, learn_limits([ep], CFG), CFG)
@@ -81,7 +81,7 @@ def test_a_slow_camera_keeps_the_default_usable() -> None:
         "cells are low-passed at 6 Hz"
     ]
     msgs.clear()
-    fit_force_model([_wobbling_cells(_episode(2, N), 1.0)], CFG, on_progress=msgs.append)
+    fit_force_model([_wobbling_cells(synthetic_episode(2, N), 1.0)], CFG, on_progress=msgs.append)
     assert not [m for m in msgs if "cut-off" in m]
 
 
@@ -94,7 +94,7 @@ def test_cutoffs_are_validated() -> None:
 def _eps() -> list[EpisodeData]:
     out = []
     for seed in (1, 2):
-        ep = _episode(seed, N)
+        ep = synthetic_episode(seed, N)
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
         out.append(ep)
     return out

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_est_split_discipline import _episode
+from helpers.estimators import synthetic_episode
 
 from dataset.errors import UsageError
 from estimators.colourmap import ColourMapParams
@@ -36,7 +36,7 @@ def _late_colour(ep: EpisodeData, lag: int, seed: int) -> EpisodeData:
 def _eps(lag: int) -> list[EpisodeData]:
     out = []
     for seed in (1, 2):
-        ep = _late_colour(_episode(seed, 900), lag, seed)
+        ep = _late_colour(synthetic_episode(seed, 900), lag, seed)
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
         out.append(ep)
     return out

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from test_est_synth import draw_scene
+from helpers.estimators import draw_scene
 
 from dataset.errors import UsageError
 from estimators.preprocess import (

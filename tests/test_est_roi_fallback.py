@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_est_split_discipline import _episode
+from helpers.estimators import synthetic_episode
 
 from dataset.errors import UsageError
 from estimators.features import RawFeatures
@@ -30,9 +30,9 @@ def _no_roi_skin(ep: EpisodeData, a: int = 0, b: int | None = None) -> EpisodeDa
 
 
 def test_an_episode_without_roi_skin_is_named_and_the_kalman_fit_avoids_it() -> None:
-    big = _episode(1, 1400)
+    big = synthetic_episode(1, 1400)
     big.train, big.test = [(0, 1000), (1200, 1400)], [(1060, 1140)]
-    eps = [_no_roi_skin(big), _episode(2, 900)]
+    eps = [_no_roi_skin(big), synthetic_episode(2, 900)]
     eps[1].train, eps[1].test = [(0, 500), (700, 900)], [(540, 660)]
     said: list[str] = []
     model = fit_force_model(eps, CFG, on_progress=said.append)
@@ -42,12 +42,12 @@ def test_an_episode_without_roi_skin_is_named_and_the_kalman_fit_avoids_it() -> 
     assert model.info["training"]["kalman_em_range"] == [1, 0, 500]
     # an episode with skin in the ROI gets no message
     said.clear()
-    fit_force_model([_episode(1, 1400), eps[1]], CFG, on_progress=said.append)
+    fit_force_model([synthetic_episode(1, 1400), eps[1]], CFG, on_progress=said.append)
     assert not [m for m in said if "fingertip ROI" in m]
 
 
 def test_no_roi_skin_anywhere_is_a_usage_error() -> None:
-    eps = [_episode(1, 900), _episode(2, 900)]
+    eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
     with pytest.raises(UsageError, match="no skin pixels in the fingertip ROI"):
@@ -59,7 +59,7 @@ def test_no_range_with_both_streams_is_a_usage_error() -> None:
 
     eps = []
     for seed in (1, 2):
-        ep = _no_roi_skin(_episode(seed, 900), 250)  # ROI skin only in frames 0..250
+        ep = _no_roi_skin(synthetic_episode(seed, 900), 250)  # ROI skin only in frames 0..250
         ep.raw.ok_temporal[:250] = False  # ... where the flow failed
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
         eps.append(ep)
@@ -72,7 +72,7 @@ def test_no_range_with_both_streams_is_a_usage_error() -> None:
 def test_spatial_estimate_falls_back_to_the_colour_model_without_roi_skin(
     fallback: bool, tmp_path
 ) -> None:
-    eps = [_episode(1, 900), _episode(2, 900)]
+    eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
     from dataclasses import replace
@@ -104,7 +104,7 @@ def test_spatial_estimate_falls_back_to_the_colour_model_without_roi_skin(
 def test_models_saved_before_the_fallback_keep_nan(tmp_path) -> None:
     import json
 
-    eps = [_episode(1, 900), _episode(2, 900)]
+    eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
     d = fit_force_model(eps, CFG).save(tmp_path / "m")
@@ -117,7 +117,7 @@ def test_models_saved_before_the_fallback_keep_nan(tmp_path) -> None:
 def test_the_report_says_how_many_scored_frames_used_the_fallback(tmp_path) -> None:
     from estimators.evaluate import evaluate_episode, write_report
 
-    eps = [_episode(1, 900), _episode(2, 900)]
+    eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
     model = fit_force_model(eps, CFG)
@@ -133,9 +133,9 @@ def test_frames_the_hand_check_marked_are_counted_in_training() -> None:
     from estimators.features import reason_code
     from estimators.preprocess import HAND_IMPLAUSIBLE
 
-    ep = _episode(1, 1400)
+    ep = synthetic_episode(1, 1400)
     ep.train, ep.test = [(0, 1000), (1200, 1400)], [(1060, 1140)]
-    other = _episode(2, 900)
+    other = synthetic_episode(2, 900)
     other.train, other.test = [(0, 500), (700, 900)], [(540, 660)]
     r = ep.raw
     reason, ok, geom = r.reason.copy(), r.ok_spatial.copy(), r.geometry.copy()

@@ -8,21 +8,10 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from test_est_split_discipline import _episode
+from helpers.estimators import CFG, two_episodes
 
 from estimators.features import RawFeatures
-from estimators.train import EpisodeData, ForceModel, TrainConfig, fit_force_model
-
-CFG = TrainConfig(candidates=("ridge",), n_folds=3, kalman_em_iter=2, colour_candidates=("pls8",))
-
-
-def _eps() -> list[EpisodeData]:
-    out = []
-    for seed in (1, 2):
-        ep = _episode(seed, 900)
-        ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
-        out.append(ep)
-    return out
+from estimators.train import EpisodeData, ForceModel, fit_force_model
 
 
 def _scrambled_flow(ep: EpisodeData) -> EpisodeData:
@@ -39,12 +28,12 @@ def _scrambled_flow(ep: EpisodeData) -> EpisodeData:
 
 
 def test_the_spatial_stream_alone_never_sees_the_temporal_stream(tmp_path) -> None:
-    model = fit_force_model(_eps(), CFG)
+    model = fit_force_model(two_episodes(), CFG)
     assert model.spatial_alone is not None
     # the stacked model has the integrals' columns, the one alone does not
     n_int = 2 * len(CFG.spatial_integral_tau_s)
     assert model.spatial.n_features_in_ == model.spatial_alone.n_features_in_ + n_int
-    ep = _eps()[0]
+    ep = two_episodes()[0]
     p = model.predict_episode(ep, ep.test)
     q = model.predict_episode(_scrambled_flow(ep), ep.test)
     a, b = ep.test[0]
@@ -60,13 +49,13 @@ def test_the_spatial_stream_alone_never_sees_the_temporal_stream(tmp_path) -> No
 
 
 def test_without_integrals_the_two_are_one(tmp_path) -> None:
-    model = fit_force_model(_eps(), replace(CFG, spatial_integral_tau_s=()))
+    model = fit_force_model(two_episodes(), replace(CFG, spatial_integral_tau_s=()))
     assert model.spatial_alone is None
-    ep = _eps()[0]
+    ep = two_episodes()[0]
     p = model.predict_episode(ep, ep.test)
     assert np.array_equal(p["spatial_N"], p["stacked_N"], equal_nan=True)
     # a model saved before the split loads without the alone model and reports the stacked one
-    d = fit_force_model(_eps(), CFG).save(tmp_path / "m")
+    d = fit_force_model(two_episodes(), CFG).save(tmp_path / "m")
     import joblib
 
     est = joblib.load(d / "estimators.joblib")
@@ -85,10 +74,10 @@ def test_the_kalman_filter_observes_the_stream_it_is_told_to(tmp_path) -> None:
 
     from dataset.errors import UsageError
 
-    ep = _eps()[0]
+    ep = two_episodes()[0]
     a, b = ep.test[0]
     for which in ("spatial", "stacked"):
-        model = fit_force_model(_eps(), replace(CFG, kalman_input=which))
+        model = fit_force_model(two_episodes(), replace(CFG, kalman_input=which))
         p = model.predict_episode(ep, ep.test)
         force = p["spatial_N" if which == "spatial" else "stacked_N"][a:b]
         other = p["stacked_N" if which == "spatial" else "spatial_N"][a:b]

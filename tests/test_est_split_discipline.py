@@ -3,48 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+from helpers.estimators import synthetic_episode
 
 from estimators.colourmap import ColourMapParams
 from estimators.features import FeatureParams, RawFeatures
-from estimators.spatial import N_FINE_TOTAL
-from estimators.temporal import TemporalParams
 from estimators.train import EpisodeData, TrainConfig, fit_force_model
-
-
-def _episode(seed: int, n: int = 1400) -> EpisodeData:
-    rng = np.random.default_rng(seed)
-    tp = TemporalParams()
-    t = np.arange(n) / 59.94
-    force = 4 + 3 * np.sin(2 * np.pi * 0.4 * t) + 1.5 * np.sin(2 * np.pi * 1.1 * t + seed)
-    d = np.diff(force, prepend=np.nan)
-    sf = np.zeros((n, N_FINE_TOTAL))
-    # saturation histogram shifts with force; hue and value are noise
-    for k in range(n):
-        s = np.clip(rng.normal(150 - 8 * force[k], 10, 400).astype(int), 0, 255)
-        sf[k, 180:436] = np.bincount(s, minlength=256)
-        sf[k, :180] = np.bincount(rng.integers(20, 60, 400), minlength=180)
-        sf[k, 436:] = np.bincount(rng.integers(100, 200, 400), minlength=256)
-    n_m = 2 * tp.fine_half_bins + 1
-    tf = np.zeros((n, tp.dir_bins, n_m))
-    centre = tp.fine_half_bins
-    for k in range(n):
-        shift = int(np.clip(d[k] * 400, -40, 40)) if np.isfinite(d[k]) else 0
-        m = np.clip(rng.normal(centre + shift, 8, 300).astype(int), 0, n_m - 1)
-        tf[k] = np.bincount(m, minlength=n_m)[None, :] / tp.dir_bins
-    ok = np.ones(n, bool)
-    ok_t = ok.copy()
-    ok_t[0] = False
-    # colour map: a few cells redden with force, the rest is noise (mean B, G, R, 8-bit)
-    n_cells = ColourMapParams().n_raw // 3
-    cm = rng.normal(120, 3, (n, n_cells, 3))
-    cm[:, :40, 2] += 6 * force[:, None]
-    raw = RawFeatures(sf, tf.reshape(n, -1), ok, ok_t, np.zeros((n, 6)), np.zeros(n, np.uint8),
-                      cm.reshape(n, -1).astype(np.float32))
-    return EpisodeData(
-        name=f"ep{seed}", fps=59.94, raw=raw, force_mean_N=force, dforce_raw_N=d,
-        usable=np.ones(n, bool), train=[(0, 700), (1060, n)], test=[(760, 1000)],
-        content_sha256=f"sha{seed}",
-    )
 
 
 def _poison(ep: EpisodeData, rng: np.random.Generator) -> EpisodeData:
@@ -69,7 +32,7 @@ def _poison(ep: EpisodeData, rng: np.random.Generator) -> EpisodeData:
 def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
     cfg = TrainConfig(features=FeatureParams(), candidates=("ridge", "knn"), n_folds=3,
                       kalman_em_iter=3)
-    eps = [_episode(1), _episode(2)]
+    eps = [synthetic_episode(1), synthetic_episode(2)]
     rng = np.random.default_rng(9)
     clean = fit_force_model(eps, cfg)
     dirty = fit_force_model([_poison(ep, rng) for ep in eps], cfg)
@@ -96,7 +59,7 @@ def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
         ep.force_mean_N[a:b])
     assert r2 > 0.6  # (these synthetic features have no colour lag, the default lead costs a bit)
     # poisoning a *training* frame does change the model (the test above could fail)
-    e2 = _episode(1)
+    e2 = synthetic_episode(1)
     e2.force_mean_N[100:200] += 5.0
     moved = fit_force_model([e2, eps[1]], cfg)
     assert not np.array_equal(moved.spatial.oof_, clean.spatial.oof_)
@@ -106,7 +69,7 @@ def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
 def test_colour_deltas_option_widens_the_colour_inputs_and_is_saved(tmp_path) -> None:
     from estimators.train import ForceModel
 
-    eps = [_episode(1, 900), _episode(2, 900)]
+    eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
     n_cells = ColourMapParams().n_raw
@@ -127,7 +90,7 @@ def test_colour_deltas_option_widens_the_colour_inputs_and_is_saved(tmp_path) ->
 
 
 def test_training_says_how_many_frames_lack_a_colour_row() -> None:
-    eps = [_episode(1, 900), _episode(2, 900)]
+    eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
     eps[0].raw.colour_map[100:400] = np.nan  # e.g. the hand's back left the picture
@@ -138,7 +101,7 @@ def test_training_says_how_many_frames_lack_a_colour_row() -> None:
     gap = [m for m in said if "have no colour row" in m]
     assert len(gap) == 1 and gap[0].startswith("colour map: 300 of 1400 ")
     assert "keep the back of the hand in view" in gap[0]  # 21 % of the frames: a hint
-    eps[0].raw.colour_map[:] = _episode(1, 900).raw.colour_map
+    eps[0].raw.colour_map[:] = synthetic_episode(1, 900).raw.colour_map
     said.clear()
     fit_force_model(eps, cfg, on_progress=said.append)
     assert not [m for m in said if "have no colour row" in m]

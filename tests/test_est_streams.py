@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_est_synth import draw_scene
+from helpers.estimators import draw_scene
 
 from estimators import spatial, temporal
 from estimators.preprocess import Preprocessor, PreprocessParams

@@ -7,7 +7,7 @@ from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
-from test_est_spatial_alone import CFG, _eps
+from helpers.estimators import CFG, two_episodes
 
 from estimators.evaluate import EpisodeResult, beyond_training
 from estimators.train import HOLD_S, EpisodeData, fit_force_model, sustained_force_N
@@ -40,7 +40,7 @@ def _spiky(ep: EpisodeData) -> EpisodeData:
 
 def test_training_without_a_strong_hold_is_named() -> None:
     msgs: list[str] = []
-    eps = [_spiky(ep) for ep in _eps()]
+    eps = [_spiky(ep) for ep in two_episodes()]
     model = fit_force_model(eps, CFG, on_progress=msgs.append)
     note = [m for m in msgs if "is held for" in m]
     assert len(note) == 1 and "14.0 N" in note[0] and "near the top of the force range" in note[0]

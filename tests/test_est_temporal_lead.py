@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_est_spatial_alone import CFG, _eps
+from helpers.estimators import CFG, two_episodes
 
 from dataset.errors import UsageError
 from estimators.features import RawFeatures
@@ -28,15 +28,15 @@ def _lagged_flow(ep: EpisodeData, lag: int) -> EpisodeData:
 
 def test_the_cv_finds_the_flows_lag(tmp_path) -> None:
     cfg = replace(CFG, temporal_lead_candidates=(0, 1, 2, 3))
-    model = fit_force_model([_lagged_flow(ep, 2) for ep in _eps()], cfg)
+    model = fit_force_model([_lagged_flow(ep, 2) for ep in two_episodes()], cfg)
     cv = model.info["temporal_lead_cv_mse"]
     assert set(cv) == {"0", "1", "2", "3"}
     assert model.config.temporal_lead_frames == 2 == int(min(cv, key=cv.get))
     assert cv["2"] < 0.8 * cv["0"]
-    plain = fit_force_model(_eps(), cfg)
+    plain = fit_force_model(two_episodes(), cfg)
     assert plain.config.temporal_lead_frames == 0
     # the lead is part of the model: saved, loaded, and applied when predicting
-    ep = _lagged_flow(_eps()[0], 2)
+    ep = _lagged_flow(two_episodes()[0], 2)
     p = model.predict_episode(ep, ep.test)
     back = ForceModel.load(model.save(tmp_path / "m"))
     assert back.config.temporal_lead_frames == 2
