@@ -7,7 +7,11 @@ temporal fine features) with DIS (default) and with Farneback, and reports frame
 real-time factor (1.0 = 59.94 frames/s), CPU time per frame and peak memory.
 
     .venv/bin/python benchmarks/bench_features.py [--frames 300] [--size 1920x1080]
-        [--episode demo-output/<run>/episode1.h5]
+        [--episode demo-output/<run>/episode1.h5] [--dask]
+
+With ``--episode`` it also times the extraction `rig train` runs on that episode with 1 and 2
+local worker processes, and with ``--dask`` the same on a Dask ``LocalCluster`` of 1 and 2
+worker processes (one thread each, on this machine).
 """
 
 from __future__ import annotations
@@ -82,10 +86,11 @@ def time_extract(path: Path, params, *, heap: bool = False) -> tuple[int, float,
     return len(raw), wall, cpu, peak / 1e6
 
 
-def time_episode(episode_path: Path, workers: int) -> tuple[int, float, float]:
+def time_episode(episode_path: Path, workers: int,
+                 cluster=None) -> tuple[int, float, float]:
     """``extract_episode`` (the path `rig train` takes) on a copy of the episode in a
-    temporary folder (the video is linked), with ``workers`` processes; wall s, RSS MB of the
-    children (the workers) at their peak."""
+    temporary folder (the video is linked), with ``workers`` processes (or parts, on
+    ``cluster``); wall s, RSS MB of the children (the workers) at their peak."""
     import shutil as sh
 
     from dataset.episode import Episode
@@ -99,10 +104,27 @@ def time_episode(episode_path: Path, workers: int) -> tuple[int, float, float]:
         (Path(td) / rel).parent.mkdir(parents=True, exist_ok=True)
         (Path(td) / rel).symlink_to(ep.video_path.resolve())
         t0 = time.perf_counter()
-        raw = extract_episode(Episode.open(dst), FeatureParams(), workers=workers)
+        raw = extract_episode(Episode.open(dst), FeatureParams(), workers=workers,
+                              cluster=cluster)
         wall = time.perf_counter() - t0
     rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     return len(raw), wall, rss
+
+
+def time_dask(episode_path: Path) -> None:
+    """The episode's extraction as tasks of a LocalCluster with 1 and 2 worker processes
+    (one thread each; the cluster's start is not timed)."""
+    from distributed import LocalCluster
+
+    from estimators.cluster import Cluster
+
+    for n_workers in (1, 2):
+        with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                          host="127.0.0.1", dashboard_address=None, silence_logs=50) as lc, \
+                Cluster(lc.scheduler_address) as grid:
+            n, wall, _ = time_episode(episode_path, n_workers, cluster=grid)
+        print(f"episode, Dask {n_workers} worker{'s' if n_workers > 1 else ''}: {n} frames in "
+              f"{wall:.1f} s = {n / wall:7.1f} frames/s ({n / wall / FPS:.2f}x real time)")
 
 
 def main() -> None:
@@ -113,6 +135,8 @@ def main() -> None:
     ap.add_argument("--no-farneback", action="store_true")
     ap.add_argument("--episode", type=Path, help="also time `rig train`'s extraction of this "
                     "episode (e.g. one of `rig demo --full`) with 1 and 2 worker processes")
+    ap.add_argument("--dask", action="store_true", help="with --episode: also on a Dask "
+                    "LocalCluster of 1 and 2 worker processes")
     args = ap.parse_args()
     from estimators.features import FeatureParams
     from estimators.temporal import TemporalParams
@@ -126,6 +150,8 @@ def main() -> None:
             print(f"episode, {workers} process{'es' if workers > 1 else ''}: {n} frames in "
                   f"{wall:.1f} s = {n / wall:7.1f} frames/s ({n / wall / FPS:.2f}x real time)"
                   f"{extra}")
+        if args.dask:
+            time_dask(args.episode)
     w, h = (int(v) for v in args.size.split("x"))
     with tempfile.TemporaryDirectory() as td:
         path = args.video

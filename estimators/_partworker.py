@@ -1,4 +1,4 @@
-"""Worker process of the parallel feature extraction (``estimators.features``).
+"""Worker process of the parallel feature extraction (``estimators.parts``).
 
 Run as ``python -m estimators._partworker '<json arguments>'``: a fresh interpreter per
 worker (no fork of a threaded parent, no re-import of the caller's main script). Progress
@@ -19,11 +19,10 @@ class _Lines:
 
 
 def main() -> None:
-    from estimators.features import _extract_part
+    from estimators.parts import _extract_part, job_from_json
 
     a = json.loads(sys.argv[1])
-    _extract_part(a["episode"], a["params"], a["start"], a["stop"], a["colour_start"], a["out"],
-                  a["part"], _Lines(), a["warmup"], a.get("table"))
+    _extract_part(job_from_json(a["job"]), a["out"], _Lines())
 
 
 if __name__ == "__main__":

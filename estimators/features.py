@@ -12,12 +12,8 @@ whatever the video length (the frames are never held; only the fine rows, ~15 kB
 sit in the cache file until they are read back).
 
 ``extract_episode(..., workers=N)`` cuts a long video into N contiguous parts extracted by
-N processes (``python -m estimators._partworker``, fresh interpreters): every part after the
-first starts ``WARMUP_FRAMES`` (300) early and throws those rows away, so its adaptive state
-(the skin model's 60-frame memory, the marker track, the previous frame of the flow pair) is
-the sequential one (measured on a 100 s session: bit-identical rows), and the colour map gets
-the mm scale and the hand-tracking reference frame the video's first frames gave. The parts
-are then appended to the cache in order.
+N local processes, or by the tasks of a Dask cluster (``cluster=``); see ``estimators.parts``
+and ``estimators.cluster``.
 
 Cache: one HDF5 file *next to the episode*, ``<episode stem>.features-<key>.h5``, schema
 ``gripforce.features`` v1, where ``key`` is a hash of the feature parameters and the feature
@@ -34,7 +30,7 @@ import os
 import queue
 import threading
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -394,229 +390,6 @@ def _cache_ok(path: Path, params: FeatureParams, video_sha256: str, n_frames: in
         return False
 
 
-#: frames each worker after the first runs before its part starts (state warm-up: the skin
-#: model's 60-frame memory decays to < 1 %, the marker is tracked, the flow has its pair)
-WARMUP_FRAMES = 300
-#: a video is split only into parts of at least this many frames
-MIN_PART_FRAMES = 1200
-
-
-def default_workers() -> int:
-    """Worker processes for feature extraction: the usable cores, at most 4."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        n = os.cpu_count() or 1
-    return max(1, min(n, 4))
-
-
-def split_parts(n_frames: int, workers: int) -> list[tuple[int, int]]:
-    """Contiguous [start, stop) parts for ``workers`` processes (one part if too short)."""
-    k = max(1, min(int(workers), n_frames // MIN_PART_FRAMES))
-    cuts = np.linspace(0, n_frames, k + 1).round().astype(int)
-    return [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
-
-
-@dataclass(frozen=True)
-class ColourStart:
-    """What a colour map worker needs from the video's first frames: the mm scale and the
-    reference frame of the hand tracking (its index and marker 1)."""
-
-    px_per_mm: float
-    ref_index: int
-    ref_center: tuple[float, float]
-
-
-def _starts(
-    episode: Any, params: FeatureParams, stop: int
-) -> tuple[ColourStart | None, dict | None]:
-    """What a sequential pass fixes in the video's first frames, found in one pass over
-    frames ``[0, stop)``: the colour map's scale and reference (None: no marker seen in time,
-    or the colour map is off) and the skin model's veto table as first learned (None: not
-    learned in time, or the table is off)."""
-    p = params.preprocess
-    want_colour = params.colour.enabled
-    want_table = p.adaptive_skin and p.hand_check
-    colour: ColourStart | None = None
-    table: dict | None = None
-    if not (want_colour or want_table):
-        return None, None
-    pre = Preprocessor(p)
-    ex = ColourMapExtractor(params.colour)
-    for i, frame in episode.iter_frames(0, stop):
-        g = pre.process(frame)
-        if want_colour and colour is None and np.all(np.isfinite(g.m1_px)):
-            ex.scale_for(g.marker_radius_px)
-            if ex.px_per_mm is not None:
-                colour = ColourStart(ex.px_per_mm, int(i), (float(g.m1_px[0]), float(g.m1_px[1])))
-        if want_table and table is None:
-            table = pre.table_state()
-        if (colour is not None or not want_colour) and (table is not None or not want_table):
-            break
-    return colour, table
-
-
-def _extract_part(
-    episode_path: str,
-    params_json: str,
-    start: int,
-    stop: int,
-    colour_start: dict | None,
-    out_path: str,
-    part: int,
-    messages: Any,
-    warmup: int = WARMUP_FRAMES,
-    table_path: str | None = None,
-) -> None:
-    """Worker process: rows [start, stop) of an episode into ``out_path`` (HDF5)."""
-    try:
-        import cv2
-        import h5py
-
-        from dataset.episode import Episode
-
-        cv2.setNumThreads(1)  # one process per core; OpenCV's own threads only cost here
-        params = FeatureParams.from_dict(json.loads(params_json))
-        ep = Episode.open(episode_path)
-        fz = FrameFeaturizer(params)
-        if table_path is not None:
-            with np.load(table_path) as z:
-                fz.pre.set_table_state({k: z[k] for k in z.files})
-        if colour_start is not None and fz.cmap is not None:
-            cs = ColourStart(**colour_start)
-            fz.cmap.fix_scale(cs.px_per_mm)
-            if params.colour.stabilise:
-                for _, ref_frame in ep.iter_frames(cs.ref_index, cs.ref_index + 1):
-                    fz.cmap.set_reference(ref_frame, np.array(cs.ref_center))
-                if fz.cmap.reference_center is None:  # else its rows would not match
-                    raise FormatError(f"cannot decode the reference frame {cs.ref_index}")
-        first = max(0, start - warmup)
-        with h5py.File(out_path, "w-") as fh:
-            sink = _Sink(params.temporal.n_fine, fh, params.n_colour)
-            for i, frame in ep.iter_frames(first, stop):
-                row = fz.push(frame)
-                if i >= start:
-                    sink.add(row)
-                    if (i - start) % 32 == 31:
-                        messages.put(("progress", part, i - start + 1))
-            sink.flush()
-            fh.attrs["n_rows"] = sink.n
-        messages.put(("done", part, stop - start))
-    except BaseException as exc:  # reported by the parent, which removes the part files
-        messages.put(("error", part, f"{type(exc).__name__}: {exc}"))
-
-
-def _extract_parallel(
-    episode: Any,
-    params: FeatureParams,
-    parts: list[tuple[int, int]],
-    h5: Any,
-    progress: Callable[[int, int | None], None] | None,
-) -> RawFeatures | None:
-    """Extract ``parts`` in worker processes and append them, in order, to ``h5``.
-
-    Returns None (nothing written) when the colour map's scale and reference cannot be fixed
-    before the second part starts; the caller then extracts sequentially.
-    """
-    import subprocess
-    import sys
-
-    import h5py
-
-    from dataset.errors import GripforceError
-
-    n = len(episode)
-    start, table = _starts(episode, params, parts[1][0])
-    if params.colour.enabled and start is None:
-        return None
-    base = Path(h5.filename)
-    paths = [base.with_name(f"{base.name}.part{k}") for k in range(len(parts))]
-    table_path = base.with_name(f"{base.name}.table.npz")
-    for q in (*paths, table_path):
-        if q.exists():
-            q.unlink()
-    if table is not None:
-        np.savez(table_path, **table)
-    pj = json.dumps(params.to_dict(), sort_keys=True)
-    messages: queue.Queue = queue.Queue()
-    procs: list[subprocess.Popen] = []
-
-    def pump(k: int, proc: subprocess.Popen) -> None:
-        assert proc.stdout is not None
-        try:
-            with proc.stdout:
-                for line in proc.stdout:
-                    try:
-                        messages.put(tuple(json.loads(line)))
-                    except ValueError:  # not one of our lines (a library printed something)
-                        continue
-        finally:  # the parent always hears of the worker's end, whatever happened here
-            messages.put(("exit", k, proc.wait()))
-
-    done = [0] * len(parts)
-    finished: set[int] = set()
-    try:
-        for k, (a, b) in enumerate(parts):
-            arg = {"episode": str(episode.path), "params": pj, "start": a, "stop": b,
-                   "colour_start": asdict(start) if (k > 0 and start) else None,
-                   "out": str(paths[k]), "part": k,
-                   "warmup": WARMUP_FRAMES,
-                   "table": str(table_path) if (k > 0 and table is not None) else None}
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "estimators._partworker", json.dumps(arg)],
-                stdout=subprocess.PIPE, text=True,
-            )
-            procs.append(proc)
-            threading.Thread(target=pump, args=(k, proc), daemon=True).start()
-        while len(finished) < len(parts):
-            kind, k, value = messages.get()
-            if kind == "error":
-                raise GripforceError(f"feature extraction failed in frames {parts[k]}: {value}")
-            if kind == "exit":
-                if k not in finished:
-                    raise GripforceError(
-                        f"feature worker for frames {parts[k]} stopped (exit code {value})"
-                    )
-                continue
-            done[k] = int(value)
-            if kind == "done":
-                finished.add(k)
-            if progress is not None:
-                progress(sum(done), n)
-        for proc in procs:
-            proc.wait()
-        sink = _Sink(params.temporal.n_fine, h5, params.n_colour)
-        for (a, b), q in zip(parts, paths, strict=True):
-            with h5py.File(q, "r") as ph:
-                if int(ph.attrs.get("n_rows", -1)) != b - a:
-                    raise GripforceError(f"feature part {a}-{b} is incomplete")
-                _append(h5, ph, sink)
-        return _read(h5)
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-        for q in (*paths, table_path):
-            if q.exists():
-                q.unlink()
-
-
-def _append(h5: Any, part: Any, sink: _Sink, block: int = 4096) -> None:
-    """Append every dataset of a part file to ``h5`` (created by ``sink``), in blocks."""
-    m = int(part["reason"].shape[0])
-    for name in list(part.keys()):
-        src, dst = part[name], h5[name]
-        n0 = dst.shape[0]
-        dst.resize(n0 + m, axis=0)
-        for i in range(0, m, block):
-            dst[n0 + i : n0 + min(m, i + block)] = src[i : i + block]
-    sink.n += m
-
-
 def extract_episode(
     episode: Any,
     params: FeatureParams,
@@ -624,56 +397,117 @@ def extract_episode(
     cache: bool = True,
     progress: Callable[[int, int | None], None] | None = None,
     workers: int | None = None,
+    cluster: Any | None = None,
 ) -> RawFeatures:
     """Fine statistics of every frame of a ``dataset.episode.Episode``, cached next to it.
 
-    ``workers`` (default: ``default_workers()``) > 1 splits a long video into contiguous
-    parts extracted by that many processes (with the cache only); every part after the first
-    starts ``WARMUP_FRAMES`` early so its state (skin model, marker track, flow pair) is the
-    sequential one up to the skin model's decayed memory, and the colour map gets the scale
-    of the video's first frames.
+    ``workers`` (default: ``estimators.parts.default_workers()``, or the cluster's threads)
+    > 1 splits a long video into contiguous parts (with the cache only), extracted by that
+    many local processes or, with ``cluster`` (an ``estimators.cluster.Cluster``), as tasks
+    of a Dask cluster; see ``estimators.parts``.
     """
+    return extract_episodes([episode], params, cache=cache,
+                            progress=(lambda _name, _n: progress) if progress else None,
+                            workers=workers, cluster=cluster)[0]
+
+
+def extract_episodes(
+    episodes: list[Any],
+    params: FeatureParams,
+    *,
+    cache: bool = True,
+    progress: Callable[[str, int], Callable[[int, int | None], None] | None] | None = None,
+    workers: int | None = None,
+    cluster: Any | None = None,
+) -> list[RawFeatures]:
+    """``extract_episode`` for several episodes; ``progress(name, n_frames)`` gives each its
+    progress callback. On a cluster every episode's parts are submitted at once."""
     import h5py
 
-    n = len(episode)
-    path = cache_path(episode.path, params)
-    if cache and _cache_ok(path, params, episode.video_sha256, n):
-        with h5py.File(path, "r") as fh:
-            res = _read(fh)
-        if progress is not None:
-            progress(n, n)
-        return res
-    frames = (f for _, f in episode.iter_frames())
-    if not cache:
-        res = extract_frames(frames, params, n_frames=n, progress=progress)
+    from estimators import parts as P
+
+    out: list[RawFeatures | None] = [None] * len(episodes)
+    todo: list[int] = []
+    cbs = [progress(Path(ep.path).name, len(ep)) if progress else None for ep in episodes]
+    for k, ep in enumerate(episodes):
+        path = cache_path(ep.path, params)
+        if cache and _cache_ok(path, params, ep.video_sha256, len(ep)):
+            with h5py.File(path, "r") as fh:
+                out[k] = _read(fh)
+            if cbs[k] is not None:
+                cbs[k](len(ep), len(ep))
+        elif not cache:
+            frames = (f for _, f in ep.iter_frames())
+            out[k] = extract_frames(frames, params, n_frames=len(ep), progress=cbs[k])
+        else:
+            todo.append(k)
+    if cluster is not None and todo:
+        n_parts = workers if workers is not None else cluster.n_threads()
+        results = cluster.extract([episodes[k] for k in todo], params, n_parts,
+                                  [cbs[k] for k in todo])
+        for k, rows_of in zip(todo, results, strict=True):
+            out[k] = _write_cache(episodes[k], params, lambda fh, rows=rows_of:
+                                  _append_parts(fh, params, rows))
     else:
-        tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+        for k in todo:
+            ep, cb = episodes[k], cbs[k]
+            n_parts = P.default_workers() if workers is None else workers
+
+            def fill(fh: Any, ep: Any = ep, cb: Any = cb, n_parts: int = n_parts) -> RawFeatures:
+                jobs = P.plan_parts(ep, params, n_parts) if n_parts > 1 else None
+                if jobs is not None and len(jobs) > 1:
+                    fh.attrs["workers"] = len(jobs)
+                    return P.run_local(jobs, fh, cb, len(ep))
+                fh.attrs["workers"] = 1
+                frames = (f for _, f in ep.iter_frames())
+                return extract_frames(frames, params, n_frames=len(ep), progress=cb, h5=fh)
+
+            out[k] = _write_cache(ep, params, fill)
+    for ep, res in zip(episodes, out, strict=True):
+        if res is None or len(res) != len(ep):
+            got = "no" if res is None else len(res)
+            raise FormatError(f"{ep.path}: video gave {got} frames, episode has {len(ep)}")
+    return out  # type: ignore[return-value]
+
+
+def _append_parts(fh: Any, params: FeatureParams, rows: list[RawFeatures]) -> RawFeatures:
+    """A cluster's part results, in order, into the cache file being written."""
+    from estimators.parts import append_rows
+
+    fh.attrs["workers"] = len(rows)
+    sink = _Sink(params.temporal.n_fine, fh, params.n_colour)
+    for part in rows:
+        append_rows(fh, part, sink)
+    return _read(fh)
+
+
+def _write_cache(episode: Any, params: FeatureParams,
+                 fill: Callable[[Any], RawFeatures]) -> RawFeatures:
+    """Write an episode's cache: ``fill(fh)`` writes the rows; the file is written under a
+    temporary name, marked complete last and renamed, so a crash never leaves a half cache
+    that looks complete."""
+    import h5py
+
+    path = cache_path(episode.path, params)
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    if tmp.exists():
+        tmp.unlink()
+    try:
+        with h5py.File(tmp, "w-") as fh:
+            fh.attrs["schema"] = CACHE_SCHEMA
+            fh.attrs["schema_version"] = CACHE_SCHEMA_VERSION
+            fh.attrs["key"] = params.key()
+            fh.attrs["params_json"] = json.dumps(params.to_dict(), sort_keys=True)
+            fh.attrs["video_sha256"] = episode.video_sha256
+            fh.attrs["episode_content_sha256"] = episode.content_sha256
+            fh.attrs["complete"] = False
+            res = fill(fh)
+            fh.attrs["n_frames"] = len(res)
+            fh.attrs["complete"] = True
+        os.replace(tmp, path)
+    finally:
         if tmp.exists():
             tmp.unlink()
-        try:
-            with h5py.File(tmp, "w-") as fh:
-                fh.attrs["schema"] = CACHE_SCHEMA
-                fh.attrs["schema_version"] = CACHE_SCHEMA_VERSION
-                fh.attrs["key"] = params.key()
-                fh.attrs["params_json"] = json.dumps(params.to_dict(), sort_keys=True)
-                fh.attrs["video_sha256"] = episode.video_sha256
-                fh.attrs["episode_content_sha256"] = episode.content_sha256
-                fh.attrs["complete"] = False
-                parts = split_parts(n, default_workers() if workers is None else workers)
-                res = None
-                if len(parts) > 1:
-                    res = _extract_parallel(episode, params, parts, fh, progress)
-                    fh.attrs["workers"] = len(parts) if res is not None else 1
-                if res is None:
-                    res = extract_frames(frames, params, n_frames=n, progress=progress, h5=fh)
-                fh.attrs["n_frames"] = len(res)
-                fh.attrs["complete"] = True
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-    if len(res) != n:
-        raise FormatError(f"{episode.path}: video gave {len(res)} frames, episode has {n}")
     return res
 
 

@@ -1066,23 +1066,26 @@ def load_split_episodes(
     progress: ProgressFactory | None = None,
     cache: bool = True,
     workers: int | None = None,
+    cluster: Any | None = None,
 ) -> list[EpisodeData]:
     """Open every episode of a split (verified), extract or load cached features
-    (``workers`` processes per video; default: the usable cores, at most 4)."""
+    (``workers`` processes per video, default: the usable cores, at most 4; or the tasks of
+    ``cluster``, an ``estimators.cluster.Cluster``)."""
     from dataset.episode import Episode
     from dataset.split import Split
-    from estimators.features import extract_episode
+    from estimators.features import extract_episodes
 
     split = Split.load(split_path, verify=True)
-    out = []
+    eps = []
     for es in split.episodes:
         ep = Episode.open(es.path)
         if len(ep) != es.n_frames:
             raise FormatError(f"{es.path}: {len(ep)} frames, the split says {es.n_frames}")
-        cb = progress(Path(es.path).name, len(ep)) if progress else None
-        raw = extract_episode(ep, params, cache=cache, progress=cb, workers=workers)
-        out.append(episode_data(ep, raw, es.train, es.test))
-    return out
+        eps.append(ep)
+    raws = extract_episodes(eps, params, cache=cache, progress=progress, workers=workers,
+                            cluster=cluster)
+    return [episode_data(ep, raw, es.train, es.test)
+            for ep, raw, es in zip(eps, raws, split.episodes, strict=True)]
 
 
 def train_from_split(
@@ -1094,6 +1097,7 @@ def train_from_split(
     on_message: Callable[[str], None] | None = None,
     cache: bool = True,
     workers: int | None = None,
+    cluster: Any | None = None,
 ) -> tuple[ForceModel, Path]:
     """``rig train``: features for every episode of the split, fit, save the model dir."""
     cfg = cfg or TrainConfig()
@@ -1103,7 +1107,8 @@ def train_from_split(
             f"model directory {str(out)!r} exists and is not empty; choose another -o or remove it"
         )
     eps = load_split_episodes(
-        split_path, cfg.features, progress=progress, cache=cache, workers=workers
+        split_path, cfg.features, progress=progress, cache=cache, workers=workers,
+        cluster=cluster,
     )
     model = fit_force_model(eps, cfg, on_progress=on_message)
     model.info["split"] = str(Path(split_path).resolve())

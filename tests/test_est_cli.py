@@ -5,20 +5,18 @@ from __future__ import annotations
 import csv
 import json
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.benchmarks import load_benchmark
 
 from rig.cli import run
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
 @pytest.fixture(scope="module")
 def split_file(tmp_path_factory) -> Path:
-    from bench_estimators import calibrate_memory
+    calibrate_memory = load_benchmark("bench_estimators").calibrate_memory
 
     from dataset.build import build_episode
     from dataset.split import SplitConfig, make_split
@@ -162,6 +160,7 @@ def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Pat
 
     from dataset.episode import Episode
     from estimators import features as F
+    from estimators import parts as P
 
     src = split_file.parent
     dirs = []
@@ -171,15 +170,15 @@ def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Pat
         (d / "ep1.h5").write_bytes((src / "ep1.h5").read_bytes())
         (d / "s1").symlink_to(src / "s1")
         dirs.append(d)
-    monkeypatch.setattr(F, "MIN_PART_FRAMES", 200)
-    monkeypatch.setattr(F, "WARMUP_FRAMES", 150)
+    monkeypatch.setattr(P, "MIN_PART_FRAMES", 200)
+    monkeypatch.setattr(P, "WARMUP_FRAMES", 150)
     params = F.FeatureParams()
     one = F.extract_episode(Episode.open(dirs[0] / "ep1.h5"), params, workers=1)
     seen: list[int] = []
     two = F.extract_episode(Episode.open(dirs[1] / "ep1.h5"), params, workers=2,
                             progress=lambda done, n: seen.append(done))
     n = len(one)
-    (_, cut), _ = F.split_parts(n, 2)
+    (_, cut), _ = P.split_parts(n, 2)
     with h5py.File(F.cache_path(dirs[1] / "ep1.h5", params)) as fh:
         assert fh.attrs["workers"] == 2 and fh.attrs["complete"]
     assert not list(dirs[1].glob("*.part*")) and not list(dirs[1].glob("*.tmp-*"))
@@ -205,14 +204,15 @@ def test_a_failing_worker_is_reported_and_leaves_no_files(split_file: Path, tmp_
     from dataset.episode import Episode
     from dataset.errors import GripforceError
     from estimators import features as F
+    from estimators import parts as P
 
     src = split_file.parent
     (tmp_path / "ep1.h5").write_bytes((src / "ep1.h5").read_bytes())
     (tmp_path / "s1").mkdir()
     # the other session's video: the first frames decode, the second part cannot match
     (tmp_path / "s1" / "video.mov").symlink_to(src / "s2" / "video.mov")
-    monkeypatch.setattr(F, "MIN_PART_FRAMES", 200)
-    monkeypatch.setattr(F, "WARMUP_FRAMES", 50)
+    monkeypatch.setattr(P, "MIN_PART_FRAMES", 200)
+    monkeypatch.setattr(P, "WARMUP_FRAMES", 50)
     with pytest.raises(GripforceError, match="feature extraction failed in frames"):
         F.extract_episode(Episode.open(tmp_path / "ep1.h5"), F.FeatureParams(), workers=2)
     left = sorted(p.name for p in tmp_path.iterdir())
@@ -221,7 +221,7 @@ def test_a_failing_worker_is_reported_and_leaves_no_files(split_file: Path, tmp_
 
 def test_ceiling_physics_inverse_recovers_the_force() -> None:
     """benchmarks/bench_ceiling.py: the scene's lag and saturation, undone, give the force."""
-    from bench_ceiling import physics_inverse
+    physics_inverse = load_benchmark("bench_ceiling").physics_inverse
     from scipy.signal import lfilter
 
     from rig.sim.scene import blanch_response
@@ -241,7 +241,7 @@ def test_ceiling_physics_inverse_recovers_the_force() -> None:
 
 
 def test_ceiling_benchmark_runs_on_a_split(split_file: Path, capsys) -> None:
-    from bench_ceiling import main
+    main = load_benchmark("bench_ceiling").main
 
     assert main([str(split_file.parent)]) == 0
     out = capsys.readouterr().out
@@ -257,7 +257,7 @@ def test_ceiling_benchmark_runs_on_a_split(split_file: Path, capsys) -> None:
 
 
 def test_ceiling_benchmark_refuses_a_folder_without_a_split(tmp_path: Path, capsys) -> None:
-    from bench_ceiling import main
+    main = load_benchmark("bench_ceiling").main
 
     with pytest.raises(SystemExit) as e:
         main([str(tmp_path)])
@@ -266,7 +266,7 @@ def test_ceiling_benchmark_refuses_a_folder_without_a_split(tmp_path: Path, caps
 
 
 def test_ceiling_benchmark_refuses_a_broken_split_in_one_line(tmp_path: Path, capsys) -> None:
-    from bench_ceiling import main
+    main = load_benchmark("bench_ceiling").main
 
     (tmp_path / "split.json").write_text("{}")
     with pytest.raises(SystemExit) as e:

@@ -7,6 +7,7 @@ import sys
 from dataclasses import dataclass
 from typing import Any
 
+import typer
 from rich.console import Console
 
 from dataset.jsonutil import json_default
@@ -37,3 +38,30 @@ def print_json(obj: Any) -> None:
     """Write a JSON document to stdout (data, for scripts)."""
     sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
     sys.stdout.flush()
+
+
+# Options shared by the commands that extract features (train, evaluate, predict): declared
+# once, so their flags and help read the same everywhere.
+NO_CACHE_OPTION = typer.Option(False, "--no-cache", help="Do not read/write feature caches.")
+WORKERS_OPTION = typer.Option(
+    0, "--workers", help="Feature extraction processes per video (0: the usable cores, at "
+    "most 4; 1: one process); with --cluster, parts per video (0: the cluster's threads).",
+    min=0,
+)
+CLUSTER_OPTION = typer.Option(
+    None, "--cluster", metavar="ADDRESS",
+    help="Extract features on a Dask cluster: the scheduler's address (tcp://host:8786; "
+    "default: $GRIPFORCE_CLUSTER; none: local processes). See docs/cluster.md.",
+)
+SHIP_VIDEOS_OPTION = typer.Option(
+    False, "--ship-videos",
+    help="With --cluster: send each episode and its video to the workers (default: the "
+    "workers open them at the same path, on storage they all see).",
+)
+
+
+def connect_cluster(address: str | None, ship_videos: bool) -> Any:
+    """The Dask cluster named by --cluster / $GRIPFORCE_CLUSTER (None: extract locally)."""
+    from estimators.cluster import connect
+
+    return connect(address, ship_videos=ship_videos)

@@ -94,11 +94,10 @@ def register(app: typer.Typer) -> None:
             "(frame k uses the flow of k + lead; the CV picks one; 0,1,2,3 searches; forced "
             "to 0 with --filter causal).",
         ),
-        no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
-        workers: int = typer.Option(
-            0, "--workers", help="Feature extraction processes per video (0: the usable "
-            "cores, at most 4; 1: one process).", min=0,
-        ),
+        no_cache: bool = _common.NO_CACHE_OPTION,
+        workers: int = _common.WORKERS_OPTION,
+        cluster: str | None = _common.CLUSTER_OPTION,
+        ship_videos: bool = _common.SHIP_VIDEOS_OPTION,
         json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
     ) -> None:
         """Train the spatial and temporal models and the Kalman fusion on a split's train ranges.
@@ -154,16 +153,22 @@ def register(app: typer.Typer) -> None:
             )
         except UsageError as exc:
             raise UsageError(f"bad option: {exc}") from exc
-        with _progress() as factory:
-            model, path = train_from_split(
-                split,
-                output,
-                cfg,
-                progress=factory,
-                on_message=_common.err,
-                cache=not no_cache,
-                workers=workers or None,
-            )
+        grid = _common.connect_cluster(cluster, ship_videos)
+        try:
+            with _progress() as factory:
+                model, path = train_from_split(
+                    split,
+                    output,
+                    cfg,
+                    progress=factory,
+                    on_message=_common.err,
+                    cache=not no_cache,
+                    workers=workers or None,
+                    cluster=grid,
+                )
+        finally:
+            if grid is not None:
+                grid.close()
         man = model.manifest()
         titles = {"spatial_alone": "spatial alone"}
         if "spatial_alone" in man["models"]:
@@ -186,11 +191,10 @@ def register(app: typer.Typer) -> None:
         split: Path = typer.Argument(..., help="Split JSON whose test ranges are scored."),
         output: Path = typer.Option(..., "-o", "--output", help="Report directory."),
         no_plots: bool = typer.Option(False, "--no-plots", help="Skip the PNG plots."),
-        no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
-        workers: int = typer.Option(
-            0, "--workers", help="Feature extraction processes per video (0: the usable "
-            "cores, at most 4; 1: one process).", min=0,
-        ),
+        no_cache: bool = _common.NO_CACHE_OPTION,
+        workers: int = _common.WORKERS_OPTION,
+        cluster: str | None = _common.CLUSTER_OPTION,
+        ship_videos: bool = _common.SHIP_VIDEOS_OPTION,
         json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
     ) -> None:
         """Score a model on the test ranges: report.md, metrics.csv, metrics.json, plots.
@@ -201,11 +205,16 @@ def register(app: typer.Typer) -> None:
         from estimators.train import ForceModel, load_split_episodes
 
         model = ForceModel.load(model_dir)
-        with _progress() as factory:
-            eps = load_split_episodes(
-                split, model.config.features, progress=factory, cache=not no_cache,
-                workers=workers or None,
-            )
+        grid = _common.connect_cluster(cluster, ship_videos)
+        try:
+            with _progress() as factory:
+                eps = load_split_episodes(
+                    split, model.config.features, progress=factory, cache=not no_cache,
+                    workers=workers or None, cluster=grid,
+                )
+        finally:
+            if grid is not None:
+                grid.close()
         results = [evaluate_episode(model, ep) for ep in eps]
         summary = write_report(results, model, output, plots=not no_plots)
         for r in results:
