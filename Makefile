@@ -6,9 +6,9 @@ PYTHON    ?= python3
 PY        := $(VENV)/bin/python
 PIP       := $(VENV)/bin/pip
 # Debian packages: the AVR toolchain + Arduino core and simavr (firmware-in-the-loop),
-# OpenSCAD + Xvfb (CAD), ffmpeg (H.264 encoding of synthetic videos).
+# avrdude (offline `rig flash`), OpenSCAD + Xvfb (CAD), ffmpeg (H.264 of synthetic videos).
 APT_PKGS  := gcc-avr avr-libc binutils-avr arduino-core-avr simavr libsimavr-dev libelf-dev \
-             pkgconf openscad xvfb xauth ffmpeg
+             pkgconf avrdude openscad xvfb xauth ffmpeg
 
 .PHONY: install system-deps firmware cad test lint demo clean
 
