@@ -1,10 +1,12 @@
-"""`rig flash`: build and upload the UNO firmware with PlatformIO."""
+"""`rig flash`: build and upload the UNO firmware with PlatformIO or, offline, with avrdude."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
-from rig.cli._common import say
+from rig.cli._common import err, say
 
 
 def register(app: typer.Typer) -> None:
@@ -14,16 +16,49 @@ def register(app: typer.Typer) -> None:
 
 def flash_command(
     port: str | None = typer.Option(
-        None, "--port", "-p", help="Serial port of the UNO (default: PlatformIO auto-detects)."),
+        None, "--port", "-p",
+        help="Serial port of the UNO (default: PlatformIO auto-detects; avrdude takes the one "
+        "port that looks like an UNO)."),
+    tool: str = typer.Option(
+        "auto", "--tool",
+        help="auto (PlatformIO if its AVR platform is installed, else avrdude), pio or avrdude."),
+    hex_file: Path | None = typer.Option(
+        None, "--hex", help="Flash this Intel HEX image with avrdude instead of building one."),
+    verify: bool = typer.Option(
+        True, "--verify/--no-verify",
+        help="Read the flash back and compare it with the image (avrdude; PlatformIO always "
+        "does)."),
+    baud: int = typer.Option(115200, "--baud", help="Bootloader baud rate (UNO: 115200)."),
     env: str = typer.Option("uno", "--env", help="PlatformIO environment from platformio.ini."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Show avrdude's output."),
 ) -> None:
-    """Build the firmware and upload it to the UNO with PlatformIO (`pio run -t upload`).
+    """Build the firmware and upload it to the UNO.
 
-    Needs PlatformIO (`pip install platformio`); its first run downloads the AVR toolchain.
+    With PlatformIO (`pio run -t upload`; its first run downloads the AVR toolchain), or offline
+    with avrdude: the hex is built by firmware/Makefile with Debian's gcc-avr, avr-libc and
+    arduino-core-avr (`sudo apt-get install avrdude gcc-avr avr-libc arduino-core-avr`) and
+    written through the UNO's bootloader, which avrdude enters by pulsing DTR, as the Arduino
+    IDE does.
 
-    Example: rig flash --port /dev/ttyACM0
+    Examples:
+
+      rig flash --port /dev/ttyACM0
+
+      rig flash --tool avrdude --port /dev/ttyACM0 --verbose
+
+      rig flash --hex firmware/build/gripforce.hex --port /dev/ttyACM0
+
+    To try it without a board: `rig simulate --board uno-bootloader` prints the port of a
+    blank simulated UNO; flash that, then `rig info --port` it.
     """
     from rig.flash import flash
 
-    result = flash(port=port, env=env)
-    say(f"[green]flashed[/green] ({' '.join(result.command)})")
+    result = flash(port=port, env=env, tool=tool, hex_path=hex_file, verify=verify, baud=baud,
+                   on_step=lambda msg: say(f"[dim]{msg}[/dim]"),
+                   on_output=(lambda text: err(text.rstrip())) if verbose else None)
+    if result.tool == "pio":
+        say(f"[green]flashed[/green] ({' '.join(result.command)})")
+        return
+    checked = "verified" if result.verified else "not verified"
+    say(f"[green]flashed[/green] {result.bytes_written} bytes to {result.port} with avrdude in "
+        f"{result.upload_s:.1f} s ({checked})")

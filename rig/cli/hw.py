@@ -115,13 +115,36 @@ def simulate(
     rate_hz: int = typer.Option(100, "--rate", help="Initial sample rate, 10..1000 Hz."),
     duration_s: float | None = typer.Option(
         None, "--duration", help="Serve this many wall seconds, then exit (default: Ctrl-C)."),
+    board: str = typer.Option(
+        "virtual", "--board",
+        help="virtual: the Python virtual firmware; uno-bootloader: a blank UNO with its "
+        "bootloader in simavr, to flash with `rig flash --tool avrdude --port <path>`."),
 ) -> None:
     """Serve the virtual firmware on a pseudo-terminal: prints the port path on stdout, then
     runs until Ctrl-C. Open it like a real port (rig info --port <path>, rig record ...).
 
     Example: rig simulate --seed 3 --ppm 300
+
+    With --board uno-bootloader it serves a simulated UNO instead: an ATmega328P in simavr
+    whose flash holds only Optiboot, reset each time a host opens the port (as DTR does).
+    Flash it, then talk to the firmware:
+
+      rig simulate --board uno-bootloader   (prints e.g. /dev/pts/4)
+
+      rig flash --tool avrdude --port /dev/pts/4 && rig info --port /dev/pts/4
     """
     if ctx.invoked_subcommand is not None:
+        return
+    if board not in ("virtual", "uno-bootloader"):
+        raise UsageError(f"unknown --board {board!r}: use virtual or uno-bootloader")
+    if board == "uno-bootloader":
+        given = [name for name, value, default in (
+            ("--profile", profile, None), ("--seed", seed, 0), ("--ppm", ppm, 250.0),
+            ("--corrupt-rate", corrupt_rate, 0.0), ("--rate", rate_hz, 100)) if value != default]
+        if given:
+            raise UsageError(f"{', '.join(given)} apply to the virtual rig, not to --board "
+                             "uno-bootloader (its firmware is whatever you flash)")
+        _serve_uno(speed, duration_s)
         return
     from rig.sim.firmware import FaultConfig, VirtualFirmware
     from rig.sim.profiles import CsvProfile, builtin_profile
@@ -161,6 +184,40 @@ def simulate(
     st = fw.stats
     err(f"served {st.commands} commands, {st.samples_sent} samples"
         + (f", {st.samples_dropped} dropped (host too slow)" if st.samples_dropped else ""))
+
+
+def _serve_uno(speed: float, duration_s: float | None) -> None:
+    """`rig simulate --board uno-bootloader`: run gf_uno, print its port, relay its events."""
+    from rig.errors import RigError
+    from rig.sim.uno import SimulatedUno
+
+    if not (speed >= 0 and math.isfinite(speed)):
+        raise UsageError(f"--speed must be >= 0, got {speed}")
+    if duration_s is not None and not duration_s > 0:
+        raise UsageError(f"--duration must be > 0 s, got {duration_s}")
+    uno = SimulatedUno(speed=speed)
+    port = uno.start()
+    try:
+        try:
+            typer.echo(port)
+            say(f"simulated UNO with its bootloader on [bold]{port}[/] (speed {speed:g}); flash "
+                f"it with: rig flash --tool avrdude --port {port}; "
+                + ("Ctrl-C to stop" if duration_s is None else f"for {duration_s:g} s"))
+            shown = 0
+            end = None if duration_s is None else time.monotonic() + duration_s
+            while end is None or time.monotonic() < end:
+                time.sleep(0.05)
+                events = uno.events()
+                for ev in events[shown:]:
+                    if not ev.startswith("stopped"):
+                        err(f"board: {ev}")
+                shown = len(events)
+                if not uno.running:
+                    raise RigError(f"the simulated UNO stopped: {uno.log_tail()}")
+        except KeyboardInterrupt:
+            pass
+    finally:
+        uno.__exit__()
 
 
 def register(app: typer.Typer) -> None:
