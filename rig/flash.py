@@ -268,13 +268,17 @@ def upload_command(pio: str, *, port: str | None = None, env: str = "uno",
 
 
 def avrdude_command(avrdude: str, *, port: str, hex_path: Path, baud: int = UNO_BAUD,
-                    verify: bool = True) -> list[str]:
+                    verify: bool = True, attempts: int | None = None) -> list[str]:
     """The avrdude command line the Arduino IDE runs for an UNO (platform.txt): the
     ``arduino`` (STK500v1/Optiboot) programmer, no chip erase (``-D``: the bootloader erases
-    each page it writes) and, without ``verify``, ``-V``."""
+    each page it writes) and, without ``verify``, ``-V``. ``attempts`` sets how often avrdude
+    tries to reach the bootloader (``-x attempts=N``, avrdude 7; its default is 10, about 6 s
+    each when nothing answers)."""
     cmd = [avrdude, "-p", MCU, "-c", "arduino", "-P", port, "-b", str(baud), "-D"]
     if not verify:
         cmd.append("-V")
+    if attempts is not None:
+        cmd += ["-x", f"attempts={attempts}"]
     return cmd + ["-U", f"flash:w:{hex_path}:i"]
 
 
@@ -323,6 +327,7 @@ def _avrdude_failure(output: str, port: str, baud: int) -> RigError:
 
 
 def _flash_avrdude(*, port: str | None, hex_path: Path | None, verify: bool, baud: int,
+                   attempts: int | None,
                    firmware_dir: Path, avrdude: str | None, on_step: Callable[[str], None],
                    on_output: Callable[[str], None]) -> FlashResult:
     exe = avrdude or find_avrdude()
@@ -337,7 +342,8 @@ def _flash_avrdude(*, port: str | None, hex_path: Path | None, verify: bool, bau
         on_step(f"building the firmware (make -C {firmware_dir})")
         hex_path = build_hex(firmware_dir)
     image = read_hex(Path(hex_path))
-    cmd = avrdude_command(exe, port=port, hex_path=image.path, baud=baud, verify=verify)
+    cmd = avrdude_command(exe, port=port, hex_path=image.path, baud=baud, verify=verify,
+                          attempts=attempts)
     on_step(f"uploading {image.path} ({image.size} bytes) to {port} with avrdude")
     t0 = time.monotonic()
     try:
@@ -390,8 +396,8 @@ def _flash_pio(*, port: str | None, env: str, firmware_dir: Path, pio: str | Non
 
 def flash(*, port: str | None = None, env: str = "uno", firmware_dir: Path = FIRMWARE_DIR,
           pio: str | None = None, tool: str = "auto", hex_path: Path | None = None,
-          verify: bool = True, baud: int = UNO_BAUD, avrdude: str | None = None,
-          on_step: Callable[[str], None] | None = None,
+          verify: bool = True, baud: int = UNO_BAUD, attempts: int | None = None,
+          avrdude: str | None = None, on_step: Callable[[str], None] | None = None,
           on_output: Callable[[str], None] | None = None) -> FlashResult:
     """Build and upload the firmware with ``tool`` (see the module docstring).
 
@@ -409,6 +415,8 @@ def flash(*, port: str | None = None, env: str = "uno", firmware_dir: Path = FIR
     if not 300 <= baud <= 2_000_000:
         problems.append(f"--baud must be 300..2000000, got {baud} (the UNO's bootloader "
                         f"talks at {UNO_BAUD})")
+    if attempts is not None and not 1 <= attempts <= 100:
+        problems.append(f"--attempts must be 1..100, got {attempts}")
     if port is not None and (not port.strip() or port.startswith("-")):
         problems.append(f"bad --port {port!r}: give the board's serial port, e.g. /dev/ttyACM0")
     if problems:
@@ -417,9 +425,11 @@ def flash(*, port: str | None = None, env: str = "uno", firmware_dir: Path = FIR
     step = on_step or (lambda _msg: None)
     out = on_output or (lambda _text: None)
     if chosen == "pio":
-        if not verify:
-            raise UsageError("--no-verify applies to --tool avrdude (PlatformIO always verifies)")
+        if not verify or attempts is not None:
+            raise UsageError(f"{'--no-verify' if not verify else '--attempts'} applies to "
+                             "--tool avrdude, not to PlatformIO")
         return _flash_pio(port=port, env=env, firmware_dir=Path(firmware_dir), pio=pio)
     return _flash_avrdude(port=port, hex_path=hex_path, verify=verify, baud=baud,
+                          attempts=attempts,
                           firmware_dir=Path(firmware_dir), avrdude=avrdude, on_step=step,
                           on_output=out)

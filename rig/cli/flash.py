@@ -29,6 +29,10 @@ def flash_command(
         help="Read the flash back and compare it with the image (avrdude; PlatformIO always "
         "does)."),
     baud: int = typer.Option(115200, "--baud", help="Bootloader baud rate (UNO: 115200)."),
+    attempts: int | None = typer.Option(
+        None, "--attempts",
+        help="How often avrdude tries to reach the bootloader (default: avrdude's 10, ~6 s "
+        "each without an answer; needs avrdude 7)."),
     env: str = typer.Option("uno", "--env", help="PlatformIO environment from platformio.ini."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Show avrdude's output."),
 ) -> None:
@@ -54,6 +58,7 @@ def flash_command(
     from rig.flash import flash
 
     result = flash(port=port, env=env, tool=tool, hex_path=hex_file, verify=verify, baud=baud,
+                   attempts=attempts,
                    on_step=lambda msg: say(f"[dim]{msg}[/dim]"),
                    on_output=(lambda text: err(text.rstrip())) if verbose else None)
     if result.tool == "pio":
