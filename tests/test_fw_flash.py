@@ -17,13 +17,16 @@ from pathlib import Path
 import pytest
 
 import rig.cli
+from dataset.errors import UsageError
 from rig.cli import flash as flash_cli
 from rig.flash import (
     APP_FLASH_BYTES,
     FIRMWARE_DIR,
+    BuildToolsNotFoundError,
     FlashToolNotFoundError,
     HexFileError,
     avrdude_command,
+    build_hex,
     choose_tool,
     flash,
     read_hex,
@@ -185,6 +188,33 @@ def test_flash_bad_arguments_are_one_line_exit_2(argv, capsys):
     assert _run(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1, err
+
+
+def test_avrdude_without_port_takes_the_one_uno(tmp_path, monkeypatch):
+    from serial.tools import list_ports
+    from serial.tools.list_ports_common import ListPortInfo
+
+    hex_path = _make_hex(tmp_path / "fw.hex", [(0, 0, bytes(16))])
+    ports: list[ListPortInfo] = []
+    monkeypatch.setattr(list_ports, "comports", lambda: ports)
+    with pytest.raises(UsageError, match="no serial port looks like an UNO: pass --port"):
+        flash(tool="avrdude", hex_path=hex_path, avrdude="/bin/false")
+    for dev in ("/dev/ttyACM7", "/dev/ttyUSB9"):
+        info = ListPortInfo(dev)
+        info.vid = 0x2341
+        ports.append(info)
+    with pytest.raises(UsageError, match="several ports look like an UNO"):
+        flash(tool="avrdude", hex_path=hex_path, avrdude="/bin/false")
+    ports.pop()
+    # the one UNO-like port is used: it does not exist here, which is said as such
+    with pytest.raises(UsageError, match="no such port '/dev/ttyACM7'"):
+        flash(tool="avrdude", hex_path=hex_path, avrdude="/bin/false")
+
+
+def test_build_without_the_toolchain_says_what_to_install(tmp_path):
+    with pytest.raises(BuildToolsNotFoundError, match="apt-get install gcc-avr") as exc:
+        build_hex(FIRMWARE_DIR, arduino_avr=tmp_path / "no-core")
+    assert exc.value.exit_code == 2 and "--hex FILE" in str(exc.value)
 
 
 def _rig_flash(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess[str]:

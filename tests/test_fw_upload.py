@@ -10,6 +10,7 @@ time compares with a real UNO's (about 2-4 s for this size at 115200 baud).
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -128,8 +129,9 @@ def test_blank_uno_from_rig_simulate(built) -> None:
         port = proc.stdout.readline().strip()
         assert port.startswith("/dev/"), port
         info = _rig("info", "--port", port, "--timeout", "2")
-        proc.terminate()
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
         _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
     assert info.returncode == 1
     assert info.stderr.startswith("error: no answer from") and "rig flash" in info.stderr
     assert "board: reset (power-on)" in err and "board: reset (port opened)" in err

@@ -195,13 +195,11 @@ def _serve_uno(speed: float, duration_s: float | None) -> None:
         raise UsageError(f"--speed must be >= 0, got {speed}")
     if duration_s is not None and not duration_s > 0:
         raise UsageError(f"--duration must be > 0 s, got {duration_s}")
-    uno = SimulatedUno(speed=speed)
-    port = uno.start()
-    try:
-        try:
-            typer.echo(port)
-            say(f"simulated UNO with its bootloader on [bold]{port}[/] (speed {speed:g}); flash "
-                f"it with: rig flash --tool avrdude --port {port}; "
+    with SimulatedUno(speed=speed) as uno:
+        try:  # Ctrl-C at any moment from here on ends cleanly
+            typer.echo(uno.port)
+            say(f"simulated UNO with its bootloader on [bold]{uno.port}[/] (speed {speed:g}); "
+                f"flash it with: rig flash --tool avrdude --port {uno.port}; "
                 + ("Ctrl-C to stop" if duration_s is None else f"for {duration_s:g} s"))
             shown = 0
             end = None if duration_s is None else time.monotonic() + duration_s
@@ -216,8 +214,6 @@ def _serve_uno(speed: float, duration_s: float | None) -> None:
                     raise RigError(f"the simulated UNO stopped: {uno.log_tail()}")
         except KeyboardInterrupt:
             pass
-    finally:
-        uno.__exit__()
 
 
 def register(app: typer.Typer) -> None:

@@ -96,7 +96,9 @@ class SimulatedUno:
             self._tmp = tempfile.TemporaryDirectory(prefix="gf_uno-")
             self.log_path = Path(self._tmp.name) / "gf_uno.log"
         with open(self.log_path, "wb") as log:
-            self.proc = subprocess.Popen(self.argv(), stdout=subprocess.PIPE, stderr=log)
+            # its own session: a Ctrl-C meant for the caller reaches the board through stop()
+            self.proc = subprocess.Popen(self.argv(), stdout=subprocess.PIPE, stderr=log,
+                                         start_new_session=True)
         assert self.proc.stdout is not None
         ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
         line = self.proc.stdout.readline().decode(errors="replace") if ready else ""
