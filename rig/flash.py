@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dataset.errors import FormatError, UsageError
-from rig.errors import PortNotFoundError, RigError
+from rig.errors import PortNotFoundError, RigConnectionError, RigError
 
 #: Where platformio.ini and the Makefile live (a source checkout; flashing needs the sources).
 FIRMWARE_DIR = Path(__file__).resolve().parent.parent / "firmware"
@@ -319,6 +319,10 @@ def _avrdude_failure(output: str, port: str, baud: int) -> RigError:
     if "signature" in low and ("expected" in low or "invalid" in low):
         return RigError(f"the board on {port} is not an ATmega328P UNO ({first}): check "
                         "the port (`rig ports`)")
+    if "permission denied" in low:
+        return RigConnectionError(
+            f"avrdude may not open {port}: permission denied. Add yourself to the dialout group "
+            "(sudo usermod -aG dialout $USER, then log in again)")
     if "can't open" in low or "cannot open" in low or "no such file" in low:
         return PortNotFoundError(f"avrdude cannot open {port} ({first}): check the port "
                                  "(`rig ports`) and that no other program has it open")

@@ -19,12 +19,15 @@ import pytest
 import rig.cli
 from dataset.errors import UsageError
 from rig.cli import flash as flash_cli
+from rig.errors import PortNotFoundError, RigConnectionError, RigError
 from rig.flash import (
     APP_FLASH_BYTES,
     FIRMWARE_DIR,
+    BoardNotAnsweringError,
     BuildToolsNotFoundError,
     FlashToolNotFoundError,
     HexFileError,
+    _avrdude_failure,
     avrdude_command,
     build_hex,
     choose_tool,
@@ -291,3 +294,24 @@ def test_platformio_ini_builds_the_makefile_sources():
     assert (src / "main.cpp").is_file()
     assert "$(wildcard src/*.cpp)" in (FIRMWARE_DIR / "Makefile").read_text()
     assert Path(src).resolve() == (FIRMWARE_DIR / "src").resolve()
+
+
+@pytest.mark.parametrize(("output", "kind", "words"), [
+    ('avrdude OS error: ioctl("TIOCMGET"): Inappropriate ioctl for device\n'
+     "avrdude error: programmer is not responding\n"
+     "avrdude warning: attempt 1 of 10: not in sync: resp=0x00\n",
+     BoardNotAnsweringError, "no answer from a bootloader"),
+    ("avrdude error: verification mismatch, first mismatch at byte 0x0040\n"
+     "        0x0c != 0x0d\n", RigError, "differs from the image"),
+    ("avrdude error: expected signature for ATmega328P is 1E 95 0F\n", RigError,
+     "not an ATmega328P"),
+    ("avrdude OS error: cannot open port /dev/ttyACM0: Permission denied\n",
+     RigConnectionError, "dialout"),
+    ("avrdude OS error: cannot open port /dev/ttyACM0: No such file or directory\n",
+     PortNotFoundError, "cannot open"),
+    ("avrdude error: something new\n", RigError, "--verbose"),
+])
+def test_avrdude_failures_say_what_to_check(output, kind, words):
+    exc = _avrdude_failure(output, "/dev/ttyACM0", 115200)
+    assert type(exc) is kind and words in str(exc)
+    assert "TIOCM" not in str(exc) and "\n" not in str(exc)
