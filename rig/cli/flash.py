@@ -36,24 +36,25 @@ def flash_command(
     env: str = typer.Option("uno", "--env", help="PlatformIO environment from platformio.ini."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Show avrdude's output."),
 ) -> None:
-    """Build the firmware and upload it to the UNO.
+    """Build the firmware and upload it to the UNO, with PlatformIO or, offline, avrdude.
 
-    With PlatformIO (`pio run -t upload`; its first run downloads the AVR toolchain), or offline
-    with avrdude: the hex is built by firmware/Makefile with Debian's gcc-avr, avr-libc and
-    arduino-core-avr (`sudo apt-get install avrdude gcc-avr avr-libc arduino-core-avr`) and
-    written through the UNO's bootloader, which avrdude enters by pulsing DTR, as the Arduino
-    IDE does.
+    --tool pio runs `pio run -t upload`; its first run downloads the AVR toolchain.
 
-    Examples:
+    --tool avrdude builds the hex with firmware/Makefile, writes it through the bootloader.
 
-      rig flash --port /dev/ttyACM0
+    avrdude resets the board into its bootloader with a DTR pulse, as the Arduino IDE does.
 
-      rig flash --tool avrdude --port /dev/ttyACM0 --verbose
+    Offline, it needs: sudo apt-get install avrdude gcc-avr avr-libc arduino-core-avr
 
-      rig flash --hex firmware/build/gripforce.hex --port /dev/ttyACM0
+    --tool auto (the default): PlatformIO if its AVR platform is installed, else avrdude.
 
-    To try it without a board: `rig simulate --board uno-bootloader` prints the port of a
-    blank simulated UNO; flash that, then `rig info --port` it.
+    Example: rig flash --port /dev/ttyACM0
+
+    Example: rig flash --tool avrdude --port /dev/ttyACM0 --verbose
+
+    Example: rig flash --hex firmware/build/gripforce.hex --port /dev/ttyACM0
+
+    Without a board: `rig simulate --board uno-bootloader` prints the port of a blank UNO.
     """
     from rig.flash import flash
 

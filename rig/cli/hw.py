@@ -23,7 +23,10 @@ _ARDUINO_VIDS = {0x2341: "Arduino", 0x2A03: "Arduino", 0x1A86: "CH340", 0x0403: 
 simulate_app = typer.Typer(
     name="simulate",
     help="The virtual rig: a Python firmware speaking the gripforce protocol on a "
-    "pseudo-terminal (and, as subcommands, whole synthetic sessions).",
+    "pseudo-terminal (and, as subcommands, whole synthetic sessions). Example: rig simulate "
+    "--seed 3. With --board uno-bootloader, a blank simulated UNO with its bootloader instead "
+    "(simavr), reset whenever a host opens the port, to flash: rig simulate --board "
+    "uno-bootloader, then rig flash --tool avrdude --port <the path it prints>.",
     invoke_without_command=True,
     no_args_is_help=False,
 )
