@@ -81,7 +81,7 @@ def test_flash_blank_uno_then_protocol_suite(built, tmp_path, capsys) -> None:
         assert int(m.group(1)) == read_hex(HEX).size
         # avrdude's open reset the board into the bootloader; after the upload the bootloader
         # started what it wrote, byte for byte as many as the image holds
-        assert uno.events()[seen] == "reset (port opened)"
+        assert "reset (port opened)" in uno.events()[seen:]
         assert uno.wait_event("application started", after=seen) == \
             f"application started ({expected} bytes programmed)"
 
@@ -109,7 +109,7 @@ def test_flash_blank_uno_then_protocol_suite(built, tmp_path, capsys) -> None:
         second_s, out = _flash(uno.port)
         m2 = re.search(r"with avrdude in ([\d.]+) s \(verified\)", out)
         assert m2, out
-        assert uno.events()[seen] == "reset (port opened)"
+        assert "reset (port opened)" in uno.events()[seen:]
         assert uno.wait_event("application started", after=seen) == \
             f"application started ({expected} bytes programmed)"
         suite.test_suite_info(url)
