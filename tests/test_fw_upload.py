@@ -3,12 +3,15 @@
 The board is firmware/sim/gf_uno (rig/sim/uno.py): an ATmega328P in simavr with the UNO's fuses
 whose flash holds only Optiboot. The real avrdude writes the hex that firmware/Makefile builds
 through the bootloader's SPM, reads it back, the bootloader starts it, and the protocol suite's
-basic checks run against what was flashed. The board runs in real time, so the printed upload
-time compares with a real UNO's (about 2-4 s for this size at 115200 baud).
+basic checks run against what was flashed; a second upload, with the default `--tool auto`
+(avrdude without PlatformIO's AVR platform), goes over the firmware left streaming. The board
+runs in real time, so the printed upload time compares with a real UNO's (about 2-4 s for this
+size at 115200 baud; more when the machine is too busy for the simulation to keep up).
 """
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import subprocess
@@ -42,15 +45,16 @@ def _hex_programmed_bytes(path: Path) -> int:
     return n
 
 
-def _rig(*args: str, timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
+def _rig(*args: str, timeout_s: float = 120, env: dict[str, str] | None = None
+         ) -> subprocess.CompletedProcess[str]:
     return subprocess.run([str(RIG), *args], capture_output=True, text=True, timeout=timeout_s,
-                          check=False)
+                          check=False, env=env)
 
 
-def _flash(port: str) -> tuple[float, str]:
-    """`rig flash --tool avrdude --port PORT`; its wall time and its stderr."""
+def _flash(port: str, *tool: str, env: dict[str, str] | None = None) -> tuple[float, str]:
+    """`rig flash [TOOL...] --port PORT`; its wall time and its stderr."""
     t0 = time.monotonic()
-    proc = _rig("flash", "--tool", "avrdude", "--port", port)
+    proc = _rig("flash", *tool, "--port", port, env=env)
     elapsed = time.monotonic() - t0
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
@@ -73,7 +77,7 @@ def test_flash_blank_uno_then_protocol_suite(built, tmp_path, capsys) -> None:
         assert proc.returncode != 0 and "rig flash" in proc.stderr, proc.stderr
 
         seen = len(uno.events())
-        first_s, out = _flash(uno.port)
+        first_s, out = _flash(uno.port, "--tool", "avrdude")
         m = re.search(r"flashed (\d+) bytes to (\S+) with avrdude in ([\d.]+) s \(verified\)", out)
         assert m, out
         assert m.group(2) == uno.port
@@ -106,7 +110,9 @@ def test_flash_blank_uno_then_protocol_suite(built, tmp_path, capsys) -> None:
         finally:
             link.close()
         seen = len(uno.events())
-        second_s, out = _flash(uno.port)
+        # this time with the default tool: without PlatformIO's AVR platform, avrdude
+        env = {**os.environ, "PLATFORMIO_CORE_DIR": str(tmp_path / "no-platformio")}
+        second_s, out = _flash(uno.port, env=env)
         m2 = re.search(r"with avrdude in ([\d.]+) s \(verified\)", out)
         assert m2, out
         assert "reset (port opened)" in uno.events()[seen:]
