@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from dataset.errors import CalibrationError, FormatError, UsageError
-from dataset.jsonutil import write_new_text
+from dataset.jsonutil import read_json_file, write_new_text
 
 SCHEMA = "gripforce.calibration"
 SCHEMA_VERSION = 1
@@ -1046,15 +1046,12 @@ class Calibration:
     def load(cls, path: str | os.PathLike[str]) -> Calibration:
         """Read and validate a calibration JSON file (FormatError if it is not one)."""
         p = Path(path)
+        hint = "give the calibration JSON made by rig calibrate"
+        d = read_json_file(p, "calibration", hint)
         try:
-            text = p.read_text(encoding="utf-8")
-        except FileNotFoundError as exc:
-            raise UsageError(f"calibration file {p} does not exist") from exc
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from exc
-        return cls.from_dict(d, where=str(p))
+            return cls.from_dict(d, where=str(p))
+        except FormatError as exc:
+            raise FormatError(f"{exc}; {hint}") from exc
 
 
 def _software() -> str:

@@ -191,8 +191,11 @@ class Episode:
         import h5py
 
         p = Path(path)
+        if p.is_dir():
+            raise UsageError(f"{p} is a folder, not an episode; give the .h5 file rig dataset "
+                             "build wrote")
         if not p.is_file():
-            raise UsageError(f"episode {str(p)!r} does not exist")
+            raise UsageError(f"episode {str(p)!r} does not exist; check the path")
         try:
             fh = h5py.File(p, "r")
         except OSError as exc:
@@ -220,7 +223,8 @@ class Episode:
                              ("fps", "content_sha256", "video_sha256", "video_relpath")
                              if k not in attrs]
                 if problems:
-                    raise FormatError(f"{p}: " + "; ".join(problems))
+                    raise FormatError(f"{p}: " + "; ".join(problems)
+                                      + "; rebuild it with rig dataset build")
                 arrays = {k: np.asarray(v[()]) for k, v in fh["frames"].items()}
                 sync = _json_attr(fh, "sync")
                 led = _json_attr(fh, "led")
@@ -229,8 +233,10 @@ class Episode:
                 calibration = json.loads(cal_txt) if cal_txt else None
         except FormatError:
             raise
-        except (OSError, KeyError, ValueError) as exc:
-            raise FormatError(f"{p}: damaged episode file ({exc})") from exc
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise FormatError(
+                f"{p}: damaged episode file ({exc}); rebuild it with rig dataset build"
+            ) from exc
         n = arrays["t_video_s"].size
         bad = [k for k, v in arrays.items() if v.shape[0] != n]
         if bad:

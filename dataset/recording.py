@@ -742,16 +742,28 @@ class Recording:
     def open(cls, path: str | os.PathLike[str]) -> Recording:
         """Read and validate a recording; raise FormatError listing every problem found."""
         path = Path(path)
+        hint = "give the .h5 file rig record wrote"
+        if path.is_dir():
+            raise UsageError(f"{path} is a folder, not a recording; {hint}")
         if not path.is_file():
-            raise FormatError(f"{path}: no such file")
+            raise UsageError(f"recording {path} does not exist; check the path")
         if not h5py.is_hdf5(path):
-            raise FormatError(f"{path} is not a gripforce recording: not an HDF5 file")
+            raise FormatError(f"{path} is not a gripforce recording: not an HDF5 file; {hint}")
         try:
             f = h5py.File(path, "r")
         except OSError as exc:
-            raise FormatError(f"{path}: cannot open as HDF5 ({exc})") from exc
-        with f:
-            return cls._from_file(path, f)
+            raise FormatError(
+                f"{path}: cannot open as HDF5 ({exc}; truncated or damaged?); {hint}"
+            ) from exc
+        try:
+            with f:
+                return cls._from_file(path, f)
+        except FormatError as exc:
+            if "rig " in str(exc):
+                raise
+            raise FormatError(f"{exc}; {hint}") from exc
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise FormatError(f"{path}: damaged recording ({exc}); {hint}") from exc
 
     @classmethod
     def _from_file(cls, path: Path, f: h5py.File) -> Recording:

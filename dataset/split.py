@@ -11,7 +11,9 @@ Neighbouring frames are near-duplicates, so a random frame split leaks. Two ways
 
 The JSON records, per episode, its path (relative to the split file), ``content_sha256`` (see
 dataset.episode), the frame ranges ``[start, stop)`` of train, test and guard, and the reason.
-:meth:`Split.load` with ``verify=True`` refuses a split whose episodes changed.
+:meth:`Split.load` refuses ranges that cannot be right (outside the episode, train and test
+overlapping or closer than the guard gap: :func:`check_ranges`) and, with ``verify=True``, a
+split whose episodes changed.
 Ranges are frame ranges only: consumers still apply each episode's ``valid`` mask.
 """
 
@@ -28,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from dataset.errors import FormatError, UsageError
-from dataset.jsonutil import write_new_text
+from dataset.jsonutil import read_json_file, write_new_text
 
 SCHEMA = "gripforce.split"
 SCHEMA_VERSION = 1
@@ -123,12 +125,7 @@ class Split:
     def load(cls, path: str | os.PathLike[str], verify: bool = True) -> Split:
         """Read a split; with ``verify`` each episode is opened and its content hash checked."""
         p = Path(path)
-        try:
-            d = json.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError as exc:
-            raise UsageError(f"split file {p} does not exist") from exc
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from exc
+        d = read_json_file(p, "split", "give the split JSON made by rig dataset split")
         if not isinstance(d, dict) or d.get("schema") != SCHEMA:
             raise FormatError(f"{p}: not a gripforce split (schema {d.get('schema')!r})"
                               if isinstance(d, dict) else f"{p}: not a gripforce split")
@@ -154,6 +151,7 @@ class Split:
         split = cls(episodes=eps, parameters=dict(d.get("parameters", {})),
                     created_utc=str(d.get("created_utc", "")), path=p,
                     notes=list(d.get("notes", [])))
+        check_ranges(split)
         if verify:
             split.verify()
         return split
@@ -172,6 +170,47 @@ class Split:
                     f"{ep.content_sha256[:12]} != {e.content_sha256[:12]}); make a new split"
                 )
             ep.verify_content()
+
+
+def _ranges_gap(a: list[tuple[int, int]], b: list[tuple[int, int]]) -> int | None:
+    """The fewest frames between a range of ``a`` and one of ``b`` (0 when they touch,
+    negative when they overlap), None when either list is empty."""
+    gaps = [max(b0 - a1, a0 - b1) for a0, a1 in a for b0, b1 in b]
+    return min(gaps) if gaps else None
+
+
+def check_ranges(split: Split) -> None:
+    """FormatError unless every episode's ranges are possible: inside ``[0, n_frames)``,
+    ``start < stop``, train and test disjoint, the guard ranges touching neither, and train
+    and test at least the guard gap of the split's ``guard_seconds`` apart (what
+    :func:`make_split` wrote; an edited split could otherwise train on its test frames)."""
+    where = split.path if split.path is not None else "split"
+    hint = "make a new split with rig dataset split"
+    guard_s = split.parameters.get("guard_seconds", 0.0)
+    guard_s = float(guard_s) if isinstance(guard_s, int | float) else 0.0
+    for e in split.episodes:
+        name = e.path.name
+        for which in ("train", "test", "guard"):
+            for a, b in getattr(e, which):
+                if not 0 <= a < b <= e.n_frames:
+                    raise FormatError(
+                        f"{where}: {name}: {which} range [{a}, {b}) is not inside the episode's "
+                        f"{e.n_frames} frames; {hint}"
+                    )
+        for x, y in (("train", "test"), ("guard", "train"), ("guard", "test")):
+            gap = _ranges_gap(getattr(e, x), getattr(e, y))
+            if gap is not None and gap < 0:
+                n = int((e.mask(x) & e.mask(y)).sum())
+                raise FormatError(
+                    f"{where}: {name}: {n} frames are in both the {x} and the {y} ranges; {hint}"
+                )
+        need = int(math.ceil(guard_s * e.fps)) if e.fps > 0 else 0
+        gap = _ranges_gap(e.train, e.test)
+        if gap is not None and gap < need:
+            raise FormatError(
+                f"{where}: {name}: train and test ranges are {gap} frames apart, fewer than "
+                f"the {need} guard frames of guard_seconds {guard_s:g}; {hint}"
+            )
 
 
 def _valid_span(valid: np.ndarray) -> tuple[int, int]:

@@ -442,3 +442,45 @@ def _plots(results: list[EpisodeResult], out: Path) -> None:
         fig.tight_layout()
         fig.savefig(out / f"scatter_{r.name}.png", dpi=110)
         plt.close(fig)
+
+
+#: The files ``write_report`` writes (besides the PNG plots).
+REPORT_FILES = ("metrics.csv", "metrics.json", "report.md")
+
+
+def check_report_output(out: Path, *, force: bool = False) -> None:
+    """UsageError (before any work) unless ``out`` can take a report: a new or existing
+    folder holding no report yet (with ``force`` an existing report is replaced)."""
+    from dataset.errors import UsageError
+
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{str(out)!r} exists and is a file, not a report folder; "
+                         "choose another -o")
+    if force or not out.is_dir():
+        return
+    old = [n for n in REPORT_FILES if (out / n).exists()]
+    if old:
+        raise UsageError(f"{str(out)!r} already holds a report ({', '.join(old)}); choose "
+                         "another -o or pass --force to replace it")
+
+
+def check_split_for_model(model: ForceModel, split: Any) -> None:
+    """UsageError when ``split`` (a ``dataset.split.Split``) gives an episode the model was
+    trained on other training ranges than the manifest's ``training.episodes``: its test
+    ranges could then hold frames the model learned from."""
+    from dataset.errors import UsageError
+
+    trained = {
+        str(e.get("content_sha256")): [tuple(map(int, r)) for r in e.get("train", [])]
+        for e in (model.info.get("training") or {}).get("episodes", [])
+        if isinstance(e, dict)
+    }
+    for e in split.episodes:
+        want = trained.get(e.content_sha256)
+        if want is not None and sorted(want) != sorted(e.train):
+            raise UsageError(
+                f"{split.path}: the training ranges of {e.path.name} ({e.train}) differ from "
+                f"the ones the model was trained on ({want}); evaluate with the split the "
+                "model was trained on"
+                + (f" ({model.info['split']})" if model.info.get("split") else "")
+            )

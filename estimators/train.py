@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from dataset.errors import FormatError, UsageError
-from dataset.jsonutil import json_default
+from dataset.jsonutil import json_default, read_json_file
 from estimators.colourmap import colour_features
 from estimators.features import FeatureParams, RawFeatures, reason_code
 from estimators.filtering import FILTER_MODES, lowpass
@@ -587,11 +587,7 @@ class ForceModel:
         import joblib
 
         d = Path(directory)
-        if d.exists() and any(d.iterdir()):
-            raise UsageError(
-                f"model directory {str(d)!r} exists and is not empty; "
-                "choose another -o or remove it"
-            )
+        check_model_output(d)
         d.mkdir(parents=True, exist_ok=True)
         joblib.dump(
             {
@@ -602,35 +598,68 @@ class ForceModel:
             },
             d / "estimators.joblib",
         )
+        man = self.manifest()
+        # every other file of the directory, so that load can tell a damaged copy
+        man["files"] = {
+            f.name: {"sha256": _file_sha256(f), "bytes": f.stat().st_size}
+            for f in sorted(d.iterdir())
+            if f.is_file() and f.name != "manifest.json"
+        }
         (d / "manifest.json").write_text(
-            json.dumps(self.manifest(), indent=2, sort_keys=True, default=json_default) + "\n"
+            json.dumps(man, indent=2, sort_keys=True, default=json_default) + "\n"
         )
         return d
 
     @classmethod
     def load(cls, directory: str | os.PathLike[str]) -> ForceModel:
+        """Read a model directory; FormatError (exit 2) naming the damaged file when a file is
+        missing, truncated or changed since ``save`` (the manifest's ``files`` checksums)."""
         import joblib
-
-        from estimators.features import FeatureParams
 
         d = Path(directory)
         mpath = d / "manifest.json"
+        if not d.is_dir():
+            raise UsageError(
+                f"{str(d)!r} is not a model directory"
+                + (" (a file)" if d.exists() else " (it does not exist)")
+                + "; give the folder rig train wrote"
+            )
         if not mpath.is_file():
             raise UsageError(
                 f"{str(d)!r} is not a model directory (no manifest.json); train one with rig train"
             )
-        try:
-            man = json.loads(mpath.read_text())
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"{mpath}: not valid JSON ({exc})") from exc
-        if man.get("schema") != MODEL_SCHEMA:
-            raise FormatError(f"{mpath}: schema {man.get('schema')!r}, expected {MODEL_SCHEMA!r}")
-        if int(man.get("schema_version", 99)) > MODEL_SCHEMA_VERSION:
+        man = read_json_file(mpath, "model manifest", DAMAGED_MODEL_HINT)
+        if not isinstance(man, dict) or man.get("schema") != MODEL_SCHEMA:
+            got = man.get("schema") if isinstance(man, dict) else None
             raise FormatError(
-                f"{mpath}: model schema_version {man['schema_version']} is newer "
+                f"{mpath}: schema {got!r}, expected {MODEL_SCHEMA!r}; give the folder rig train "
+                "wrote"
+            )
+        version = man.get("schema_version")
+        if not isinstance(version, int):
+            raise FormatError(f"{mpath}: no integer schema_version; {DAMAGED_MODEL_HINT}")
+        if version > MODEL_SCHEMA_VERSION:
+            raise FormatError(
+                f"{mpath}: model schema_version {version} is newer "
                 "than this gripforce reads; update gripforce"
             )
-        est = joblib.load(d / "estimators.joblib")
+        _check_model_files(d, man)
+        try:
+            est = joblib.load(d / "estimators.joblib")
+            return cls._from_manifest(man, est)
+        except FormatError:
+            raise
+        except Exception as exc:  # a pickle or manifest damaged in ways no checksum covers
+            raise FormatError(
+                f"{d}: damaged model ({type(exc).__name__}: {exc}); {DAMAGED_MODEL_HINT}"
+            ) from exc
+
+    @classmethod
+    def _from_manifest(cls, man: dict[str, Any], est: dict[str, Any]) -> ForceModel:
+        """The model from its parsed manifest and unpickled estimators (KeyError, TypeError
+        or ValueError when the manifest lacks a field)."""
+        from estimators.features import FeatureParams
+
         tc = man["train_config"]
         cfg = TrainConfig(
             features=FeatureParams.from_dict(man["feature_params"]),
@@ -682,13 +711,65 @@ class ForceModel:
         )
         info = {
             key: man[key]
-            for key in ("training_data_sha256", "training", "label_units")
+            for key in ("training_data_sha256", "training", "label_units", "split")
             if key in man
         }
         return cls(
             cfg, lim, est["spatial"], est["temporal"], fusion, info, est.get("colour"),
             est.get("spatial_alone"),
         )
+
+
+def check_model_output(out: Path) -> None:
+    """UsageError unless ``out`` can become a new model directory: it must not exist, or be
+    an empty folder (checked before any work)."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(
+            f"{str(out)!r} exists and is a file, not a model directory; choose another -o"
+        )
+    if out.is_dir() and any(out.iterdir()):
+        raise UsageError(
+            f"model directory {str(out)!r} exists and is not empty; choose another -o or remove it"
+        )
+
+
+#: What to do about a model directory that fails its checks.
+DAMAGED_MODEL_HINT = "copy the model directory again or retrain it with rig train"
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _check_model_files(d: Path, man: dict[str, Any]) -> None:
+    """FormatError naming the first file of ``man["files"]`` that is missing or whose size or
+    sha256 differs (models saved before the checksums: only estimators.joblib must exist)."""
+    files = man.get("files")
+    if files is None:
+        files = {"estimators.joblib": {}}
+    if not isinstance(files, dict):
+        raise FormatError(f"{d / 'manifest.json'}: 'files' is not an object; {DAMAGED_MODEL_HINT}")
+    for name, want in sorted(files.items()):
+        f = d / name
+        if not f.is_file():
+            raise FormatError(f"{f}: model file missing; {DAMAGED_MODEL_HINT}")
+        if not isinstance(want, dict) or not want:
+            continue
+        size = f.stat().st_size
+        if "bytes" in want and size != want["bytes"]:
+            raise FormatError(
+                f"{f}: damaged model file ({size} bytes, the manifest says {want['bytes']}); "
+                f"{DAMAGED_MODEL_HINT}"
+            )
+        if "sha256" in want and _file_sha256(f) != want["sha256"]:
+            raise FormatError(
+                f"{f}: damaged model file (sha256 differs from the manifest's); "
+                f"{DAMAGED_MODEL_HINT}"
+            )
 
 
 def _on_frames(
@@ -1097,10 +1178,7 @@ def train_from_split(
     """``rig train``: features for every episode of the split, fit, save the model dir."""
     cfg = cfg or TrainConfig()
     out = Path(out_dir)
-    if out.exists() and any(out.iterdir()):
-        raise UsageError(
-            f"model directory {str(out)!r} exists and is not empty; choose another -o or remove it"
-        )
+    check_model_output(out)
     eps = load_split_episodes(
         split_path, cfg.features, progress=progress, cache=cache, workers=workers
     )

@@ -111,7 +111,17 @@ def register(app: typer.Typer) -> None:
         from estimators.fusion import KALMAN_FITS
         from estimators.models import candidate_models
         from estimators.temporal import FLOW_METHODS, TemporalParams
-        from estimators.train import KALMAN_INPUTS, TrainConfig, train_from_split
+        from estimators.train import (
+            KALMAN_INPUTS,
+            TrainConfig,
+            check_model_output,
+            train_from_split,
+        )
+
+        check_model_output(output)
+        from dataset.split import Split
+
+        Split.load(split, verify=False)  # a bad split file is refused before the progress bar
 
         families = tuple(m.strip() for m in models.split(",") if m.strip())
         # the colour model's estimate is offered to the spatial ensemble by itself
@@ -192,15 +202,27 @@ def register(app: typer.Typer) -> None:
             "cores, at most 4; 1: one process).", min=0,
         ),
         json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
+        force: bool = typer.Option(
+            False, "--force", help="Replace the report already in the -o folder."
+        ),
     ) -> None:
         """Score a model on the test ranges: report.md, metrics.csv, plots.
 
         Example: rig evaluate model/ split.json -o report/
         """
-        from estimators.evaluate import beyond_training, evaluate_episode, write_report
+        from dataset.split import Split
+        from estimators.evaluate import (
+            beyond_training,
+            check_report_output,
+            check_split_for_model,
+            evaluate_episode,
+            write_report,
+        )
         from estimators.train import ForceModel, load_split_episodes
 
+        check_report_output(output, force=force)
         model = ForceModel.load(model_dir)
+        check_split_for_model(model, Split.load(split, verify=False))
         with _progress() as factory:
             eps = load_split_episodes(
                 split, model.config.features, progress=factory, cache=not no_cache,
