@@ -27,6 +27,7 @@ from dataset.errors import FormatError, UsageError
 from dataset.labels import Labels, frame_labels, raw_count_flags
 from dataset.led import FinderConfig, LedEdges, Roi, VideoScan, find_led_edges, scan_video
 from dataset.sync import SyncResult, fit_clock
+from dataset.video import probe_video
 
 #: Default exposure: a 180-degree shutter at 59.94 fps (1/120 s), the usual video setting and
 #: the virtual camera's default. Pass the real shutter time: sub-frame timing depends on it.
@@ -136,8 +137,7 @@ def build_episode(
         raise UsageError("pass --calibration cal.json (or --raw for ADC-count labels)")
     if isinstance(led_roi, str):
         led_roi = Roi.parse(led_roi)
-    if not video.is_file():
-        raise UsageError(f"video {str(video)!r} does not exist")
+    probe_video(video)  # missing, unreadable or cut short: refused before any work
 
     rec = _load_recording(recording)
     led_ms = _led_ms(rec)

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from dataset.errors import FormatError, SyncError, UsageError
+from dataset.video import VIDEO_HINT, check_complete
 
 #: BT.601 luma weights in B, G, R order. The trace is the region's luma: H.264 stores luma at
 #: full resolution and quantises it more finely than chroma, so partially lit frames keep their
@@ -535,16 +536,10 @@ def roi_luma(frame_bgr: np.ndarray, roi: Roi) -> float:
 
 
 def open_video(path: str | Path):  # -> cv2.VideoCapture
-    """Open a video with OpenCV or raise :class:`FormatError`."""
-    import cv2
+    """Open a video with OpenCV or raise a one-line error (see :mod:`dataset.video`)."""
+    from dataset.video import open_video as _open
 
-    p = Path(path)
-    if not p.is_file():
-        raise UsageError(f"video {str(p)!r} does not exist")
-    cap = cv2.VideoCapture(str(p))
-    if not cap.isOpened():
-        raise FormatError(f"cannot read video {str(p)!r}: not a video OpenCV/FFmpeg can decode")
-    return cap
+    return _open(path)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -700,7 +695,8 @@ def scan_video(
     finally:
         cap.release()
     if n == 0:
-        raise FormatError(f"video {str(path)!r} has no decodable frames")
+        raise FormatError(f"video {str(path)!r} has no decodable frames; {VIDEO_HINT}")
+    check_complete(path, n, total)
     found_at = None
     if lf is not None:
         if box is None and lf.finish() is not None:

@@ -125,13 +125,15 @@ class Split:
     def load(cls, path: str | os.PathLike[str], verify: bool = True) -> Split:
         """Read a split; with ``verify`` each episode is opened and its content hash checked."""
         p = Path(path)
-        d = read_json_file(p, "split", "give the split JSON made by rig dataset split")
+        hint = "give the split JSON made by rig dataset split"
+        d = read_json_file(p, "split", hint)
         if not isinstance(d, dict) or d.get("schema") != SCHEMA:
-            raise FormatError(f"{p}: not a gripforce split (schema {d.get('schema')!r})"
-                              if isinstance(d, dict) else f"{p}: not a gripforce split")
+            raise FormatError(f"{p}: not a gripforce split (schema {d.get('schema')!r}); {hint}"
+                              if isinstance(d, dict) else f"{p}: not a gripforce split; {hint}")
         if d.get("schema_version") != SCHEMA_VERSION:
             raise FormatError(f"{p}: split schema_version {d.get('schema_version')!r} is not "
-                              f"supported (this gripforce reads {SCHEMA_VERSION})")
+                              f"supported (this gripforce reads {SCHEMA_VERSION}); make a new "
+                              "split with rig dataset split or update gripforce")
         base = p.resolve().parent
         eps = []
         try:
@@ -147,7 +149,10 @@ class Split:
                     reason=str(e.get("reason", "")),
                 ))
         except (KeyError, TypeError, ValueError) as exc:
-            raise FormatError(f"{p}: damaged split entry ({exc!r})") from exc
+            raise FormatError(
+                f"{p}: damaged split ({type(exc).__name__}: {exc}); make a new split with rig "
+                "dataset split"
+            ) from exc
         split = cls(episodes=eps, parameters=dict(d.get("parameters", {})),
                     created_utc=str(d.get("created_utc", "")), path=p,
                     notes=list(d.get("notes", [])))

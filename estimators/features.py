@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from dataset.errors import FormatError, UsageError
+from dataset.errors import FormatError
 from estimators.colourmap import ColourMapExtractor, ColourMapParams
 from estimators.preprocess import (
     HAND_IMPLAUSIBLE,
@@ -685,23 +685,27 @@ def extract_episode(
 
 
 def read_video_frames(path: str | os.PathLike[str]) -> tuple[Iterator[np.ndarray], float, int]:
-    """Frames of a video file in order, its frame rate and (approximate) frame count."""
+    """Frames of a video file in order, its frame rate and (approximate) frame count; the
+    iterator raises FormatError at its end when the file ended far short of that count."""
     import cv2
 
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise UsageError(f"cannot open video {str(path)!r} (missing, or not a video?)")
+    from dataset.video import check_complete, open_video
+
+    cap = open_video(path)
     fps = float(cap.get(cv2.CAP_PROP_FPS)) or 60000 / 1001
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
 
     def gen() -> Iterator[np.ndarray]:
+        done = 0
         try:
             while True:
                 ok, frame = cap.read()
                 if not ok:
-                    return
+                    break
+                done += 1
                 yield frame
         finally:
             cap.release()
+        check_complete(path, done, n)
 
     return gen(), fps, n

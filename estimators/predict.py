@@ -26,7 +26,8 @@ def predict_video(
     progress: Callable[[int, int | None], None] | None = None,
 ) -> dict[str, np.ndarray]:
     """Per-frame estimates of a video: t_s, force (spatial alone, stacked, fused,
-    fused_smooth), dforce, ok."""
+    fused_smooth), dforce, ok. The estimates are NaN in a frame where neither stream found
+    the hand (no ``ok_spatial``, ``ok_temporal`` or colour-map estimate)."""
     frames, fps, n_hint = read_video_frames(video)
     raw = extract_frames(frames, model.config.features, n_frames=n_hint or None, progress=progress)
     n = len(raw)
@@ -43,6 +44,11 @@ def predict_video(
         test=[(0, n)],
     )
     pred = model.predict_episode(ep, [(0, n)])
+    # a frame in which neither stream found the hand has no evidence: no number (the filters
+    # would otherwise carry their last state, or their prior, through it)
+    evidence = raw.ok_spatial | raw.ok_temporal | np.asarray(pred["spatial_colour_only"], bool)
+    for key in FORCE_COLUMNS:
+        pred[key] = np.where(evidence, np.asarray(pred[key], float), np.nan)
     return {
         "frame": np.arange(n),
         "t_s": np.arange(n) / fps,
@@ -55,6 +61,49 @@ def predict_video(
         "spatial_colour_only": pred["spatial_colour_only"],
         "ok_temporal": raw.ok_temporal,
     }
+
+
+#: The estimate columns; empty in a frame where no stream found the hand.
+FORCE_COLUMNS = ("spatial_N", "stacked_N", "temporal_dN", "fused_N", "fused_smooth_N")
+
+
+def summary_counts(result: dict[str, np.ndarray]) -> dict[str, int]:
+    """What a result holds (the CSV's rows): frames, frames with a spatial estimate, of them
+    from the colour map alone, frames with a fused estimate, frames with no estimate at all."""
+    finite = {k: np.isfinite(np.asarray(result[k], float)) for k in FORCE_COLUMNS}
+    spatial = finite["spatial_N"]
+    return {
+        "frames": int(result["frame"].size),
+        "spatial": int(spatial.sum()),
+        "colour_only": int((spatial & np.asarray(result["spatial_colour_only"], bool)).sum()),
+        "fused": int(finite["fused_N"].sum()),
+        "empty": int((~np.logical_or.reduce(list(finite.values()))).sum()),
+    }
+
+
+def training_videos(model: ForceModel) -> list[tuple[int, int, float]]:
+    """(width, height, fps) of the model's training videos, as far as its manifest says."""
+    out = []
+    for e in (model.info.get("training") or {}).get("episodes", []):
+        if isinstance(e, dict) and e.get("width") and e.get("fps"):
+            key = (int(e["width"]), int(e["height"]), float(e["fps"]))
+            if key not in out:
+                out.append(key)
+    return out
+
+
+def video_mismatch(model: ForceModel, width: int, height: int, fps: float) -> str | None:
+    """Why a video of this size and rate is not what the model was trained on (None: it is,
+    or the manifest does not say). The features are pixel statistics and frame differences,
+    so another size or rate gives numbers the model has never seen."""
+    known = training_videos(model)
+    if not known:
+        return None
+    for w, h, f in known:
+        if (w, h) == (width, height) and abs(f - fps) <= 0.01 * f:
+            return None
+    trained = ", ".join(f"{w}x{h} at {f:.3f} fps" for w, h, f in known)
+    return f"the video is {width}x{height} at {fps:.3f} fps; the model was trained on {trained}"
 
 
 def write_forces_csv(result: dict[str, np.ndarray], path: str | os.PathLike[str]) -> Path:

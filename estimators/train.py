@@ -230,6 +230,9 @@ class EpisodeData:
     content_sha256: str = ""
     calibration: dict | None = None
     label_units: str = "N"
+    #: the video's frame size in pixels (0: unknown)
+    width: int = 0
+    height: int = 0
 
 
 def usable_mask(
@@ -1084,6 +1087,10 @@ def fit_force_model(
                     "name": ep.name,
                     "content_sha256": ep.content_sha256,
                     "train": [list(r) for r in ep.train],
+                    # what rig predict compares a video with
+                    "fps": ep.fps,
+                    "width": ep.width,
+                    "height": ep.height,
                 }
                 for ep in episodes
             ],
@@ -1136,6 +1143,8 @@ def episode_data(episode: Any, raw: RawFeatures, train: list, test: list) -> Epi
         content_sha256=str(episode.content_sha256),
         calibration=episode.calibration,
         label_units=str(episode.label_units),
+        width=int(episode.attrs.get("width", 0) or 0),
+        height=int(episode.attrs.get("height", 0) or 0),
     )
 
 

@@ -108,7 +108,7 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     missing = tmp_path / "nope.mov"
     assert run(["predict", str(model), "--video", str(missing), "-o", str(tmp_path / "f.csv")]) == 2
     err = capsys.readouterr().err
-    assert "not found" in err and "frames" not in err  # no progress bar before the error
+    assert "does not exist" in err and "frames" not in err  # no progress bar before the error
 
 
 def test_force_bands() -> None:

@@ -6,6 +6,7 @@ Data goes to stdout, messages and progress to stderr. Exit status: 0 ok, 1 the w
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 
@@ -21,6 +22,11 @@ from rig.cli import hw as _hw
 from rig.cli import models as _models
 from rig.cli import record as _record
 from rig.cli import simulate_session as _simulate_session
+
+# libav, inside OpenCV, prints its own lines ("moov atom not found") before the one-line error
+# about a bad video; quiet unless --debug (OpenCV reads this once, when it opens its first video).
+if "--debug" not in sys.argv:
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 app = typer.Typer(
     name="rig",

@@ -251,33 +251,56 @@ def register(app: typer.Typer) -> None:
         model_dir: Path = typer.Argument(..., help="Model directory (rig train)."),
         video: Path = typer.Option(..., "--video", help="Video file to estimate force from."),
         output: Path = typer.Option(..., "-o", "--output", help="CSV file to write."),
+        force: bool = typer.Option(
+            False, "--force", help="Estimate even when the video's size or frame rate differs "
+            "from the training videos' (the numbers are then not to be trusted).",
+        ),
     ) -> None:
         """Estimate grip force from a video alone; one CSV row per frame.
 
+        Frames in which no stream found the hand get empty force cells.
+
         Example: rig predict model/ --video MVI_0001.MOV -o forces.csv
         """
-        import numpy as np
-
         from dataset.errors import UsageError
-        from estimators.predict import predict_video, write_forces_csv
+        from dataset.video import probe_video
+        from estimators.predict import (
+            predict_video,
+            summary_counts,
+            video_mismatch,
+            write_forces_csv,
+        )
         from estimators.train import ForceModel
 
         if output.exists():
             raise UsageError(f"{str(output)!r} exists; choose another -o or remove it")
-        if not video.is_file():
-            raise UsageError(f"video {str(video)!r} not found; check the --video path")
+        info = probe_video(video)
         model = ForceModel.load(model_dir)
+        why = video_mismatch(model, info.width, info.height, info.fps)
+        if why and not force:
+            raise UsageError(f"{video}: {why}; record at the training settings or pass --force "
+                             "to estimate anyway")
+        if why:
+            _common.say(f"[yellow]warning[/yellow]: {video}: {why}; the estimates are not to "
+                        "be trusted")
         with _progress() as factory:
-            res = predict_video(model, video, progress=factory(video.name, 0))
+            res = predict_video(model, video, progress=factory(video.name, info.n_frames))
         write_forces_csv(res, output)
-        n = res["frame"].size
-        ok = float(np.isfinite(res["spatial_N"]).mean()) if n else 0.0
-        only = int(res["spatial_colour_only"].sum())
+        c = summary_counts(res)
+        n = c["frames"]
+
+        def pct(k: int) -> str:
+            return f"{100 * k / n:.1f}%" if n else "0%"
+
         note = (
-            f"; {only} of them from the colour map alone (no skin found in the fingertip ROI)"
-            if only
-            else ""
+            f", {c['colour_only']} of them from the colour map alone (no skin found in the "
+            "fingertip ROI)" if c["colour_only"] else ""
         )
         _common.say(
-            f"{n} frames ({100 * ok:.1f}% with a spatial estimate{note}) written to {output}"
+            f"{n} frames written to {output}: {c['spatial']} ({pct(c['spatial'])}) with a "
+            f"spatial estimate{note}, {c['fused']} ({pct(c['fused'])}) with a fused estimate, "
+            f"{c['empty']} with empty force cells (no hand found)"
         )
+        if n and c["empty"] == n:
+            _common.say(f"[yellow]warning[/yellow]: no hand found in any frame of {video}: "
+                        "every force cell is empty")
