@@ -56,6 +56,10 @@ class ErrorCode(IntEnum):
 
 FLAG_LED = 0x01
 FLAG_OVERFLOW = 0x02
+#: Flag bits the firmware never sets (reserved, 0): a sample with one set is impossible.
+FLAG_RESERVED = 0xFF & ~(FLAG_LED | FLAG_OVERFLOW)
+#: The largest ADC code (10-bit converter): a sample above it is impossible.
+ADC_MAX = 1023
 
 
 # --------------------------------------------------------------------------------------------
@@ -236,6 +240,10 @@ class DecoderStats:
     unknown_frames: int = 0
     #: samples with the overflow flag set
     overflow_flags: int = 0
+    #: SAMPLE frames with a valid CRC but impossible values (an ADC code above 1023, a
+    #: reserved flag bit, or a seq and t_mcu_us that do not fit the stream), dropped; they are
+    #: counted in ``crc_errors`` too (a corruption the CRC missed)
+    bad_samples: int = 0
 
     def copy(self) -> DecoderStats:
         """A snapshot of the counters."""
@@ -249,7 +257,9 @@ class DecoderStats:
 @dataclass(frozen=True)
 class DecoderEvent:
     """Something the host may want to log: ``kind`` in ``"crc_error"``, ``"junk"``,
-    ``"gap"`` (detail: expected_seq, got_seq, missing), ``"unknown_frame"``."""
+    ``"gap"`` (detail: expected_seq, got_seq, missing), ``"unknown_frame"``,
+    ``"bad_sample"`` (detail: seq, t_mcu_us, reason; also counted as a ``"crc_error"``) and
+    ``"resync"`` (detail: seq, t_mcu_us; the stream's timing restarted)."""
 
     kind: str
     detail: dict[str, Any] = field(default_factory=dict)
@@ -276,6 +286,17 @@ class Decoder:
     a HELLO clears it (the next sample is accepted as is); otherwise each sample must follow
     the previous one (mod 2^16), else a gap is counted.
 
+    Sample validation (:meth:`_impossible`): a SAMPLE whose CRC matched by chance can still be
+    told from a real one. It is dropped, and counted in ``bad_samples`` and ``crc_errors``, when
+    an ADC code is above :data:`ADC_MAX`, a reserved flag bit is set, or (once a reply or
+    HELLO has given ``period_us``) its seq and t_mcu_us do not fit the last accepted sample:
+    ``k = round(dt / period_us)`` samples later by the clock must be ``dseq`` later by the
+    counter (mod 2^16) and ``dt`` within a quarter period of ``k * period_us``. A gap of
+    dropped bytes keeps both in step and passes. Two consecutive samples that fit each other
+    but not the reference mean the stream itself moved on (the reference was the bad one, or
+    the device restarted its timing): the second is accepted as the new reference
+    (``"resync"`` event), so a single corrupted sample never rejects the samples after it.
+
     ``max_events`` bounds the event list (oldest dropped); read it with :meth:`take_events`.
     """
 
@@ -284,6 +305,12 @@ class Decoder:
         self._buf = bytearray()
         self._expected_seq: int | None = None
         self._events: deque[DecoderEvent] = deque(maxlen=max_events)
+        #: the sample period on the MCU clock, from a reply or HELLO (``period_us=``)
+        self._period_us: int | None = None
+        #: (seq, t_mcu_us) of the last accepted sample, and of the last one rejected for its
+        #: timing (the start of a new reference if the next one fits it)
+        self._last: tuple[int, int] | None = None
+        self._suspect: tuple[int, int] | None = None
 
     @property
     def pending_bytes(self) -> int:
@@ -304,6 +331,7 @@ class Decoder:
     def reset_sequence(self, expected: int | None = None) -> None:
         """Forget (or set) the expected seq, e.g. after reopening a port."""
         self._expected_seq = expected
+        self._last = self._suspect = None
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
         """Add ``data`` and return the frames it completed, in order. Never raises."""
@@ -385,6 +413,14 @@ class Decoder:
         st = self.stats
         if ftype == FrameType.SAMPLE:
             seq, t, a0, a1, flags = _SAMPLE.unpack(payload)
+            reason = self._impossible(seq, t, a0, a1, flags)
+            if reason is not None:
+                st.bad_samples += 1
+                st.crc_errors += 1
+                self._events.append(DecoderEvent(
+                    "bad_sample", {"seq": seq, "t_mcu_us": t, "reason": reason}))
+                self._events.append(DecoderEvent("crc_error", {"count": 1}))
+                return None
             st.samples += 1
             if flags & FLAG_OVERFLOW:
                 st.overflow_flags += 1
@@ -400,16 +436,56 @@ class Decoder:
         if ftype == FrameType.REPLY:
             text = payload.decode("ascii", errors="replace")
             words = text.split()
+            self._take_period(text)
             if words[:2] == ["ok", "start"]:
                 self._expected_seq = 0
+                self._last = self._suspect = None
             elif words[:2] == ["ok", "stop"]:
                 self._expected_seq = None
+                self._last = self._suspect = None
             return Reply(text)
         if ftype == FrameType.HELLO:
             self._expected_seq = None
-            return Hello(payload.decode("ascii", errors="replace"))
+            self._last = self._suspect = None
+            text = payload.decode("ascii", errors="replace")
+            self._take_period(text)
+            return Hello(text)
         if ftype == FrameType.ERROR:
             return ErrorFrame(payload[0], payload[1:].decode("ascii", errors="replace"))
         st.unknown_frames += 1
         self._events.append(DecoderEvent("unknown_frame", {"type": ftype, "len": len(payload)}))
+        return None
+
+    def _take_period(self, text: str) -> None:
+        """Remember ``period_us=`` of a reply or HELLO (the stream's stride on the MCU clock)."""
+        v = parse_kv(text).get("period_us", "")
+        if v.isdigit() and int(v) > 0:
+            self._period_us = int(v)
+
+    def _fits(self, ref: tuple[int, int], seq: int, t: int) -> bool:
+        """Does a sample (seq, t) follow ``ref`` as the stream's stride says?"""
+        assert self._period_us is not None
+        period = self._period_us
+        dseq = (seq - ref[0]) % SEQ_MODULO
+        dt = (t - ref[1]) % T_MCU_MODULO
+        k = (dt + period // 2) // period
+        return k > 0 and (k - dseq) % SEQ_MODULO == 0 and abs(dt - k * period) <= period // 4
+
+    def _impossible(self, seq: int, t: int, a0: int, a1: int, flags: int) -> str | None:
+        """Why a SAMPLE cannot be real (None: it can; then it becomes the reference)."""
+        if a0 > ADC_MAX or a1 > ADC_MAX:
+            return f"adc above {ADC_MAX} ({a0}, {a1})"
+        if flags & FLAG_RESERVED:
+            return f"reserved flag bits set (0x{flags:02x})"
+        checked = self._period_us is not None and self._last is not None
+        if checked and not self._fits(self._last, seq, t):
+            assert self._last is not None
+            if self._suspect is not None and self._fits(self._suspect, seq, t):
+                self._events.append(DecoderEvent("resync", {"seq": seq, "t_mcu_us": t}))
+            else:
+                self._suspect = (seq, t)
+                return (f"seq {seq} and t_mcu_us {t} do not fit the previous sample "
+                        f"(seq {self._last[0]}, t_mcu_us {self._last[1]})")
+        self._last = (seq, t)
+        self._suspect = None
         return None
