@@ -225,6 +225,13 @@ def build_episode(
         "block_px": scan.block_px,
     }
     warnings = tuple(scan.warnings) + tuple(edges.warnings) + tuple(sync.warnings)
+    n_glitch = len(rec.events_of("led_glitch"))
+    if n_glitch:
+        warnings += (
+            f"{n_glitch} one-sample LED flip{'s' if n_glitch > 1 else ''} in the recording "
+            "(corrupted samples: the firmware never switches the LED for one sample) ignored "
+            "by the alignment",
+        )
     if not rec.complete:
         warnings += (f"recording was not closed cleanly: {rec.recovered_note}",)
     raw_arrays = {

@@ -60,6 +60,11 @@ EVENT_KINDS = (
     "device_lost",  # the port went away; detail: message
     "disk_low",  # free space fell below the margin; detail: free_bytes, margin_bytes
     "stop",  # stream stopped; detail: reason, the stop reply's fields
+    # one sample whose LED flag differs from both its neighbours (consecutive seq): the
+    # firmware's schedule cannot do that, so it is a corruption; its two edges are ignored by
+    # led_edges_mcu_us. t_mcu_us = the lone sample's tick; detail: seq, led (its
+    # flag), next_t_mcu_us (the tick of the sample after it, the second edge)
+    "led_glitch",
 )
 
 _FSR_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
@@ -362,6 +367,9 @@ class RecordingWriter:
         self._led_on_seen = False
         self.led_on_mcu_us: int | None = None
         self.led_off_mcu_us: int | None = None
+        #: (unwrapped seq, t_mcu_us, new LED state, no sample lost before it) of the last edge
+        self._prev_edge: tuple[int, int, bool, bool] | None = None
+        self.led_glitches = 0
         self.first_t_mcu_us: int | None = None
         self.last_t_mcu_us: int | None = None
         self._rate_hz = float(f.attrs.get("rate_hz", 0) or 0) or None
@@ -603,6 +611,7 @@ class RecordingWriter:
         prev_led = np.concatenate([[self._last_led], led[:-1]])
         for i in np.flatnonzero(led != prev_led):
             uncertainty = self._edge_uncertainty_us(i, s, t)
+            self._check_lone_flip(int(s[i]), int(t[i]), bool(led[i]), uncertainty, host[i])
             if led[i] and not self._led_on_seen:
                 self._led_on_seen = True
                 self.led_on_mcu_us = int(t[i])
@@ -635,6 +644,29 @@ class RecordingWriter:
         self._buf["t_host_ns"].append(host)
         self._buf_rows += n
         self.n_samples += n
+
+    def _check_lone_flip(self, s: int, t: int, led: bool, uncertainty: int | None,
+                         host_ns: Any) -> None:
+        """Called at every LED edge (unwrapped seq ``s``, tick ``t``, the new ``led`` state):
+        when the previous edge was the sample just before, with no sample lost on either side,
+        that sample's flag was a lone flip: write an ``led_glitch`` event and take back the
+        on/off times it set. The first LED-on edge never counts (with ``led_ms`` under one
+        period the firmware lights the LED for the first sample alone)."""
+        prev = self._prev_edge
+        first_on = led and not self._led_on_seen
+        self._prev_edge = (s, t, led, uncertainty == 0 and not first_on)
+        if prev is None or not (prev[3] and uncertainty == 0 and s == prev[0] + 1):
+            return
+        lone_led = prev[2]
+        if not lone_led and self.led_off_mcu_us == prev[1]:
+            self.led_off_mcu_us = None
+        if lone_led and self.led_on_mcu_us == prev[1]:
+            self._led_on_seen = False
+            self.led_on_mcu_us = None
+        self.led_glitches += 1
+        self.add_event("led_glitch", t_host_ns=int(host_ns), t_mcu_us=prev[1], seq=prev[0] % 65536,
+                       led=lone_led, next_t_mcu_us=t)
+        self._prev_edge = None
 
     def _edge_uncertainty_us(self, i: int, s: np.ndarray, t: np.ndarray) -> int | None:
         """How far before ``t[i]`` the LED may have switched: the span of the samples lost just
@@ -918,6 +950,17 @@ class Recording:
     def events_of(self, kind: str) -> list[Event]:
         return [e for e in self.events if e.kind == kind]
 
+    def led_glitch_times_us(self) -> set[int]:
+        """MCU times of the LED edges that belong to a lone one-sample flip (``led_glitch``
+        events: the lone sample's tick and the next one's); the alignment ignores them."""
+        out: set[int] = set()
+        for e in self.events_of("led_glitch"):
+            out.add(int(e.t_mcu_us))
+            nxt = e.detail.get("next_t_mcu_us") if isinstance(e.detail, dict) else None
+            if isinstance(nxt, int):
+                out.add(nxt)
+        return out
+
     def led_edges_mcu_us(self) -> tuple[int, int | None]:
         """MCU times (us, unwrapped) of the LED switching on and off.
 
@@ -927,8 +970,11 @@ class Recording:
         Raises:
             FormatError: the recording never saw the LED on.
         """
-        on = [e.t_mcu_us for e in self.events_of("led_on") if e.t_mcu_us != NO_MCU_TIME]
-        off = [e.t_mcu_us for e in self.events_of("led_off") if e.t_mcu_us != NO_MCU_TIME]
+        ignored = self.led_glitch_times_us()
+        on = [e.t_mcu_us for e in self.events_of("led_on")
+              if e.t_mcu_us != NO_MCU_TIME and e.t_mcu_us not in ignored]
+        off = [e.t_mcu_us for e in self.events_of("led_off")
+               if e.t_mcu_us != NO_MCU_TIME and e.t_mcu_us not in ignored]
         if on:
             on_us = on[0]
             later = [t for t in off if t > on_us]
@@ -985,6 +1031,7 @@ class Recording:
             "junk_bytes": counts.get("junk", 0),
             "overflows": counts.get("overflow", 0),
             "stalls": counts.get("stall", 0),
+            "led_glitches": counts.get("led_glitch", 0),
             "led_on_mcu_us": on_us,
             "led_off_mcu_us": off_us,
             "led_on_s": None if on_us is None or t0 is None else (on_us - t0) * 1e-6,

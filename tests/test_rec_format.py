@@ -297,8 +297,10 @@ def test_not_hdf5(tmp_path):
     p.write_text("hello")
     with pytest.raises(FormatError, match="not an HDF5 file"):
         Recording.open(p)
-    with pytest.raises(FormatError, match="no such file"):
+    with pytest.raises(UsageError, match="does not exist"):
         Recording.open(tmp_path / "missing.h5")
+    with pytest.raises(UsageError, match="is a folder"):
+        Recording.open(tmp_path)
 
 
 def test_other_schema(tmp_path):

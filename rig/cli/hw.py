@@ -112,6 +112,16 @@ def simulate(
         1.0, "--speed", help="1 = real time, 0 = as fast as the host reads."),
     corrupt_rate: float = typer.Option(
         0.0, "--corrupt-rate", help="Probability that a sample byte is corrupted (0..1)."),
+    drop_rate: float = typer.Option(
+        0.0, "--drop-rate", help="Probability that a sample byte is lost on the link (0..1)."),
+    stall_at: float | None = typer.Option(
+        None, "--stall-at", help="Stop sending for --stall-s seconds at this simulated time "
+        "(s since the start), like a USB hiccup."),
+    stall_s: float = typer.Option(
+        2.0, "--stall-s", help="Length of the --stall-at stall (wall seconds at --speed 0)."),
+    disconnect_at: float | None = typer.Option(
+        None, "--disconnect-at", help="Close the port at this simulated time (s since the "
+        "start), like pulling the cable; the simulator then exits."),
     rate_hz: int = typer.Option(100, "--rate", help="Initial sample rate, 10..1000 Hz."),
     duration_s: float | None = typer.Option(
         None, "--duration", help="Serve this many wall seconds, then exit (default: Ctrl-C)."),
@@ -129,8 +139,14 @@ def simulate(
     problems = []
     if not (speed >= 0 and math.isfinite(speed)):
         problems.append(f"--speed must be >= 0, got {speed}")
-    if not 0.0 <= corrupt_rate <= 1.0:
-        problems.append(f"--corrupt-rate must be 0..1, got {corrupt_rate}")
+    for flag, rate in (("--corrupt-rate", corrupt_rate), ("--drop-rate", drop_rate)):
+        if not 0.0 <= rate <= 1.0:
+            problems.append(f"{flag} must be 0..1, got {rate}")
+    for flag, v in (("--stall-at", stall_at), ("--disconnect-at", disconnect_at)):
+        if v is not None and not (v >= 0 and math.isfinite(v)):
+            problems.append(f"{flag} must be >= 0 s, got {v}")
+    if not (stall_s >= 0 and math.isfinite(stall_s)):
+        problems.append(f"--stall-s must be >= 0 s, got {stall_s}")
     if not 10 <= rate_hz <= 1000:
         problems.append(f"--rate must be 10..1000 Hz, got {rate_hz}")
     if not abs(ppm) < 1e5:
@@ -140,20 +156,31 @@ def simulate(
     if problems:
         raise UsageError("; ".join(problems))
     prof = CsvProfile(profile, periodic=True) if profile is not None else builtin_profile(seed)
+    faults = FaultConfig(corrupt_rate=corrupt_rate, drop_rate=drop_rate, stall_at_s=stall_at,
+                         stall_s=stall_s if stall_at is not None else 0.0,
+                         disconnect_at_s=disconnect_at)
     fw = VirtualFirmware(prof, seed=seed, clock_ppm=ppm, speed=speed, rate_hz=rate_hz,
-                         faults=FaultConfig(corrupt_rate=corrupt_rate), keep_truth=False)
+                         faults=faults, keep_truth=False)
     port = fw.start()
+    injecting = [name for name, on in (("corrupting bytes", corrupt_rate),
+                                       ("dropping bytes", drop_rate),
+                                       (f"a stall at {stall_at} s", stall_at is not None),
+                                       (f"a disconnect at {disconnect_at} s",
+                                        disconnect_at is not None)) if on]
     try:
         try:  # Ctrl-C at any moment from here on (even while the banner prints) ends cleanly
             typer.echo(port)
             say(f"virtual rig on [bold]{port}[/] (speed {speed:g}, clock {ppm:+g} ppm, seed "
-                f"{seed}{', corrupting bytes' if corrupt_rate else ''}); "
+                f"{seed}{''.join(', ' + x for x in injecting)}); "
                 + ("Ctrl-C to stop" if duration_s is None else f"for {duration_s:g} s"))
             end = None if duration_s is None else time.monotonic() + duration_s
             while end is None or time.monotonic() < end:
                 time.sleep(0.05 if end is None else min(0.05, max(end - time.monotonic(), 0)))
                 if fw.error is not None:
                     raise fw.error
+                if fw.disconnected:
+                    say("the virtual rig disconnected (--disconnect-at)")
+                    break
         except KeyboardInterrupt:
             pass
     finally:
@@ -161,6 +188,19 @@ def simulate(
     st = fw.stats
     err(f"served {st.commands} commands, {st.samples_sent} samples"
         + (f", {st.samples_dropped} dropped (host too slow)" if st.samples_dropped else ""))
+    err(injected_summary(st))
+
+
+def injected_summary(st: Any) -> str:
+    """The faults a virtual firmware injected (its ``FirmwareStats``), in one line: what a
+    user compares with ``rig inspect`` (each damaged sample frame is lost to the host, so it
+    shows up as a missing sample of a gap, and as CRC errors or junk bytes)."""
+    return (
+        f"injected: {st.frames_damaged} sample frames damaged ({st.frames_corrupted} with "
+        f"{st.bytes_corrupted} corrupted bytes, {st.frames_dropped_bytes} with "
+        f"{st.bytes_dropped} dropped bytes), {st.stalls} stall{'s' if st.stalls != 1 else ''}, "
+        f"{st.disconnects} disconnect{'s' if st.disconnects != 1 else ''}"
+    )
 
 
 def register(app: typer.Typer) -> None:

@@ -265,7 +265,8 @@ def inspect_cmd(
         f"gaps            {s['gaps']} ({s['samples_missing']} samples missing)",
         f"errors          {s['crc_errors']} CRC, {s['junk_bytes']} junk bytes, "
         f"{s['overflows']} overflows, {s['stalls']} stalls",
-        f"LED on          {_fmt(s['led_on_s'])} s (t_mcu_us {_fmt(s['led_on_mcu_us'])})",
+        f"LED on          {_fmt(s['led_on_s'])} s (t_mcu_us {_fmt(s['led_on_mcu_us'])})"
+        + (f"  ({s['led_glitches']} one-sample LED flips ignored)" if s["led_glitches"] else ""),
         f"LED off         {_fmt(s['led_off_s'])} s (t_mcu_us {_fmt(s['led_off_mcu_us'])})",
         f"ended by        {s['end_reason'] or '-'}",
     ]

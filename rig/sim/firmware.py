@@ -21,6 +21,7 @@ time, MCU time, the true forces at both conversions and the counts.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
 import fcntl
 import os
@@ -60,10 +61,17 @@ class FaultConfig:
     stall_s: float = 0.0
     # at this true time the pty master closes (like pulling the cable); None = never
     disconnect_at_s: float | None = None
+    # probability that a byte of a SAMPLE frame is lost on the link (never sent); 0 = off
+    drop_rate: float = 0.0
+    # the sample with this seq (first stream only) goes out with its LED flag inverted and a
+    # valid CRC: a corruption the CRC cannot see (tests of the one-sample LED flip rule)
+    led_flip_at_seq: int | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.corrupt_rate <= 1.0:
             raise ValueError(f"corrupt_rate must be 0..1, got {self.corrupt_rate!r}")
+        if not 0.0 <= self.drop_rate <= 1.0:
+            raise ValueError(f"drop_rate must be 0..1, got {self.drop_rate!r}")
         if self.stall_s < 0:
             raise ValueError(f"stall_s must be >= 0, got {self.stall_s!r}")
         for name in ("stall_at_s", "disconnect_at_s"):
@@ -104,6 +112,14 @@ class FirmwareStats:
     samples_dropped: int = 0
     frames_corrupted: int = 0
     bytes_corrupted: int = 0
+    #: SAMPLE frames that lost bytes on the link (drop_rate), and the bytes lost
+    frames_dropped_bytes: int = 0
+    bytes_dropped: int = 0
+    #: sample frames damaged by either fault (each is lost to the host)
+    frames_damaged: int = 0
+    stalls: int = 0
+    disconnects: int = 0
+    led_flips: int = 0
     bytes_out: int = 0
 
 
@@ -251,6 +267,8 @@ class VirtualFirmware:
 
     def disconnect(self) -> None:
         """Close the pty master now, like pulling the USB cable (the thread ends)."""
+        if not self._disconnected.is_set():
+            self.stats.disconnects += 1
         self._halt.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
@@ -285,16 +303,14 @@ class VirtualFirmware:
         disconnect now."""
         if corrupt_rate is not None:
             with self._lock:
-                self.faults = FaultConfig(
-                    corrupt_rate=corrupt_rate, corrupt_replies=self.faults.corrupt_replies,
-                    stall_at_s=self.faults.stall_at_s, stall_s=self.faults.stall_s,
-                    disconnect_at_s=self.faults.disconnect_at_s)
+                self.faults = dataclasses.replace(self.faults, corrupt_rate=corrupt_rate)
         if stall_s is not None:
             if stall_s < 0:
                 raise ValueError(f"stall_s must be >= 0, got {stall_s!r}")
             # takes effect at once: nothing is written from now on until the stall ends
             wall = stall_s / self.speed if self.speed > 0 else stall_s
             self._stall_until_wall = time.monotonic() + wall
+            self.stats.stalls += 1 if stall_s else 0
         if disconnect:
             self.disconnect()
 
@@ -375,6 +391,8 @@ class VirtualFirmware:
                 self._flush()
                 self._wait(now)
         except _Disconnect:
+            if self._master is not None:  # not a stop(): the link was cut
+                self.stats.disconnects += 1
             self._disconnected.set()
             self._close_fds()
         except BaseException as e:  # pragma: no cover - surfaced via .error
@@ -390,6 +408,7 @@ class VirtualFirmware:
         if not self._stall_done and f.stall_at_s is not None and now >= f.stall_at_s:
             self._stall_done = True
             stall = f.stall_s
+            self.stats.stalls += 1 if stall else 0
         if stall:
             wall = stall / self.speed if self.speed > 0 else stall
             self._stall_until_wall = time.monotonic() + wall
@@ -428,6 +447,15 @@ class VirtualFirmware:
                 corrupted = True
                 self.stats.frames_corrupted += 1
                 self.stats.bytes_corrupted += int(hits.sum())
+        if self.faults.drop_rate > 0 and sample:
+            lost = self._rng.random(len(frame)) < self.faults.drop_rate
+            if lost.any():
+                frame = bytes(b for b, x in zip(frame, lost, strict=True) if not x)
+                self.stats.frames_dropped_bytes += 1
+                self.stats.bytes_dropped += int(lost.sum())
+                corrupted = True
+        if corrupted and sample:
+            self.stats.frames_damaged += 1
         self._out.append((frame, sample))
         self._out_bytes += len(frame)
         if sample:
@@ -657,6 +685,9 @@ class VirtualFirmware:
         led = t_mcu < self._led_off_mcu_us
         flags = (p.FLAG_LED if led else 0) | (p.FLAG_OVERFLOW if self._overflow_flag else 0)
         self._overflow_flag = False
+        if self._stream_index == 0 and seq == self.faults.led_flip_at_seq:
+            flags ^= p.FLAG_LED
+            self.stats.led_flips += 1
         t_mcu_int = int(round(t_mcu))
         self._queue(p.encode_sample(p.Sample(seq, t_mcu_int % p.T_MCU_MODULO, c0, c1, flags)),
                     sample=True)

@@ -146,8 +146,10 @@ def parse_resolution(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _record(plan: SessionPlan, profile, rec_path: Path, fsr_pair, progress: ProgressFn | None):
-    """Run the real recorder against the virtual firmware (speed 0); return its truth log."""
+def _record(plan: SessionPlan, profile, rec_path: Path, fsr_pair, progress: ProgressFn | None,
+            faults=None):
+    """Run the real recorder against the virtual firmware (speed 0, ``faults`` injected);
+    return its truth log."""
     from rig.recorder import RecordConfig, record
     from rig.sim.firmware import VirtualFirmware
 
@@ -162,7 +164,8 @@ def _record(plan: SessionPlan, profile, rec_path: Path, fsr_pair, progress: Prog
 
     with VirtualFirmware(profile, seed=plan.seed, clock_ppm=plan.mcu_clock_ppm,
                          t_mcu0_us=plan.t_mcu0_us, rate_hz=plan.rate_hz, led_ms=plan.led_ms,
-                         speed=0.0, fsr_left=fsr_pair[0], fsr_right=fsr_pair[1]) as fw:
+                         speed=0.0, fsr_left=fsr_pair[0], fsr_right=fsr_pair[1],
+                         faults=faults) as fw:
         cfg = RecordConfig(port=fw.port, output=rec_path,
                            duration_s=plan.duration_s + plan.post_s, rate_hz=plan.rate_hz,
                            led_ms=plan.led_ms, subject=f"virtual-seed-{plan.seed}",
@@ -191,6 +194,7 @@ def simulate_session(
     rate_hz: int = 100,
     camera_lead_s: float | None = None,
     rig_seed: int | None = None,
+    faults=None,
 ) -> SessionResult:
     """Write video.mov, recording.h5 and truth.h5 of one synthetic session into ``out_dir``.
 
@@ -208,6 +212,8 @@ def simulate_session(
         camera_lead_s: override the seed's camera lead (seconds before the LED; tests).
         rig_seed: seed of the two FSR parts (default: ``seed``). Sessions recorded on the same
             bench rig share it, so one calibration serves them all.
+        faults: a :class:`rig.sim.firmware.FaultConfig` for the virtual firmware (tests: what
+            the recorder and the alignment do with damaged streams); default none.
 
     Returns:
         A :class:`SessionResult` with the paths and the true clock relation.
@@ -238,7 +244,7 @@ def simulate_session(
     fsr_pair = make_sensor_pair(rig_seed)
 
     # 1) the recording (fast; the firmware's truth fixes the clocks)
-    truth = _record(plan, fw_profile, paths["rec"], fsr_pair, progress)
+    truth = _record(plan, fw_profile, paths["rec"], fsr_pair, progress, faults)
     # the samples the recorder kept (the firmware may have sent a few more before `stop`)
     with h5py.File(paths["rec"], "r") as rf:
         rec_t_mcu = rf["fsr/t_mcu_us"][:]
