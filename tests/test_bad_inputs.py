@@ -301,3 +301,67 @@ def test_bad_input_is_refused(fx: Fx, tmp_path: Path, capfd: pytest.CaptureFixtu
     assert ACTION.search(line), f"{line!r} does not say what to do"
     assert _snapshot(fx.root) == before, "an input file changed or a file was written"
     assert not any(tmp_path.iterdir()), "an output was written"
+
+
+# -- rig predict on videos without a hand -------------------------------------------------------
+
+
+def _predict(fx: Fx, video: Path, out: Path, capfd: pytest.CaptureFixture[str],
+             *extra: str) -> tuple[list[dict[str, str]], str]:
+    import csv
+
+    capfd.readouterr()
+    assert run(["predict", str(fx.model), "--video", str(video), "-o", str(out), *extra]) == 0
+    err = capfd.readouterr().err
+    return list(csv.DictReader(out.read_text().splitlines())), err
+
+
+def _summary_matches_csv(rows: list[dict[str, str]], err: str) -> None:
+    """The summary line's counts are the CSV's."""
+    m = re.search(r"(\d+) frames written to .*: (\d+) \(\S+\) with a spatial estimate.*?"
+                  r"(\d+) \(\S+\) with a fused estimate, (\d+) with empty force cells", err)
+    assert m, err
+    force_cols = ("spatial_N", "stacked_N", "temporal_dN", "fused_N", "fused_smooth_N")
+    assert int(m.group(1)) == len(rows)
+    assert int(m.group(2)) == sum(1 for r in rows if r["spatial_N"])
+    assert int(m.group(3)) == sum(1 for r in rows if r["fused_N"])
+    assert int(m.group(4)) == sum(1 for r in rows if not any(r[c] for c in force_cols))
+
+
+def test_predict_on_a_video_without_a_hand_writes_empty_cells(
+        fx: Fx, tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    import cv2
+
+    # black frames at the training videos' size and rate: nothing to see
+    black = tmp_path / "black.mov"
+    subprocess.run(["ffmpeg", "-v", "error", "-f", "lavfi", "-i",
+                    "color=c=black:size=320x180:rate=60000/1001:duration=2", "-pix_fmt",
+                    "yuv420p", str(black)], check=True)
+    cap = cv2.VideoCapture(str(black))
+    assert (cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (320, 180)
+    cap.release()
+    rows, err = _predict(fx, black, tmp_path / "black.csv", capfd)
+    assert len(rows) > 100
+    for col in ("spatial_N", "stacked_N", "temporal_dN", "fused_N", "fused_smooth_N"):
+        assert all(r[col] == "" for r in rows), col
+    assert "no hand found in any frame" in err
+    _summary_matches_csv(rows, err)
+
+
+def test_predict_summary_counts_what_the_csv_holds(
+        fx: Fx, tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    rows, err = _predict(fx, fx.video, tmp_path / "f.csv", capfd)
+    assert sum(1 for r in rows if r["fused_N"]) > 0.5 * len(rows)
+    assert "no hand found in any frame" not in err
+    _summary_matches_csv(rows, err)
+    # a frame with no evidence from either stream has no number
+    for r in rows:
+        if r["ok_spatial"] == "0" and r["ok_temporal"] == "0" and r["spatial_colour_only"] == "0":
+            assert r["fused_N"] == "" and r["fused_smooth_N"] == ""
+
+
+def test_predict_on_another_video_format_needs_force(
+        fx: Fx, tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    rows, err = _predict(fx, fx.no_led_mov, tmp_path / "t.csv", capfd, "--force")
+    assert "warning" in err and "160x120 at 30.000 fps" in err and "320x180" in err
+    _summary_matches_csv(rows, err)
