@@ -106,6 +106,7 @@ def register(app: typer.Typer) -> None:
         Example: rig train split.json -o model/
         """
         from dataset.errors import UsageError
+        from dataset.split import Split
         from estimators.features import FeatureParams
         from estimators.filtering import FILTER_MODES
         from estimators.fusion import KALMAN_FITS
@@ -119,8 +120,6 @@ def register(app: typer.Typer) -> None:
         )
 
         check_model_output(output)
-        from dataset.split import Split
-
         Split.load(split, verify=False)  # a bad split file is refused before the progress bar
 
         families = tuple(m.strip() for m in models.split(",") if m.strip())
