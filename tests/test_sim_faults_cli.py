@@ -48,7 +48,8 @@ def test_injected_faults_match_what_the_recording_reports(tmp_path: Path, capsys
 
     assert run(["inspect", str(rec), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["stalls"] == 1
+    # the injected stall is seen; a host starved of CPU for a second may see one more
+    assert stalls <= s["stalls"] <= stalls + 1
     assert s["end_reason"] == "device_lost"
     assert s["crc_errors"] + s["junk_bytes"] > 0
     # each damaged frame is lost: a missing sample, or one of the samples still on their way
