@@ -224,6 +224,7 @@ def record(
     stop: threading.Event | None = None,
     on_status: Callable[[RecordStatus], None] | None = None,
     rig_factory: Callable[[RecordConfig], Any] | None = None,
+    outlet: Any | None = None,
 ) -> RecordResult:
     """Record until stopped, the duration or sample limit, device loss or a full disk.
 
@@ -233,6 +234,9 @@ def record(
         on_status: called with a :class:`RecordStatus` about every ``config.status_interval_s``
             (and once at the end) from the recording thread; keep it fast.
         rig_factory: opens the rig (default ``rig.device.Rig.open(config.port)``); for tests.
+        outlet: a side branch fed every written batch (``rig.lsl.FsrOutlet``: ``open(rate_hz=,
+            file_name=, attrs=)``, ``put(batch)`` that never blocks, ``close()``). Its errors
+            end the outlet, never the recording.
 
     Returns:
         The :class:`RecordResult`; ``result.ok`` is False after device loss or a full disk (the
@@ -302,6 +306,7 @@ def record(
                 video_size=list(camera.frame_size),
             )
         loop = _Loop(config, rig, writer, camera, stop, on_status, to_newtons)
+        loop.outlet = outlet
         loop.firmware_version = str(info.firmware_version)
         return loop.run()
     finally:
@@ -354,6 +359,8 @@ class _Loop:
         self.t_start_ns = time.monotonic_ns()
         self.device_reset = False
         self.hdf5_broken = False
+        self.outlet: Any | None = None
+        self.outlet_error: str | None = None
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -385,12 +392,37 @@ class _Loop:
             self.w.maybe_flush()
             return
         self.w.append_samples(batch)
+        if self.outlet is not None:
+            self._side(self.outlet.put, batch)
         last = batch[-1]
         self.last_adc = (int(last.adc0), int(last.adc1))
         self.last_led = bool(last.flags & 1)
         step = max(1, len(batch) // 20)
         for s in batch[::step]:
             self.history.append((int(s.adc0), int(s.adc1)))
+
+    def _side(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
+        """Call the outlet; an error (or one it reports) ends the outlet, not the recording."""
+        try:
+            fn(*args, **kwargs)
+            err = getattr(self.outlet, "error", None)
+        except Exception as exc:  # noqa: BLE001 - a side branch never stops the recording
+            err = f"LSL outlet stopped: {exc}"
+        if err and self.outlet_error is None:
+            self.outlet_error = str(err)
+            self.messages.append(f"{err} (the recording goes on)")
+            if not self.w.closed:
+                self.w.add_event("outlet_error", message=str(err))
+            with contextlib.suppress(Exception):
+                self.outlet.close()
+            self.outlet = None
+
+    def _file_attrs(self) -> dict[str, Any]:
+        """The recording's root attributes as written so far (the outlet's metadata)."""
+        try:
+            return {k: v for k, v in self.w._f.attrs.items()}
+        except Exception:  # noqa: BLE001 - metadata only
+            return {}
 
     def _poll_events(self) -> None:
         poll = getattr(self.rig, "poll_events", None)
@@ -510,6 +542,9 @@ class _Loop:
         w.set_attrs(start_utc=start_utc, t_host_start_ns=t_host_start_ns)
         self.t_start_ns = t_host_start_ns
         rig.start(c.led_ms)
+        if self.outlet is not None:
+            self._side(self.outlet.open, rate_hz=float(c.rate_hz), file_name=w.path.name,
+                       attrs=self._file_attrs())
         w.add_event("start", t_host_ns=t_host_start_ns, rate_hz=c.rate_hz, led_ms=c.led_ms,
                     start_utc=start_utc)
         self.t0 = time.monotonic()
@@ -576,6 +611,12 @@ class _Loop:
             stamps = self.camera.take_timestamps()
             if stamps.size:
                 w.add_camera_frames(stamps)
+        outlet_extra: dict[str, Any] = {}
+        if self.outlet is not None:
+            outlet_extra["outlet_dropped"] = int(getattr(self.outlet, "dropped", 0))
+            self._side(self.outlet.close)
+        if self.outlet_error is not None:
+            outlet_extra["outlet_error"] = self.outlet_error
         self._status(time.monotonic(), force=True)
         if not w.closed:
             w.add_event("stop", reason=reason, **stop_reply)
@@ -604,7 +645,7 @@ class _Loop:
             camera_frames=w.n_camera_frames,
             video_path=None if self.camera is None else self.camera.video_path,
             firmware_version=self.firmware_version,
-            extra={"decoder_stats": self._decoder_stats()},
+            extra={"decoder_stats": self._decoder_stats(), **outlet_extra},
             hdf5_broken=self.hdf5_broken,
         )
 

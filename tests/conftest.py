@@ -3,6 +3,9 @@
 ``--port URL`` points the hardware tests (marker ``hardware``) at a real UNO, e.g.
 ``pytest --port /dev/ttyACM0 -m hardware``; without it they are deselected and everything else
 runs against the Python virtual firmware (``rig.sim.firmware.VirtualFirmware``) on a pty.
+
+Lab Streaming Layer stays on this machine: ``LSLAPICFG`` points at rig/lsl_loopback.cfg before
+any test can load liblsl (subprocesses inherit it).
 """
 
 from __future__ import annotations
@@ -11,6 +14,10 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+
+from rig.lsl import use_loopback_config
+
+use_loopback_config()
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -146,10 +146,18 @@ def record_cmd(
         64.0, "--min-free-mb", help="Stop cleanly when less disk space is free, MiB.",
         hidden=True,
     ),
+    lsl: bool = typer.Option(
+        False, "--lsl", help="Also publish the samples as a Lab Streaming Layer stream (newtons "
+        "with --calibration, else counts; stamped from the MCU clock). It never slows the file."
+    ),
+    lsl_name: str = typer.Option("gripforce-fsr", "--lsl-name", help="LSL stream name."),
 ) -> None:
     """Record the rig's two FSR channels to a crash-safe HDF5 file until Ctrl-C or --duration.
 
     Example: rig record --port /dev/ttyACM0 -o s01.h5 --subject s01 --duration 120
+
+    With --lsl, LabRecorder (or any LSL inlet) sees a 2-channel stream of type Force named
+    gripforce-fsr (docs/live.md).
     """
     from rig.recorder import RecordConfig
 
@@ -167,6 +175,11 @@ def record_cmd(
         calibration=calibration,
         min_free_bytes=int(min_free_mb * 2**20),
     )
+    outlet = None
+    if lsl:
+        from rig.lsl import FsrOutlet, newtons_function
+
+        outlet = FsrOutlet(name=lsl_name, to_newtons=newtons_function(calibration))
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -180,7 +193,7 @@ def record_cmd(
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
     try:
-        result = _record_with_view(config, stop, output.name)
+        result = _record_with_view(config, stop, output.name, outlet)
     except RecordingWriteError as exc:
         if exc.hdf5_broken:
             err(f"error: {exc}")
@@ -196,6 +209,10 @@ def record_cmd(
     )
     if result.video_path is not None:
         err(f"{result.camera_frames} camera frames in {result.video_path}")
+    if outlet is not None:
+        lsl_err = result.extra.get("outlet_error")
+        err(f"LSL stream {lsl_name!r}: {result.extra.get('outlet_dropped', 0)} chunks dropped"
+            + (f"; {lsl_err}" if lsl_err else ""))
     if not result.ok:
         err(f"error: {result.message}")
         if result.hdf5_broken:
@@ -211,7 +228,9 @@ def _exit_now(code: int) -> None:
     os._exit(code)
 
 
-def _record_with_view(config: Any, stop: threading.Event, name: str) -> Any:
+def _record_with_view(
+    config: Any, stop: threading.Event, name: str, outlet: Any | None = None
+) -> Any:
     """Run the recorder with the live view (terminal) or plain status lines (log/pipe)."""
     from rig.recorder import record
 
@@ -224,7 +243,7 @@ def _record_with_view(config: Any, stop: threading.Event, name: str) -> Any:
             live.update(render_status(status, name), refresh=True)
 
         with live:
-            return record(config, stop=stop, on_status=on_live)
+            return record(config, stop=stop, on_status=on_live, outlet=outlet)
 
     last = {"t": 0.0}  # a log file or a pipe: messages at once, a status line every 10 s
 
@@ -235,7 +254,7 @@ def _record_with_view(config: Any, stop: threading.Event, name: str) -> Any:
             last["t"] = status.elapsed_s
             err(status_line(status))
 
-    return record(config, stop=stop, on_status=on_log)
+    return record(config, stop=stop, on_status=on_log, outlet=outlet)
 
 
 def inspect_cmd(

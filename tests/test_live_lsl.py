@@ -1,0 +1,180 @@
+"""Lab Streaming Layer: the loopback config, the clock map, and `rig record --lsl` against the
+virtual rig with a real pylsl inlet (a real outlet, a real `rig` process)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rig.lsl import LOOPBACK_CONFIG, ClockMap
+
+RIG = Path(sys.executable).parent / "rig"
+
+
+def _resolve(pylsl, name: str, timeout_s: float = 10.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = pylsl.resolve_byprop("name", name, 1, 0.5)
+        if found:
+            return found[0]
+    raise AssertionError(f"no LSL stream named {name!r} within {timeout_s} s")
+
+
+def test_loopback_config_is_in_force() -> None:
+    """The config every test runs with: IPv6 off, machine scope, 127.0.0.1 only; a stream is
+    found through it and carries its session id (so liblsl read this very file)."""
+    import pylsl
+
+    assert os.environ["LSLAPICFG"] == str(LOOPBACK_CONFIG)
+    text = LOOPBACK_CONFIG.read_text()
+    for line in ("IPv6 = disable", "ResolveScope = machine", "MachineAddresses = {127.0.0.1}",
+                 "KnownPeers = {127.0.0.1}"):
+        assert line in text
+    info = pylsl.StreamInfo("gripforce-cfg-check", "Test", 1, 10.0, pylsl.cf_float32, "cfgchk")
+    outlet = pylsl.StreamOutlet(info)
+    try:
+        found = _resolve(pylsl, "gripforce-cfg-check")
+        assert found.session_id() == "gripforce-loopback"
+        assert found.hostname()
+    finally:
+        del outlet
+
+
+def test_clock_map_follows_mcu_not_arrival() -> None:
+    """Arrival = MCU time * (1 + 300 ppm) + 5 s + a jittery delay in batches of 5 samples:
+    the map's stamps follow the true line within 1 ms after 1 s, arrivals do not."""
+    rng = np.random.default_rng(0)
+    t_mcu_us = np.arange(0, 20_000_000, 10_000, dtype=np.int64) + 123_456
+    true_host = 5.0 + t_mcu_us * 1e-6 * (1 + 300e-6)
+    delay = 0.0002 + rng.exponential(0.002, t_mcu_us.size)
+    arrival = true_host + delay
+    arrival = np.maximum.accumulate(arrival.reshape(-1, 5), axis=1)[:, -1:].repeat(5, 1).ravel()
+    cm = ClockMap()
+    stamps = []
+    for i in range(0, t_mcu_us.size, 5):
+        cm.update(t_mcu_us[i:i + 5], arrival[i:i + 5])
+        stamps.append(cm.to_host_s(t_mcu_us[i:i + 5]))
+    stamps = np.concatenate(stamps)
+    after = t_mcu_us - t_mcu_us[0] >= 1_000_000
+    err = np.abs(stamps - true_host)[after] - 0.0002  # the smallest delay is not knowable
+    print(f"clock map: max |error| after 1 s {np.max(np.abs(err)) * 1e3:.3f} ms, "
+          f"arrival jitter {np.std(arrival - true_host) * 1e3:.2f} ms, "
+          f"drift {cm.drift_ppm:.1f} ppm")
+    assert np.max(np.abs(err)) < 1e-3
+    assert abs(cm.drift_ppm - 300) < 30
+    assert np.std(arrival - true_host) > 1e-3  # the arrivals really were worse
+
+
+def _inlet_script(name: str, out: Path, seconds: float) -> str:
+    return textwrap.dedent(f"""
+        import sys, time, numpy as np, pylsl
+        found = []
+        t0 = time.monotonic()
+        while not found and time.monotonic() - t0 < 20:
+            found = pylsl.resolve_byprop("name", {name!r}, 1, 0.5)
+        inlet = pylsl.StreamInlet(found[0], max_buflen=30)
+        inlet.open_stream(timeout=10)
+        print("open", flush=True)
+        end = time.monotonic() + {seconds}
+        while time.monotonic() < end:
+            inlet.pull_chunk(timeout=0.2)
+        print("done", flush=True)
+    """)
+
+
+@pytest.mark.slow
+def test_record_lsl_against_virtual_rig(tmp_path: Path, virtual_firmware) -> None:
+    """`rig record --lsl` at 100 Hz for 6 s: an inlet sees 2 channels at 100 Hz with the
+    recording's name in the metadata; its stamps are the MCU clock (a line, within 1 ms
+    after the first second) and its values the recorded counts. A second consumer killed
+    mid-stream changes nothing in the file."""
+    import pylsl
+
+    fw = virtual_firmware(speed=1.0, seed=3, clock_ppm=400.0)
+    out = tmp_path / "rec.h5"
+    name = f"gripforce-fsr-{os.getpid()}"
+    rec = subprocess.Popen(
+        [str(RIG), "record", "--port", fw.port, "-o", str(out), "--duration", "6", "--lsl",
+         "--lsl-name", name],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    victim = None
+    try:
+        found = _resolve(pylsl, name)
+        inlet = pylsl.StreamInlet(found, max_buflen=60, processing_flags=0)
+        inlet.open_stream(timeout=10.0)
+        info = inlet.info(timeout=5.0)
+        assert info.channel_count() == 2
+        assert info.nominal_srate() == pytest.approx(100.0)
+        assert info.type() == "Force"
+        desc = ET.fromstring(info.as_xml()).find("desc")
+        labels = [c.findtext("label") for c in desc.find("channels")]
+        units = {c.findtext("unit") for c in desc.find("channels")}
+        assert labels == ["left", "right"] and units == {"counts"}
+        assert desc.findtext("recording_file") == "rec.h5"
+        # a second consumer, killed hard after a second
+        victim = subprocess.Popen([sys.executable, "-c", _inlet_script(name, tmp_path, 30)],
+                                  stdout=subprocess.PIPE, text=True)
+        assert victim.stdout.readline().strip() == "open"
+        time.sleep(1.0)
+        victim.send_signal(signal.SIGKILL)
+        victim.wait(timeout=5)
+        victim.stdout.close()
+        samples: list[list[float]] = []
+        stamps: list[float] = []
+        while True:
+            chunk, ts = inlet.pull_chunk(timeout=1.0)
+            samples += chunk
+            stamps += ts
+            if not chunk and rec.poll() is not None:
+                break
+        _, stderr = rec.communicate(timeout=30)
+    finally:
+        for p in (rec, victim):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert rec.returncode == 0, stderr
+    assert "0 chunks dropped" in stderr
+    from dataset.recording import Recording
+
+    r = Recording.open(out)
+    s = r.summary()
+    assert s["gaps"] == 0 and s["end_reason"] == "duration" and s["complete"]
+    with __import__("h5py").File(out) as f:
+        adc = f["fsr/adc"][()]
+        t_mcu = f["fsr/t_mcu_us"][()]
+        t_host = f["fsr/t_host_ns"][()] * 1e-9
+    vals = np.asarray(samples)
+    ts = np.asarray(stamps)
+    k = vals.shape[0]
+    assert k > 400, f"only {k} of {len(adc)} samples reached the inlet"
+    # the inlet got the last k samples of the file, in order, unchanged
+    assert np.array_equal(vals, adc[-k:].astype(float))
+    t_mcu, t_host = t_mcu[-k:] * 1e-6, t_host[-k:]
+    rate = (k - 1) / (ts[-1] - ts[0])
+    assert rate == pytest.approx(100.0 * (1 + 400e-6), rel=2e-3)
+    # stamps are a line of the MCU clock after the first second (of the recording)
+    after = t_mcu - (t_mcu[0] - (len(adc) - k) * 0.01) >= 1.0
+    fit = np.polyfit(t_mcu[after], ts[after], 1)
+    resid = ts[after] - np.polyval(fit, t_mcu[after])
+    arrival_resid = t_host[after] - np.polyval(np.polyfit(t_mcu[after], t_host[after], 1),
+                                               t_mcu[after])
+    lead = t_host - ts  # a stamp is never after its sample arrived, and not long before
+    worst_ms = np.max(np.abs(resid)) * 1e3
+    arrival_ms = np.max(np.abs(arrival_resid)) * 1e3
+    print(f"record --lsl: {k} samples, rate {rate:.3f} Hz, stamp residual from the MCU line "
+          f"max {worst_ms:.3f} ms (arrival times {arrival_ms:.3f} ms), slope-1 "
+          f"{(fit[0] - 1) * 1e6:.0f} ppm, arrival - stamp "
+          f"{np.min(lead) * 1e3:.2f}..{np.max(lead) * 1e3:.2f} ms")
+    assert np.max(np.abs(resid)) < 1e-3
+    assert np.min(lead) > -1e-3 and np.median(lead) < 0.05
