@@ -18,6 +18,7 @@ from rig.cli import dataset as _dataset
 from rig.cli import demo as _demo
 from rig.cli import flash as _flash
 from rig.cli import hw as _hw
+from rig.cli import live as _live
 from rig.cli import models as _models
 from rig.cli import record as _record
 from rig.cli import simulate_session as _simulate_session
@@ -40,7 +41,9 @@ def _root(
     _common.STATE.debug = debug
 
 
-for _module in (_hw, _simulate_session, _record, _calibrate, _dataset, _models, _flash, _demo):
+for _module in (
+    _hw, _simulate_session, _record, _calibrate, _dataset, _models, _flash, _demo, _live
+):
     _module.register(app)
 
 
