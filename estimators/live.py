@@ -29,6 +29,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+import sklearn
 
 from dataset.errors import UsageError
 from estimators.colourmap import colour_features
@@ -150,7 +151,10 @@ class CausalPredictor:
 
     @staticmethod
     def _one(est, x: np.ndarray) -> float:  # noqa: ANN001 - a StreamModel
-        return float(est.predict(x[None, :])[0])
+        # one row: scikit-learn's input checks cost more than the prediction; StreamModel
+        # passes only finite rows on, so skipping them changes no number
+        with sklearn.config_context(assume_finite=True, skip_parameter_validation=True):
+            return float(est.predict(x[None, :])[0])
 
     def push(self, frame_bgr: np.ndarray) -> FrameEstimate:
         """Estimates of the next frame (BGR uint8)."""

@@ -188,14 +188,15 @@ class FrameSource:
                         self._slot.get_nowait()
                         self.dropped += 1
 
-    def frames(self) -> Iterator[Frame]:
-        """Frames as the loop can take them; ends at the end of a file; raises
-        CameraLostError when a camera stops or stalls."""
-        while True:
+    def frames(self, stop: threading.Event | None = None) -> Iterator[Frame]:
+        """Frames as the loop can take them; ends at the end of a file or when ``stop`` is
+        set; raises CameraLostError when a camera stops or stalls."""
+        last = time.monotonic()
+        while stop is None or not stop.is_set():
             try:
-                fr = self._slot.get(timeout=self.stall_s)
+                fr = self._slot.get(timeout=0.1)
             except queue.Empty:
-                if self.is_file and not self.realtime:
+                if (self.is_file and not self.realtime) or time.monotonic() - last < self.stall_s:
                     continue
                 self.ended = (f"no frame from the camera {self.source!r} for "
                               f"{self.stall_s:g} s (after {self.n_read} frames)")
@@ -204,6 +205,7 @@ class FrameSource:
                 if self.ended and self.ended != "end":
                     raise CameraLostError(self.ended)
                 return
+            last = time.monotonic()
             yield fr
 
     def close(self) -> None:
@@ -221,10 +223,15 @@ class FrameSource:
 # ------------------------------------------------------------------------------------------
 
 
-def training_videos(model: Any) -> list[dict[str, Any]]:
+def training_videos(model_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """Size and frame rate of the model's training videos, from the episodes of the split
-    it was trained on (when they are still where the split says); [] when unknown."""
-    split = (getattr(model, "info", {}) or {}).get("split")
+    it was trained on (its manifest names it; when they are still there); [] when unknown."""
+    import json
+
+    try:
+        split = json.loads((Path(model_dir) / "manifest.json").read_text()).get("split")
+    except (OSError, ValueError):
+        return []
     if not split or not Path(split).is_file():
         return []
     try:
@@ -241,12 +248,12 @@ def training_videos(model: Any) -> list[dict[str, Any]]:
         return []
 
 
-def source_warnings(model: Any, size: tuple[int, int], fps: float,
-                    first: np.ndarray | None) -> list[str]:
+def source_warnings(model: Any, model_dir: str | os.PathLike[str], size: tuple[int, int],
+                    fps: float, first: np.ndarray | None) -> list[str]:
     """What differs between this camera and the model's training videos (size, frame rate,
     view: whether the preprocessing finds the marker and the hand in the first frame)."""
     warn = []
-    vids = training_videos(model)
+    vids = training_videos(model_dir)
     if vids:
         sizes = {(v["width"], v["height"]) for v in vids}
         rates = {round(v["fps"], 3) for v in vids}
@@ -435,7 +442,7 @@ def run_live(
     last_status = 0.0
     source.start()
     try:
-        for fr in source.frames():
+        for fr in source.frames(stop):
             est = predictor.push(fr.image)
             t_ready = time.monotonic()
             lat_ms = (t_ready - fr.t_capture_s) * 1e3
@@ -458,7 +465,7 @@ def run_live(
             st.last = row
             for k, h in st.history.items():
                 h.append(row[k])
-            if stop.is_set() or (max_frames is not None and st.frames >= max_frames):
+            if max_frames is not None and st.frames >= max_frames:
                 reason = "stopped"
                 break
             if on_status is not None and t_ready - last_status >= status_interval_s:
@@ -466,6 +473,8 @@ def run_live(
                 _fill(st, lat, times, source, outlet)
                 on_status(st)
                 st.messages = []
+        if stop.is_set():
+            reason = "stopped"
     except CameraLostError as exc:
         reason, message = "camera_lost", str(exc)
     except KeyboardInterrupt:

@@ -307,6 +307,7 @@ class FsrOutlet:
         to_newtons: Callable[[np.ndarray], np.ndarray] | None = None,
         maxsize: int = 256,
     ) -> None:
+        import_pylsl()  # a missing pylsl is an error before the recording starts
         self.name = name
         self.to_newtons = to_newtons
         self.maxsize = maxsize

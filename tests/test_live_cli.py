@@ -2,7 +2,7 @@
 predict`'s causal column; real time with --realtime; its LSL outlet; a camera stream that
 dies mid-run; clear errors.
 
-One module-scoped fixture builds a 12 s 640x360 session, its episode and a small causal
+One module-scoped fixture builds a 10 s 640x360 session, its episode and a small causal
 model (ridge, 3 EM iterations), about a minute on 2 cores.
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -37,7 +38,7 @@ def trained(tmp_path_factory) -> dict[str, Path]:
 
     d = tmp_path_factory.mktemp("live")
     s = d / "s1"
-    simulate_session(s, duration_s=12.0, seed=1, resolution=(640, 360), camera_lead_s=1.0)
+    simulate_session(s, duration_s=10.0, seed=1, resolution=(640, 360), camera_lead_s=1.0)
     cal = calibrate_memory(1, d / "cal1.json")
     ep = d / "ep1.h5"
     build_episode(s / "recording.h5", s / "video.mov", cal, ep)
@@ -214,3 +215,28 @@ def test_live_lsl_and_a_camera_stream_that_dies(trained, tmp_path) -> None:
     assert len(rows) >= len(ts)
     fused = np.asarray(samples)[:, 2]
     assert np.isfinite(fused).sum() > 0.5 * len(fused)
+
+
+def test_live_ctrl_c_ends_cleanly(trained, tmp_path) -> None:
+    """SIGINT (Ctrl-C) mid-run: exit 0, the summary printed, the CSV closed with its rows."""
+    out = tmp_path / "live.csv"
+    p = subprocess.Popen([str(RIG), "live", str(trained["model"]), "--camera",
+                          str(trained["video"]), "--realtime", "-o", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and p.poll() is None:
+            if out.exists() and len(out.read_text().splitlines()) > 5:
+                break
+            time.sleep(0.2)
+        assert p.poll() is None, p.communicate()[1]
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert p.returncode == 0, err
+    assert "frames estimated" in err and "Traceback" not in err
+    rows = _rows(out)
+    assert len(rows) > 5 and rows[-1]["frame"] != ""

@@ -115,7 +115,7 @@ def live_cmd(
         if first is None:
             raise UsageError(f"--camera {camera!r} gave no frame")
         size = (first.image.shape[1], first.image.shape[0])
-        for w in source_warnings(model, size, source.fps, first.image):
+        for w in source_warnings(model, model_dir, size, source.fps, first.image):
             err(f"warning: {w}")
         peak = float((model.info.get("training") or {}).get("peak_force_N") or 0.0)
         full = full_scale if full_scale > 0 else (peak or 10.0)
