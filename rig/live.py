@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from dataset.errors import GripforceError, UsageError
+from dataset.errors import UsageError
 from rig.errors import RigConnectionError
 
 #: CSV columns (``rig predict``'s names where they are the same quantity).
@@ -241,10 +241,10 @@ def training_videos(model_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
         out = []
         for es in Split.load(split, verify=False).episodes:
             ep = Episode.open(es.path)
-            out.append({"name": Path(es.path).stem, "width": int(ep.width),
-                        "height": int(ep.height), "fps": float(ep.fps)})
+            out.append({"name": Path(es.path).stem, "width": int(ep.attrs["width"]),
+                        "height": int(ep.attrs["height"]), "fps": float(ep.fps)})
         return out
-    except (GripforceError, OSError, KeyError, ValueError):
+    except Exception:  # noqa: BLE001 - only a warning depends on it
         return []
 
 
