@@ -115,15 +115,22 @@ class FrameSource:
             self._first = self._read(0, time.monotonic())
         return self._first
 
-    def _read(self, index: int, t0: float) -> Frame | None:
+    def _read(self, index: int, t0: float,
+              late: Callable[[float], bool] | None = None) -> Frame | None | bool:
+        """The next frame; None at the end; False when ``late(pts)`` says it is already
+        too late to show (grabbed, not converted: a camera would not have delivered it)."""
         import cv2
 
-        ok, img = self.cap.read()
-        if not ok or img is None:
+        if not self.cap.grab():
             return None
         pos = float(self.cap.get(cv2.CAP_PROP_POS_MSEC)) * 1e-3
         if self.is_file and self.fps > 0 and not pos > 0:
             pos = index / self.fps
+        if late is not None and late(pos):
+            return False
+        ok, img = self.cap.retrieve()
+        if not ok or img is None:
+            return None
         return Frame(index, pos if self.is_file else time.monotonic() - t0, time.monotonic(), img)
 
     def start(self) -> FrameSource:
@@ -151,8 +158,23 @@ class FrameSource:
             first = self._first
             i = 0
             pts0: float | None = None
+            period = 1.0 / self.fps if self.fps > 0 else 1.0 / 30
+
+            def late(pts: float) -> bool:
+                # realtime file: a frame whose presentation time is a period past is skipped
+                # (the decoder fell behind; a camera would have dropped it)
+                return pts0 is not None and time.monotonic() > t_start + (pts - pts0) + period
+
             while not self._stop.is_set():
-                fr = first if (first is not None and i == 0) else self._read(i, t_start)
+                if first is not None and i == 0:
+                    fr = first
+                else:
+                    fr = self._read(i, t_start, late if self.realtime else None)
+                if fr is False:
+                    self.n_read += 1
+                    self.dropped += 1
+                    i += 1
+                    continue
                 if fr is None:
                     self.ended = "end" if self.is_file else (
                         f"the camera {self.source!r} stopped delivering frames after "

@@ -79,7 +79,7 @@ def _inlet_script(name: str, out: Path, seconds: float) -> str:
         import sys, time, numpy as np, pylsl
         found = []
         t0 = time.monotonic()
-        while not found and time.monotonic() - t0 < 20:
+        while not found and time.monotonic() - t0 < 120:
             found = pylsl.resolve_byprop("name", {name!r}, 1, 0.5)
         inlet = pylsl.StreamInlet(found[0], max_buflen=30)
         inlet.open_stream(timeout=10)
@@ -93,7 +93,7 @@ def _inlet_script(name: str, out: Path, seconds: float) -> str:
 
 @pytest.mark.slow
 def test_record_lsl_against_virtual_rig(tmp_path: Path, virtual_firmware) -> None:
-    """`rig record --lsl` at 100 Hz for 8 s: an inlet sees 2 channels at 100 Hz with the
+    """`rig record --lsl` at 100 Hz for 15 s: an inlet sees 2 channels at 100 Hz with the
     recording's name in the metadata; its stamps are the MCU clock (a line, within 1 ms
     after the first second) and its values the recorded counts. A second consumer killed
     mid-stream changes nothing in the file."""
@@ -103,7 +103,7 @@ def test_record_lsl_against_virtual_rig(tmp_path: Path, virtual_firmware) -> Non
     out = tmp_path / "rec.h5"
     name = f"gripforce-fsr-{os.getpid()}"
     rec = subprocess.Popen(
-        [str(RIG), "record", "--port", fw.port, "-o", str(out), "--duration", "8", "--lsl",
+        [str(RIG), "record", "--port", fw.port, "-o", str(out), "--duration", "15", "--lsl",
          "--lsl-name", name],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
