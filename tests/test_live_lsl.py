@@ -178,3 +178,29 @@ def test_record_lsl_against_virtual_rig(tmp_path: Path, virtual_firmware) -> Non
           f"{np.min(lead) * 1e3:.2f}..{np.max(lead) * 1e3:.2f} ms")
     assert np.max(np.abs(resid)) < 1e-3
     assert np.min(lead) > -1e-3 and np.median(lead) < 0.05
+
+
+def test_fsr_outlet_converts_to_newtons_and_names_the_session(tmp_path: Path) -> None:
+    """With a calibration the FSR stream carries newtons (the calibration's own curve);
+    a recording's session id (the coded sync's, when present) goes into the metadata."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_estimators import calibrate_memory
+
+    from dataset.calibration import Calibration
+    from rig.lsl import FsrOutlet, newtons_function, session_id_of
+
+    cal_path = calibrate_memory(2, tmp_path / "cal.json")
+    out = FsrOutlet(to_newtons=newtons_function(cal_path))
+    counts = np.array([[100, 200], [400, 800], [0, 1023]])
+    rows = np.column_stack([np.array([10_000, 20_000, 30_000]), counts,
+                            np.array([1_000_000_000, 1_010_000_000, 1_020_000_000])])
+    values, stamps = out._convert(rows.astype(np.int64))
+    expected, _ = Calibration.load(cal_path).apply(counts)
+    np.testing.assert_allclose(values, expected)
+    assert np.all(np.diff(stamps) > 0)
+    assert session_id_of({"session_id": 0xDEADBEEF}) == "deadbeef"
+    assert session_id_of({"subject": "s01"}) is None
+    from dataset.errors import UsageError
+
+    with pytest.raises(UsageError, match="no such file"):
+        newtons_function(tmp_path / "missing.json")
