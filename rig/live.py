@@ -218,8 +218,8 @@ class FrameSource:
             try:
                 fr = self._slot.get(timeout=0.1)
             except queue.Empty:
-                if (self.is_file and not self.realtime) or time.monotonic() - last < self.stall_s:
-                    continue
+                if self.is_file or time.monotonic() - last < self.stall_s:
+                    continue  # a file has no stall: a realtime one may be skipping late frames
                 self.ended = (f"no frame from the camera {self.source!r} for "
                               f"{self.stall_s:g} s (after {self.n_read} frames)")
                 raise CameraLostError(self.ended) from None
