@@ -234,8 +234,11 @@ def test_live_lsl_and_a_camera_stream_that_dies(trained, tmp_path) -> None:
     assert np.all(lag > 0) and np.median(lag) < 0.5
     rows = _rows(out)
     assert len(rows) >= len(ts)
-    fused = np.asarray(samples)[:, 2]
-    assert np.isfinite(fused).sum() > 0.5 * len(fused)
+    # what the inlet got is what the CSV shows (float32 on the wire, 6 digits in the CSV)
+    fused, csv_fused = np.asarray(samples)[:, 2], _col(rows, "fused_N")
+    assert np.isnan(fused).sum() <= np.isnan(csv_fused).sum()
+    for v in fused[np.isfinite(fused)]:
+        assert np.min(np.abs(csv_fused[np.isfinite(csv_fused)] - v)) <= 1e-4 * max(1.0, abs(v))
 
 
 def test_live_ctrl_c_ends_cleanly(trained, tmp_path) -> None:
