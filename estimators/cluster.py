@@ -18,7 +18,6 @@ Without a cluster named, nothing here is imported and no Dask process is started
 
 from __future__ import annotations
 
-import hashlib
 import os
 import tempfile
 from collections.abc import Callable
@@ -135,35 +134,32 @@ def _episode_files(ep: Any) -> dict[str, Any]:
 
 
 def _run_job(job: Any, shipped: dict[str, Any] | None) -> Any:
-    """A cluster task: one part's rows (on the worker)."""
+    """A cluster task: one part's rows (on the worker). A shipped episode and its video are
+    written to a temporary folder of this task's own, removed when the part is done."""
     from dataclasses import replace
 
     from estimators.parts import run_part
 
-    if shipped is not None:
-        job = replace(job, episode=_materialise(shipped))
-    return run_part(job)
+    if shipped is None:
+        return run_part(job)
+    with tempfile.TemporaryDirectory(prefix="gripforce-shipped-") as td:
+        return run_part(replace(job, episode=_materialise(shipped, Path(td))))
 
 
-def _materialise(files: dict[str, Any]) -> str:
-    """Write a shipped episode and its video into this worker's temporary folder (once per
-    episode) and return the episode's path there."""
-    digest = hashlib.sha256(files["episode"]).hexdigest()[:16]
+def _materialise(files: dict[str, Any], root: Path) -> str:
+    """Write a shipped episode and its video under ``root``, at their relative place, and
+    return the episode's path there."""
     rel = Path(files["video_relpath"])
     ups = sum(1 for part in rel.parts if part == "..")
-    root = Path(tempfile.gettempdir()) / "gripforce-shipped" / digest
     ep_dir = root.joinpath(*(["e"] * ups))
-    ep_path = ep_dir / files["name"]
     video = (ep_dir / rel).resolve()
     if not str(video).startswith(str(root.resolve())):
         raise UsageError(f"shipped video path {rel} leaves its folder")
-    if not ep_path.is_file():
-        video.parent.mkdir(parents=True, exist_ok=True)
-        ep_dir.mkdir(parents=True, exist_ok=True)
-        for target, data in ((video, files["video"]), (ep_path, files["episode"])):
-            tmp = target.with_name(target.name + f".tmp-{os.getpid()}-{_token()}")
-            tmp.write_bytes(data)
-            os.replace(tmp, target)
+    video.parent.mkdir(parents=True, exist_ok=True)
+    ep_dir.mkdir(parents=True, exist_ok=True)
+    video.write_bytes(files["video"])
+    ep_path = ep_dir / files["name"]
+    ep_path.write_bytes(files["episode"])
     return str(ep_path)
 
 
