@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.benchmarks import load_benchmark
 
 from rig.cli import run
 
@@ -29,8 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> dict[str, Path]:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from bench_estimators import calibrate_memory
+    calibrate_memory = load_benchmark("bench_estimators").calibrate_memory
 
     from dataset.build import build_episode
     from dataset.split import SplitConfig, make_split

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.benchmarks import load_benchmark
 
 from rig.lsl import LOOPBACK_CONFIG, ClockMap
 
@@ -183,8 +184,7 @@ def test_record_lsl_against_virtual_rig(tmp_path: Path, virtual_firmware) -> Non
 def test_fsr_outlet_converts_to_newtons_and_names_the_session(tmp_path: Path) -> None:
     """With a calibration the FSR stream carries newtons (the calibration's own curve);
     a recording's session id (the coded sync's, when present) goes into the metadata."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from bench_estimators import calibrate_memory
+    calibrate_memory = load_benchmark("bench_estimators").calibrate_memory
 
     from dataset.calibration import Calibration
     from rig.lsl import FsrOutlet, newtons_function, session_id_of

@@ -18,16 +18,14 @@ from __future__ import annotations
 import select
 import signal
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO))
+from rig.device import Rig
 
-from rig.device import Rig  # noqa: E402
+REPO = Path(__file__).resolve().parents[2]
 
 ELF = REPO / "firmware" / "build" / "gripforce.elf"
 SIM = REPO / "firmware" / "sim" / "build" / "gf_sim"
