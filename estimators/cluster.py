@@ -90,7 +90,9 @@ class Cluster:
             where = str(Path(ep.path).resolve())
             shipped = None
             if self.ship_videos:
-                shipped = self.client.scatter(_episode_files(ep), broadcast=False)
+                # one future for the whole dict (a dict given to scatter would be scattered
+                # under its own keys, the same for every episode)
+                shipped = self.client.scatter([_episode_files(ep)], hash=False)[0]
             jobs = P.plan_parts(ep, params, n_parts, path=where) if n_parts > 1 else None
             if jobs is None:  # one part (a short video, or no colour start before the cut)
                 jobs = P.plan_parts(ep, params, 1, path=where)
