@@ -69,12 +69,15 @@ def _cosine_ramp(n: int) -> np.ndarray:
     return 0.5 - 0.5 * np.cos(np.linspace(0.0, math.pi, n))
 
 
-def builtin_profile(seed: int = 0, duration_s: float = 100.0, *, max_force_N: float = 15.0,
-                    rate_hz: float = 1000.0) -> TabulatedProfile:
-    """The default session: blocks of clench cycles (depth 1.5..max N, 0.3..3 Hz), holds with a
+def random_profile(seed: int = 0, duration_s: float = 100.0, *, max_force_N: float = 15.0,
+                   rate_hz: float = 1000.0) -> TabulatedProfile:
+    """The ``random`` profile (the default before the grip protocol): blocks of clench cycles (depth 1.5..max N, 0.3..3 Hz), holds with a
     little tremor, and rests, both sensors nearly equal (a few % asymmetry that drifts slowly).
 
     Deterministic in ``seed``; periodic (starts and ends at rest). Tabulated at ``rate_hz``.
+    Its range is not designed: a session's strongest grips may all fall in one stretch, so a
+    test block there holds forces no training frame reaches (see docs/formats/split.md,
+    coverage).
     """
     if not duration_s > 0:
         raise UsageError(f"duration_s must be > 0, got {duration_s!r}")
@@ -130,6 +133,90 @@ def builtin_profile(seed: int = 0, duration_s: float = 100.0, *, max_force_N: fl
     left = mean * (1.0 + asym)
     right = mean * (1.0 - asym)
     return TabulatedProfile(t, np.stack([left, right], axis=1), periodic=True)
+
+
+class FollowerProfile(TabulatedProfile):
+    """A participant who follows a grip protocol's target (rig.grip_protocol) on both sensors.
+
+    The participant reacts ``lag_s`` late, responds with a first-order lag of ``tau_s``,
+    presses ``gain`` times the target (a steady error), wobbles by ``wobble`` (relative, slow,
+    a few seconds' period) and trembles by ``tremor`` (relative, 8..10 Hz); the two sensors
+    differ by a slowly drifting asymmetry of a few percent, as in :func:`random_profile`.
+    Parameters left ``None`` are drawn from ``seed``. Tabulated at ``rate_hz``; periodic.
+    """
+
+    def __init__(self, protocol, seed: int = 0, *, lag_s: float | None = None,
+                 tau_s: float = 0.08, gain: float | None = None, wobble: float | None = None,
+                 tremor: float | None = None, rate_hz: float = 1000.0) -> None:
+        from scipy.signal import lfilter
+
+        rng = np.random.default_rng([int(seed), 0x464F4C])
+        self.protocol = protocol
+        self.lag_s = float(rng.uniform(0.15, 0.3) if lag_s is None else lag_s)
+        self.gain = float(rng.uniform(0.95, 1.0) if gain is None else gain)
+        self.wobble = float(0.01 if wobble is None else wobble)
+        self.tremor = float(rng.uniform(0.008, 0.012) if tremor is None else tremor)
+        self.tau_s = float(tau_s)
+        if not (self.lag_s >= 0 and self.tau_s > 0 and self.gain > 0 and self.wobble >= 0
+                and self.tremor >= 0):
+            raise UsageError("lag_s, wobble and tremor must be >= 0; tau_s and gain > 0")
+        duration_s = float(protocol.duration_s)
+        n = int(round(duration_s * rate_hz)) + 1
+        t = np.linspace(0.0, duration_s, n)
+        dt = t[1] - t[0]
+        wanted = protocol.target(t - self.lag_s)
+        a = dt / (self.tau_s + dt)
+        mean = lfilter([a], [1.0, a - 1.0], wanted, zi=[wanted[0] * (1 - a)])[0]
+        ph = rng.uniform(0, 2 * math.pi, size=4)
+        slow = self.wobble * (np.sin(2 * math.pi * t / rng.uniform(3.0, 6.0) + ph[0])
+                              + 0.5 * np.sin(2 * math.pi * t / rng.uniform(1.2, 2.0) + ph[1])
+                              ) / 1.5
+        f_tr = rng.uniform(8.0, 10.0) + 0.5 * np.sin(2 * math.pi * t / 7.0 + ph[2])
+        trem = self.tremor * np.sin(2 * math.pi * np.cumsum(f_tr) * dt + ph[3])
+        mean = np.maximum(self.gain * mean * (1.0 + slow + trem), 0.0)
+        # end at rest (the profile is periodic)
+        taper_n = min(int(0.3 * rate_hz), n // 4)
+        if taper_n > 1:
+            mean[-taper_n:] *= _cosine_ramp(taper_n)[::-1]
+        phase = rng.uniform(0, 2 * math.pi, size=2)
+        asym = 0.04 * np.sin(2 * math.pi * t / rng.uniform(15.0, 40.0) + phase[0]) \
+            + 0.02 * np.sin(2 * math.pi * t / rng.uniform(3.0, 8.0) + phase[1])
+        super().__init__(t, np.stack([mean * (1.0 + asym), mean * (1.0 - asym)], axis=1),
+                         periodic=True)
+
+
+def protocol_profile(seed: int = 0, duration_s: float = 100.0, *,
+                     rate_hz: float = 1000.0) -> FollowerProfile:
+    """The ``protocol`` profile (the default): a participant (:class:`FollowerProfile`, seeded)
+    following the built-in grip protocol (:func:`rig.grip_protocol.builtin_protocol`): holds
+    at 2, 5, 8, 11 and 14 N, slow and fast clench cycles and ramps, every level in every third
+    of the session, in a seeded order with seeded timing and tremor."""
+    from rig.grip_protocol import builtin_protocol
+
+    if not duration_s > 0:
+        raise UsageError(f"duration_s must be > 0, got {duration_s!r}")
+    return FollowerProfile(builtin_protocol(seed, duration_s), seed, rate_hz=rate_hz)
+
+
+#: The built-in profiles by name (``rig simulate session --profile NAME``); the first is the
+#: default.
+PROFILE_NAMES = ("protocol", "random")
+
+
+def named_profile(name: str, seed: int = 0, duration_s: float = 100.0) -> TabulatedProfile:
+    """A built-in profile by name (see :data:`PROFILE_NAMES`)."""
+    if name == "protocol":
+        return protocol_profile(seed, duration_s)
+    if name == "random":
+        return random_profile(seed, duration_s)
+    raise UsageError(f"unknown profile {name!r}: give one of {', '.join(PROFILE_NAMES)} or a "
+                     "CSV file t_s,left_N,right_N")
+
+
+def builtin_profile(seed: int = 0, duration_s: float = 100.0) -> TabulatedProfile:
+    """The default session profile: :func:`protocol_profile` (the old default is
+    :func:`random_profile`, by name ``random``)."""
+    return protocol_profile(seed, duration_s)
 
 
 class CsvProfile(TabulatedProfile):
