@@ -101,7 +101,9 @@ def main() -> int:
     t0 = time.perf_counter()
     model = fit_force_model(eps, cfg, on_progress=lambda m: print(m, file=sys.stderr))
     print(f"training: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    results = [evaluate_episode(model, ep) for ep in eps]
+    from estimators.evaluate import training_label_range
+
+    results = [evaluate_episode(model, ep, training_label_range(eps)) for ep in eps]
     write_report(results, model, wd / "report")
     print(f"{'stream':<36}" + "".join(f"{r.name + ' MSE':>14}{r.name + ' r2':>10}"
                                       for r in results))

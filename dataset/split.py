@@ -1,4 +1,4 @@
-"""Train/test splits: contiguous test blocks, never random frames (schema "gripforce.split" v1).
+"""Train/test splits: contiguous test blocks, never random frames (schema "gripforce.split" v2).
 
 Neighbouring frames are near-duplicates, so a random frame split leaks. Two ways to split:
 
@@ -8,6 +8,14 @@ Neighbouring frames are near-duplicates, so a random frame split leaks. Two ways
   ``guard_seconds`` on both sides that belongs to neither set, so filters and neighbouring
   frames cannot carry information across. Train = the rest.
 - ``by="episode"``: whole episodes held out (``test_episodes`` of them, chosen at random).
+
+Coverage: a test block whose labels lie outside the range of the training labels asks a model
+to extrapolate (a participant who squeezes hardest once, late, makes such a block). Each split
+records, per test block, the share of its valid frames whose mean-force label lies outside
+the training labels' range (all episodes' train frames pooled, as `rig train` pools them) and,
+per sensor, the share above that sensor's training maximum (:func:`coverage`). Block placement
+is seeded (``place="seeded"``, the default) or chosen to minimise the uncovered share
+(``place="coverage"``, :func:`place_for_coverage`).
 
 The JSON records, per episode, its path (relative to the split file), ``content_sha256`` (see
 dataset.episode), the frame ranges ``[start, stop)`` of train, test and guard, and the reason.
@@ -20,7 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -31,8 +39,13 @@ from dataset.errors import FormatError, UsageError
 from dataset.jsonutil import write_new_text
 
 SCHEMA = "gripforce.split"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Versions :meth:`Split.load` reads (v1 has no coverage; v2 adds it, nothing else changed).
+READ_VERSIONS = (1, 2)
 BY_CHOICES = ("block", "episode")
+PLACE_CHOICES = ("seeded", "coverage")
+#: `rig dataset split` warns when a test block has more than this share of uncovered frames.
+COVERAGE_WARN_SHARE = 0.02
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,6 +62,8 @@ class SplitConfig:
     by: str = "block"
     #: Episodes held out with by="episode" (None: a quarter, at least one).
     test_episodes: int | None = None
+    #: Block placement with by="block": "seeded" (uniform, the default) or "coverage".
+    place: str = "seeded"
 
     def __post_init__(self) -> None:
         if not self.test_seconds > 0:
@@ -57,6 +72,11 @@ class SplitConfig:
             raise UsageError(f"--guard-seconds must be >= 0, got {self.guard_seconds}")
         if self.by not in BY_CHOICES:
             raise UsageError(f"--by must be one of {', '.join(BY_CHOICES)}, got {self.by!r}")
+        if self.place not in PLACE_CHOICES:
+            raise UsageError(f"--place must be one of {', '.join(PLACE_CHOICES)}, got "
+                             f"{self.place!r}")
+        if self.place == "coverage" and self.by != "block":
+            raise UsageError("--place coverage places test blocks: use it with --by block")
         if self.test_episodes is not None and self.test_episodes < 1:
             raise UsageError(f"--test-episodes must be >= 1, got {self.test_episodes}")
 
@@ -73,6 +93,8 @@ class EpisodeSplit:
     test: list[tuple[int, int]]
     guard: list[tuple[int, int]]
     reason: str
+    #: Per test block (same order as ``test``): see :func:`coverage` (empty in v1 files).
+    coverage: list[dict[str, Any]] = field(default_factory=list)
 
     def mask(self, which: str) -> np.ndarray:
         """(n_frames,) bool mask of the "train", "test" or "guard" ranges."""
@@ -109,6 +131,7 @@ class Split:
                     "test": [list(r) for r in e.test],
                     "guard": [list(r) for r in e.guard],
                     "reason": e.reason,
+                    "coverage": e.coverage,
                 }
                 for e in self.episodes
             ],
@@ -132,9 +155,10 @@ class Split:
         if not isinstance(d, dict) or d.get("schema") != SCHEMA:
             raise FormatError(f"{p}: not a gripforce split (schema {d.get('schema')!r})"
                               if isinstance(d, dict) else f"{p}: not a gripforce split")
-        if d.get("schema_version") != SCHEMA_VERSION:
+        if d.get("schema_version") not in READ_VERSIONS:
             raise FormatError(f"{p}: split schema_version {d.get('schema_version')!r} is not "
-                              f"supported (this gripforce reads {SCHEMA_VERSION})")
+                              f"supported (this gripforce reads versions "
+                              f"{', '.join(map(str, READ_VERSIONS))})")
         base = p.resolve().parent
         eps = []
         try:
@@ -148,6 +172,7 @@ class Split:
                     test=[(int(a), int(b)) for a, b in e["test"]],
                     guard=[(int(a), int(b)) for a, b in e.get("guard", [])],
                     reason=str(e.get("reason", "")),
+                    coverage=[dict(c) for c in e.get("coverage", [])],
                 ))
         except (KeyError, TypeError, ValueError) as exc:
             raise FormatError(f"{p}: damaged split entry ({exc!r})") from exc
@@ -196,12 +221,155 @@ def block_ranges(
             "use a shorter --test-seconds or --by episode"
         )
     s = lo + int(rng.integers(0, n_pos))
+    train, test, g, _ = _fixed_block(n_frames, block, guard, s)
+    return train, test, g, n_pos
+
+
+@dataclass(frozen=True)
+class Labels:
+    """The labels coverage looks at, of one episode: valid frames only (NaN elsewhere)."""
+
+    mean: np.ndarray  # (F,) mean of both sensors
+    sensors: np.ndarray  # (F, 2) left, right
+
+    @classmethod
+    def of(cls, ep: Any) -> Labels:
+        ok = np.asarray(ep.valid, bool) & np.isfinite(ep.force_mean_N)
+        mean = np.where(ok, ep.force_mean_N, np.nan)
+        sensors = np.where(ok[:, None], ep.force_N, np.nan)
+        return cls(mean=np.asarray(mean, float), sensors=np.asarray(sensors, float))
+
+
+def _in_ranges(x: np.ndarray, ranges: list[tuple[int, int]]) -> np.ndarray:
+    if not ranges:
+        return x[:0]
+    return np.concatenate([x[a:b] for a, b in ranges])
+
+
+def training_extent(labels: list[Labels], trains: list[list[tuple[int, int]]]
+                    ) -> tuple[float, float, np.ndarray]:
+    """(min, max) of the pooled training mean-force labels and the per-sensor maxima (2,)."""
+    m = np.concatenate([_in_ranges(lb.mean, tr) for lb, tr in zip(labels, trains, strict=True)])
+    s = np.concatenate([_in_ranges(lb.sensors, tr).reshape(-1, 2)
+                        for lb, tr in zip(labels, trains, strict=True)])
+    m = m[np.isfinite(m)]
+    if m.size == 0:
+        return math.nan, math.nan, np.full(2, np.nan)
+    with np.errstate(all="ignore"):
+        smax = np.nanmax(s, axis=0) if s.size else np.full(2, np.nan)
+    return float(m.min()), float(m.max()), np.asarray(smax, float)
+
+
+def block_coverage(labels: Labels, block: tuple[int, int], lo: float, hi: float,
+                   sensor_max: np.ndarray) -> dict[str, Any]:
+    """Coverage of one test block against a training extent (pure).
+
+    ``outside_share``: the share of the block's valid frames whose mean-force label lies
+    outside ``[lo, hi]``; ``above_max_share``: per sensor (left, right), the share above that
+    sensor's training maximum. Shares are of valid frames (0 when the block has none)."""
+    a, b = block
+    m = labels.mean[a:b]
+    ok = np.isfinite(m)
+    n = int(ok.sum())
+    mv = m[ok]
+    sv = labels.sensors[a:b][ok]
+    if n == 0 or not math.isfinite(lo):
+        outside = 0.0 if n == 0 else 1.0
+        above = [0.0 if n == 0 else 1.0] * 2
+    else:
+        outside = float(np.mean((mv < lo) | (mv > hi)))
+        above = [float(np.mean(sv[:, i] > sensor_max[i])) if np.isfinite(sensor_max[i])
+                 else 1.0 for i in range(2)]
+    return {
+        "block": [int(a), int(b)],
+        "n_valid": n,
+        "outside_share": outside,
+        "above_max_share": above,
+        "train_range": [lo, hi],
+        "train_sensor_max": [float(v) for v in sensor_max],
+        "test_range": [float(mv.min()), float(mv.max())] if n else [None, None],
+    }
+
+
+def coverage(labels: list[Labels], trains: list[list[tuple[int, int]]],
+             tests: list[list[tuple[int, int]]]) -> list[list[dict[str, Any]]]:
+    """Per episode, per test block: :func:`block_coverage` against the pooled training labels
+    of all episodes (the training set `rig train` fits on)."""
+    lo, hi, smax = training_extent(labels, trains)
+    return [[block_coverage(lb, blk, lo, hi, smax) for blk in te]
+            for lb, te in zip(labels, tests, strict=True)]
+
+
+def _block_score(labels: list[Labels], trains, tests) -> tuple[float, float]:
+    cov = coverage(labels, trains, tests)
+    shares = [c["outside_share"] for per in cov for c in per]
+    return (max(shares, default=0.0), float(sum(shares)))
+
+
+def place_for_coverage(labels: list[Labels], n_frames: list[int], spans: list[tuple[int, int]],
+                       blocks: list[int], guards: list[int], starts: list[int],
+                       step: int) -> list[int]:
+    """Block starts that minimise the uncovered share (the worst block's, then the sum).
+
+    Coordinate descent from the seeded ``starts``: each episode's block in turn is moved to
+    the best of its positions (every ``step`` frames inside its span, plus its current one),
+    the others held; ties keep the position nearest the seeded start. Stops when a sweep
+    changes nothing (at most 5 sweeps). Uses labels only, never features."""
+    cur = list(starts)
+
+    def ranges(i: int, s: int):
+        tr, te, _, _ = _fixed_block(n_frames[i], blocks[i], guards[i], s)
+        return tr, te
+
+    for _ in range(5):
+        changed = False
+        for i in range(len(cur)):
+            lo, hi = spans[i]
+            cands = sorted(set(range(lo, hi - blocks[i] + 1, max(step, 1))) | {cur[i]})
+            best = None
+            for s in cands:
+                trs, tes = [], []
+                for j in range(len(cur)):
+                    tr, te = ranges(j, s if j == i else cur[j])
+                    trs.append(tr)
+                    tes.append(te)
+                key = (*_block_score(labels, trs, tes), abs(s - starts[i]))
+                if best is None or key < best[0]:
+                    best = (key, s)
+            if best[1] != cur[i]:
+                cur[i] = best[1]
+                changed = True
+        if not changed:
+            break
+    return cur
+
+
+def _fixed_block(n_frames: int, block: int, guard: int, s: int):
+    """Train, test, guard ranges of a block starting at frame ``s`` (pure)."""
     test = [(s, s + block)]
     g = [r for r in ((max(0, s - guard), s), (s + block, min(n_frames, s + block + guard)))
          if r[1] > r[0]]
     train = [r for r in ((0, max(0, s - guard)), (min(n_frames, s + block + guard), n_frames))
              if r[1] > r[0]]
-    return train, test, g, n_pos
+    return train, test, g, 1
+
+
+def coverage_warnings(split: Split, warn_share: float = COVERAGE_WARN_SHARE) -> list[str]:
+    """One line per test block whose uncovered share exceeds ``warn_share``."""
+    out = []
+    for e in split.episodes:
+        for c in e.coverage:
+            if c["outside_share"] > warn_share:
+                a, b = c["block"]
+                hi = c["train_range"][1]
+                top = c["test_range"][1]
+                out.append(
+                    f"{e.path.name}: test block [{a}, {b}) has {100 * c['outside_share']:.1f} % of "
+                    f"its frames outside the training labels' range "
+                    f"{c['train_range'][0]:.2f}..{hi:.2f} (its own reaches {top:.2f}); models "
+                    "must extrapolate there. Record a session that covers its range (rig record "
+                    "--protocol builtin) or place the blocks with --place coverage")
+    return out
 
 
 def make_split(episodes: list[str | os.PathLike[str]], config: SplitConfig) -> Split:
@@ -224,7 +392,9 @@ def make_split(episodes: list[str | os.PathLike[str]], config: SplitConfig) -> S
         "seed": config.seed,
         "by": config.by,
     }
+    labels = [Labels.of(ep) for ep in eps]
     if config.by == "block":
+        params["place"] = config.place
         for i, (p, ep) in enumerate(zip(paths, eps, strict=True)):
             rng = np.random.default_rng([config.seed, i])
             block = int(round(config.test_seconds * ep.fps))
@@ -240,6 +410,8 @@ def make_split(episodes: list[str | os.PathLike[str]], config: SplitConfig) -> S
             )
             out.append(EpisodeSplit(path=p, content_sha256=ep.content_sha256, n_frames=len(ep),
                                     fps=ep.fps, train=train, test=test, guard=g, reason=reason))
+        if config.place == "coverage":
+            out = _replace_for_coverage(out, eps, labels, config)
     else:
         n = len(eps)
         if n < 2:
@@ -262,5 +434,33 @@ def make_split(episodes: list[str | os.PathLike[str]], config: SplitConfig) -> S
                 train=[] if is_test else whole, test=whole if is_test else [], guard=[],
                 reason=reason,
             ))
+    cov = coverage(labels, [e.train for e in out], [e.test for e in out])
+    out = [replace(e, coverage=c) for e, c in zip(out, cov, strict=True)]
     return Split(episodes=out, parameters=params,
                  created_utc=datetime.now(UTC).isoformat(timespec="seconds"))
+
+
+def _replace_for_coverage(out: list[EpisodeSplit], eps: list[Any], labels: list[Labels],
+                          config: SplitConfig) -> list[EpisodeSplit]:
+    """Move the seeded blocks to the placement :func:`place_for_coverage` finds."""
+    blocks = [e.test[0][1] - e.test[0][0] for e in out]
+    guards = [int(math.ceil(config.guard_seconds * e.fps)) for e in out]
+    spans = [_valid_span(ep.valid) for ep in eps]
+    seeded = [e.test[0][0] for e in out]
+    step = max(1, int(round(min(e.fps for e in out) / 4)))  # a quarter second
+    new = place_for_coverage(labels, [e.n_frames for e in out], spans, blocks, guards,
+                             seeded, step)
+    res = []
+    for e, s0, s, block, guard, span in zip(out, seeded, new, blocks, guards, spans,
+                                            strict=True):
+        train, test, g, _ = _fixed_block(e.n_frames, block, guard, s)
+        reason = (
+            f"one contiguous test block of {block} frames ({config.test_seconds:g} s at "
+            f"{e.fps:.3f} fps) starting at frame {s}, placed to minimise the share of test "
+            f"labels outside the training labels' range (--place coverage: every "
+            f"{step}-frame position inside the valid span [{span[0]}, {span[1]}), ties nearest "
+            f"the seeded start {s0}, seed {config.seed}); {guard} guard frames "
+            f"({config.guard_seconds:g} s) on each side belong to neither set; train is the rest"
+        )
+        res.append(replace(e, train=train, test=test, guard=g, reason=reason))
+    return res

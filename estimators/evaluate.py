@@ -21,6 +21,11 @@ mean of the left and right curves' counts at that force), so the unit is what th
 raw-count labels would have been. Without a calibration (raw builds) the labels already are
 counts and the ADC column equals the MSE column.
 
+Covered frames: each metric is also given on the test frames whose label lies inside the
+range of the training labels (all episodes' usable train frames pooled, as training pools
+them: :func:`training_label_range`), as ``*_covered`` (``n_covered`` frames). The difference
+is what the out-of-range part of a test block costs (see `rig dataset split`'s coverage).
+
 Error by force band (``force_bands``): the scored frames of each episode in ``N_BANDS`` equal
 bands of the true force, from 0 to the episode's largest test label, with the mean error
 (estimate - truth: a regression reads low where its training rows were few) and the RMSE of
@@ -169,8 +174,38 @@ def beyond_training(result: EpisodeResult, model: ForceModel) -> str | None:
     )
 
 
-def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
-    """Predict the episode's test ranges and score every stream."""
+def training_label_range(episodes: list[EpisodeData]) -> tuple[float, float]:
+    """(min, max) of the usable training labels of all episodes, pooled (NaN if none)."""
+    ys = []
+    for ep in episodes:
+        m = np.zeros(len(ep.raw), bool)
+        for a, b in ep.train:
+            m[a:b] = True
+        m &= ep.usable & np.isfinite(ep.force_mean_N)
+        ys.append(ep.force_mean_N[m])
+    y = np.concatenate(ys) if ys else np.zeros(0)
+    return (float(y.min()), float(y.max())) if y.size else (float("nan"), float("nan"))
+
+
+def _scores(y: np.ndarray, p: np.ndarray, to_counts, units: str) -> tuple[float, float, float]:
+    """(MSE, r2, MSE in ADC counts^2) of estimates ``p`` against truth ``y``."""
+    if y.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    mse = float(np.mean((y - p) ** 2))
+    if units != "N":
+        mse_adc = mse
+    elif to_counts is not None:
+        mse_adc = float(np.mean((to_counts(y) - to_counts(p)) ** 2))
+    else:
+        mse_adc = float("nan")
+    return mse, r2_score(y, p), mse_adc
+
+
+def evaluate_episode(model: ForceModel, ep: EpisodeData,
+                     train_range: tuple[float, float] | None = None) -> EpisodeResult:
+    """Predict the episode's test ranges and score every stream (also on the covered frames,
+    those whose label lies inside ``train_range``, see :func:`training_label_range`; without
+    it the episode's own training labels' range)."""
     pred = model.predict_episode(ep, ep.test)
     n = len(ep.raw)
     cums = np.full(n, np.nan)
@@ -193,6 +228,11 @@ def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
     y = ep.force_mean_N
     rng_N = float(np.ptp(y[ep.usable & np.isfinite(y)])) if np.any(ep.usable) else float("nan")
     to_counts = newtons_to_counts_fn(ep.calibration) if ep.label_units == "N" else None
+    if train_range is None:
+        train_range = training_label_range([ep])
+    lo, hi = train_range
+    with np.errstate(invalid="ignore"):
+        covered = use & (y >= lo) & (y <= hi)
     metrics: dict[str, dict[str, float]] = {}
     for k, p in est.items():
         m = use & np.isfinite(p)
@@ -214,6 +254,10 @@ def evaluate_episode(model: ForceModel, ep: EpisodeData) -> EpisodeResult:
             "rmse_pct_range": 100 * rmse / rng_N if rng_N > 0 else float("nan"),
             "mse_adc": mse_adc,
         }
+        mc = covered & np.isfinite(p)
+        mse_c, r2_c, adc_c = _scores(y[mc], p[mc], to_counts, ep.label_units)
+        metrics[k].update({"n_covered": int(mc.sum()), "mse_N2_covered": mse_c,
+                           "r2_covered": r2_c, "mse_adc_covered": adc_c})
     t = np.arange(n) / ep.fps
     only = int((use & pred["spatial_colour_only"]).sum())
     trained = np.zeros(n, bool)
@@ -295,6 +339,24 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
         if k == "stacked" and observes_stacked:
             title = "Spatial + temporal integrals (stacked; what the Kalman filter observes)"
         lines.append(f"| {title} |{cells}|")
+    lines += [
+        "",
+        "On the covered test frames (label inside the training labels' range; "
+        + ", ".join(f"{r.name} {r.metrics['fused']['n_covered']} of "
+                    f"{r.metrics['fused']['n_frames']}" for r in results)
+        + "):",
+        "",
+        head,
+        "|---|" + "---|---|" * len(names),
+    ]
+    for k in STREAMS:
+        if k == "stacked" and not has_stacked:
+            continue
+        cells = "|".join(
+            f" {_fmt(r.metrics[k]['mse_N2_covered'], 4)} | {_fmt(r.metrics[k]['r2_covered'])} "
+            for r in results
+        )
+        lines.append(f"| {STREAM_TITLES[k]} |{cells}|")
     observed = (
         "the stacked model (spatial + temporal integrals)"
         if observes_stacked

@@ -210,6 +210,50 @@ class TrainConfig:
                 raise UsageError(f"{name} must be > 0 Hz, got {v}")
 
 
+#: ``rig train --preset``: "default" (the project's pipeline) or "paper" (:func:`paper_preset`).
+PRESETS: tuple[str, ...] = ("default", "paper")
+
+
+def paper_preset(base: TrainConfig | None = None) -> TrainConfig:
+    """The paper's pipeline as published (arXiv 1803.01630), none of the project's additions.
+
+    Fixed-threshold skin segmentation + morphology (no adaptive skin model, no hand check,
+    no veto table), the fingertip ROI's relative HSV histograms (60 features) and the
+    rectified flow histograms (100), both low-pass filtered at 3 Hz, one ensemble per stream
+    (the families of ``base.candidates``, chosen by the same time-blocked CV on training rows),
+    and the Kalman filter over (f, df) observing the spatial stream and the temporal stream,
+    its Q and R refined by EM from the paper's initial values (scaled to the label range). Off:
+    the colour map, the spatial deltas and lead, the temporal integrals (stacking), the
+    temporal lead and the colour fallback. ``base`` keeps its filter mode, flow method, model
+    families, folds, EM iterations and seed. The flow is DIS (or Farneback), not Ce Liu's."""
+    base = base or TrainConfig()
+    f = base.features
+    features = replace(
+        f,
+        preprocess=replace(f.preprocess, adaptive_skin=False, hand_check=False,
+                           hand_table=False),
+        colour=replace(f.colour, enabled=False),
+    )
+    return replace(
+        base,
+        features=features,
+        spatial_delta_frames=0,
+        spatial_lead_frames=0,
+        spatial_integral_tau_s=(),
+        spatial_integral_backward=False,
+        colour_map=False,
+        colour_cutoff_hz=None,
+        spatial_colour_estimate=False,
+        spatial_colour_fallback=False,
+        temporal_lead_candidates=(0,),
+        temporal_lead_frames=0,
+        colour_lead_candidates=(0,),
+        colour_lead_frames=0,
+        kalman_fit="em",
+        kalman_input="spatial",
+    )
+
+
 @dataclass
 class EpisodeData:
     """One episode as the learning code sees it (F frames).

@@ -7,7 +7,9 @@ Stages (each prints what it did):
    person who places the loads: it sets the virtual rig's force at each prompt);
 3. `rig dataset build` for each session (LED sync, clock alignment, labels in newtons);
 4. `rig dataset split` (one contiguous 25 s test block per episode, 1 s guards);
-5. `rig train`, 6. `rig evaluate` (the paper-style table; the report with plots).
+5. `rig train` twice: the project's pipeline and ``--preset paper`` (the paper's method as
+   published), 6. `rig evaluate` of both (the paper-style tables side by side, in N^2 and in
+   ADC counts^2, on all test frames and on the covered ones; the reports with plots).
 
 Stages 3-6 run the very commands a user types (``rig.cli.run``), so the demo also shows
 them; the command lines are printed before each stage.
@@ -47,6 +49,8 @@ class DemoConfig:
     # Test block per episode and guard gap, seconds.
     test_seconds: float = 25.0
     guard_seconds: float = 1.0
+    # Also train and evaluate the paper's method as published (rig train --preset paper).
+    paper: bool = True
 
     def __post_init__(self) -> None:
         if not self.duration_s > 0:
@@ -157,14 +161,23 @@ def run_demo(config: DemoConfig, say: Callable[[str], None]) -> Path:
     _cli(["dataset", "split", *map(str, episodes), "-o", str(split), "--test-seconds",
           f"{config.test_seconds:g}", "--guard-seconds", f"{config.guard_seconds:g}"], say)
 
-    say("[bold]5/6 train[/]: spatial + temporal streams, Kalman fusion (train frames only)")
+    say("[bold]5/6 train[/]: spatial + temporal streams, Kalman fusion (train frames only)"
+        + ("; then the paper's method as published (--preset paper)" if config.paper else ""))
     model = out / "model"
     _cli(["train", str(split), "-o", str(model)], say)
+    paper_model = out / "model-paper"
+    if config.paper:
+        _cli(["train", str(split), "-o", str(paper_model), "--preset", "paper"], say)
 
     say("[bold]6/6 evaluate[/]: test blocks only")
     report = out / "report"
     _cli(["evaluate", str(model), str(split), "-o", str(report)], say)
-    print_paper_table(report / "metrics.csv")
+    if config.paper:
+        _cli(["evaluate", str(paper_model), str(split), "-o", str(out / "report-paper")], say)
+    print_paper_table(report / "metrics.csv", title="gripforce (rig train)")
+    if config.paper:
+        print_paper_table(out / "report-paper" / "metrics.csv",
+                          title="the paper's method as published (rig train --preset paper)")
     say(f"[bold green]demo done[/] in {time.perf_counter() - t_start:.0f} s: report in "
         f"{report / 'report.md'}")
     return report
@@ -180,8 +193,18 @@ PAPER_ROWS = (
 )
 
 
+#: Columns of the printed table per episode: (title, metrics.csv column, decimals).
+TABLE_COLUMNS = (
+    ("MSE (N^2)", "mse_N2", 3),
+    ("MSE (ADC^2)", "mse_adc", 0),
+    ("r2", "r2", 3),
+    ("r2 covered", "r2_covered", 3),
+)
+
+
 def paper_table_rows(metrics_csv: Path) -> tuple[list[str], list[list[str]]]:
-    """The paper's table (MSE and r2 per episode, one row per stream) from ``metrics.csv``."""
+    """The paper's table (MSE in N^2 and in ADC counts^2, r2 per episode, and r2 on the
+    covered test frames, one row per stream) from ``metrics.csv``."""
     import csv
 
     with open(metrics_csv, newline="", encoding="utf-8") as fh:
@@ -190,24 +213,35 @@ def paper_table_rows(metrics_csv: Path) -> tuple[list[str], list[list[str]]]:
     by = {(r["episode"], r["stream"]): r for r in rows}
     header = ["stream"]
     for ep in episodes:
-        header += [f"{ep} MSE (N^2)", f"{ep} r2", f"{ep} RMSE (N)"]
+        header += [f"{ep} {title}" for title, _, _ in TABLE_COLUMNS]
     table = []
     for stream, label in PAPER_ROWS:
         line = [label]
         for ep in episodes:
             r = by.get((ep, stream))
-            line += ([f"{float(r['mse_N2']):.3f}", f"{float(r['r2']):.3f}",
-                      f"{float(r['rmse_N']):.3f}"] if r else ["-", "-", "-"])
+            for _, key, nd in TABLE_COLUMNS:
+                v = r.get(key, "") if r else ""
+                line.append(f"{float(v):.{nd}f}" if v not in ("", None) else "-")
         table.append(line)
+    covered = []
+    for ep in episodes:
+        r = by.get((ep, "fused"))
+        if r and r.get("n_covered") not in (None, ""):
+            covered.append(f"{ep} {r['n_covered']} of {r['n_frames']}")
+    if covered:
+        table.append(["(covered test frames: " + ", ".join(covered) + ")"]
+                     + [""] * (len(header) - 1))
     return header, table
 
 
-def print_paper_table(metrics_csv: Path) -> None:
+def print_paper_table(metrics_csv: Path, title: str = "") -> None:
     """Print the paper-style table to stdout as aligned text (it is the demo's result)."""
     header, rows = paper_table_rows(metrics_csv)
-    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-    lines = ["held-out test blocks (the paper's table layout):"]
-    for r in [header, *rows]:
+    widths = [max(len(r[i]) for r in [header, *rows[:len(PAPER_ROWS)]])
+              for i in range(len(header))]
+    lines = [f"held-out test blocks (the paper's table layout){': ' + title if title else ''}:"]
+    for r in [header, *rows[:len(PAPER_ROWS)]]:
         lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
                                for i, (c, w) in enumerate(zip(r, widths, strict=True))))
+    lines += [r[0] for r in rows[len(PAPER_ROWS):]]
     print("\n".join(lines), flush=True)

@@ -101,7 +101,7 @@ class GripProtocol:
         rows: list[tuple[str, str, str]] = []
         starts = {round(ph.start_s, 6): ph.name for ph in self.phases}
         # make sure every phase start is a row of its own
-        t_all = np.union1d(self.t_s, np.array(sorted(starts)))
+        t_all = np.unique(np.round(np.union1d(self.t_s, np.array(sorted(starts))), 6))
         f_all = self.target(t_all)
         for t, f in zip(t_all, f_all, strict=True):
             rows.append((f"{t:.6f}", f"{f:.4f}", starts.get(round(float(t), 6), "")))
@@ -222,7 +222,7 @@ def builtin_protocol(seed: int = 0, duration_s: float = 100.0, *,
     i = 0
     for name, seg in pieces:
         start = float(t[i])
-        if phases and phases[-1].name == name:
+        if phases and phases[-1].name == name == "rest":  # one rest, however long
             i += seg.size
             continue
         phases.append(Phase(name, start, 0.0))
@@ -241,3 +241,62 @@ def load_protocol(spec: str, *, seed: int = 0, duration_s: float = 100.0) -> Gri
         raise UsageError(f"unknown protocol {spec!r}: give a built-in name "
                          f"({', '.join(BUILTIN_NAMES)}) or a CSV file (t_s,target_N,phase)")
     return GripProtocol.from_csv(spec)
+
+
+#: Interval of the ``protocol_target`` events a guided recording stores, seconds (MCU clock).
+TARGET_EVENT_S = 0.1
+
+
+class ProtocolGuide:
+    """Follows a guided recording's MCU clock through a protocol (``rig record --protocol``).
+
+    Time 0 is the first sample (the LED lights with it). :meth:`events` returns the events
+    for the recording up to a time: ``protocol_phase`` at each phase start (its name, index,
+    start, end and target) and ``protocol_target`` every :data:`TARGET_EVENT_S` (the target
+    force), each with its MCU time; :meth:`status` what the live view shows."""
+
+    def __init__(self, protocol: GripProtocol) -> None:
+        self.protocol = protocol
+        self._next_tick = 0
+        self._next_phase = 0
+
+    def header(self) -> dict:
+        """The ``protocol`` event's detail: the protocol's name, length and phases."""
+        p = self.protocol
+        return {"name": p.name, "duration_s": round(p.duration_s, 6),
+                "target_event_s": TARGET_EVENT_S,
+                "phases": [[ph.name, round(ph.start_s, 6), round(ph.end_s, 6)]
+                           for ph in p.phases]}
+
+    def events(self, t_s: float) -> list[tuple[str, float, dict]]:
+        """(kind, protocol time s, detail) of the events due up to ``t_s``, in time order."""
+        out: list[tuple[str, float, dict]] = []
+        p = self.protocol
+        end = min(float(t_s), p.duration_s)
+        while self._next_phase < len(p.phases) and p.phases[self._next_phase].start_s <= end:
+            ph = p.phases[self._next_phase]
+            out.append(("protocol_phase", ph.start_s, {
+                "phase": ph.name, "index": self._next_phase, "start_s": round(ph.start_s, 6),
+                "end_s": round(ph.end_s, 6),
+                "target_N": round(float(p.target(ph.start_s)), 4)}))
+            self._next_phase += 1
+        while self._next_tick * TARGET_EVENT_S <= end + 1e-9:
+            ts = self._next_tick * TARGET_EVENT_S
+            out.append(("protocol_target", ts, {"target_N": round(float(p.target(ts)), 4)}))
+            self._next_tick += 1
+        out.sort(key=lambda e: e[1])
+        return out
+
+    def status(self, t_s: float) -> dict:
+        """Target, phase, time left in it and the next phase's name at ``t_s`` (live view)."""
+        p = self.protocol
+        i = p.phase_index(t_s)
+        ph = p.phases[i]
+        done = t_s >= p.duration_s
+        return {
+            "target_N": float(p.target(t_s)),
+            "phase": "done" if done else ph.name,
+            "phase_left_s": max(0.0, ph.end_s - t_s),
+            "next_phase": p.phases[i + 1].name if i + 1 < len(p.phases) and not done else None,
+            "protocol_left_s": max(0.0, p.duration_s - t_s),
+        }

@@ -83,6 +83,9 @@ class RecordConfig:
     min_free_bytes: int = 64 * 2**20
     # seconds between on_status callbacks
     status_interval_s: float = 0.1
+    # a grip protocol (rig.grip_protocol.GripProtocol) to guide the participant: its target
+    # is in the live status, its targets and phase changes go into the events; None: off
+    protocol: Any = None
 
     def __post_init__(self) -> None:
         if not str(self.port):
@@ -143,6 +146,8 @@ class RecordStatus:
     camera_frames: int
     messages: tuple[str, ...] = ()
     duration_s: float | None = None
+    # with a protocol: rig.grip_protocol.ProtocolGuide.status() at the last sample
+    guide: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -285,6 +290,7 @@ def record(
             "max_samples_requested": -1 if config.max_samples is None else config.max_samples,
             "calibration_file": "" if config.calibration is None else str(config.calibration),
             "camera": "" if config.camera is None else str(config.camera),
+            "grip_protocol": "" if config.protocol is None else str(config.protocol.name),
         }
         writer = RecordingWriter(
             out,
@@ -354,6 +360,11 @@ class _Loop:
         self.t_start_ns = time.monotonic_ns()
         self.device_reset = False
         self.hdf5_broken = False
+        self.guide = None
+        if config.protocol is not None:
+            from rig.grip_protocol import ProtocolGuide
+
+            self.guide = ProtocolGuide(config.protocol)
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -391,6 +402,10 @@ class _Loop:
         step = max(1, len(batch) // 20)
         for s in batch[::step]:
             self.history.append((int(s.adc0), int(s.adc1)))
+        if self.guide is not None and self.w.first_t_mcu_us is not None:
+            t0 = self.w.first_t_mcu_us
+            for kind, ts, detail in self.guide.events((self.w.last_t_mcu_us - t0) * 1e-6):
+                self.w.add_event(kind, t_mcu_us=t0 + round(ts * 1e6), **detail)
 
     def _poll_events(self) -> None:
         poll = getattr(self.rig, "poll_events", None)
@@ -475,6 +490,12 @@ class _Loop:
         cam = self.camera.n_frames if self.camera is not None else 0
         msgs, self.messages = tuple(self.messages), []
         self._sync_stats()
+        guide = None
+        if self.guide is not None:
+            t_s = 0.0
+            if w.first_t_mcu_us is not None and w.last_t_mcu_us is not None:
+                t_s = (w.last_t_mcu_us - w.first_t_mcu_us) * 1e-6
+            guide = self.guide.status(t_s)
         self.on_status(
             RecordStatus(
                 elapsed_s=now - self.t0,
@@ -496,6 +517,7 @@ class _Loop:
                 camera_frames=cam,
                 messages=msgs,
                 duration_s=self.c.duration_s,
+                guide=guide,
             )
         )
 
@@ -512,6 +534,8 @@ class _Loop:
         rig.start(c.led_ms)
         w.add_event("start", t_host_ns=t_host_start_ns, rate_hz=c.rate_hz, led_ms=c.led_ms,
                     start_utc=start_utc)
+        if self.guide is not None:
+            w.add_event("protocol", t_host_ns=t_host_start_ns, **self.guide.header())
         self.t0 = time.monotonic()
         self.last_sample_host = self.t0
         host_limit = None if c.duration_s is None else c.duration_s + max(1.0, 0.01 * c.duration_s)

@@ -206,13 +206,19 @@ def split(
     test_episodes: int | None = typer.Option(
         None, "--test-episodes", help="With --by episode: how many to hold out (default 1/4)."
     ),
+    place: str = typer.Option(
+        "seeded", "--place", help="Block placement: seeded (uniform at random, the default) or "
+        "coverage (the positions whose test labels lie least outside the training range)."),
     as_json: bool = typer.Option(False, "--json", help="Print the split on stdout too."),
 ) -> None:
     """Make contiguous train/test ranges (never random frames) and record why.
 
+    Prints each test block's coverage: the share of its frames whose label lies inside the
+    range of the training labels (a model must extrapolate on the rest); warns above 2 %.
+
     Example: rig dataset split episodes/*.h5 -o split.json --test-seconds 25 --seed 1
     """
-    from dataset.split import SplitConfig, make_split
+    from dataset.split import SplitConfig, coverage_warnings, make_split
 
     by_map = {"block": "block", "blocks": "block", "episode": "episode", "episodes": "episode"}
     if by not in by_map:
@@ -220,13 +226,21 @@ def split(
     if output.exists():
         raise UsageError(f"{output} already exists; choose another name or delete it")
     cfg = SplitConfig(test_seconds=test_seconds, guard_seconds=guard_seconds, seed=seed,
-                      by=by_map[by], test_episodes=test_episodes)
+                      by=by_map[by], test_episodes=test_episodes, place=place)
     sp = make_split([str(p) for p in episodes], cfg)
     sp.save(output)
     for e in sp.episodes:
         n_test = sum(b - a for a, b in e.test)
         n_train = sum(b - a for a, b in e.train)
         say(f"{e.path.name}: train {n_train} frames, test {n_test} frames {e.test}")
+        for c in e.coverage:
+            left, right = c["above_max_share"]
+            say(f"  coverage {100 * (1 - c['outside_share']):.1f} % of the block's "
+                f"{c['n_valid']} valid frames inside the training range "
+                f"{c['train_range'][0]:.2f}..{c['train_range'][1]:.2f}; above the training "
+                f"maximum: left {100 * left:.1f} %, right {100 * right:.1f} %")
+    for w in coverage_warnings(sp):
+        say(f"[yellow]warning[/yellow]: {w}")
     err(f"wrote {output}")
     if as_json:
         print_json(sp.to_dict(output.resolve().parent))

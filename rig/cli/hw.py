@@ -115,6 +115,13 @@ def simulate(
     rate_hz: int = typer.Option(100, "--rate", help="Initial sample rate, 10..1000 Hz."),
     duration_s: float | None = typer.Option(
         None, "--duration", help="Serve this many wall seconds, then exit (default: Ctrl-C)."),
+    protocol: str | None = typer.Option(
+        None, "--protocol", help="Play a participant who follows a grip protocol ('builtin' "
+        "or a CSV t_s,target_N,phase) with a lag and an error, from the first sample streamed "
+        "(as `rig record --protocol` shows it); instead of --profile."),
+    protocol_seconds: float = typer.Option(
+        100.0, "--protocol-seconds", help="Length of the built-in protocol, s (match rig "
+        "record's --duration)."),
 ) -> None:
     """Serve the virtual firmware on a pseudo-terminal: prints the port path on stdout, then
     runs until Ctrl-C. Open it like a real port (rig info --port <path>, rig record ...).
@@ -137,9 +144,22 @@ def simulate(
         problems.append(f"--ppm must be within +/-100000, got {ppm}")
     if duration_s is not None and not duration_s > 0:
         problems.append(f"--duration must be > 0 s, got {duration_s}")
+    if protocol is not None and profile is not None:
+        problems.append("give --profile or --protocol, not both")
+    if not protocol_seconds > 0:
+        problems.append(f"--protocol-seconds must be > 0, got {protocol_seconds}")
     if problems:
         raise UsageError("; ".join(problems))
-    prof = CsvProfile(profile, periodic=True) if profile is not None else builtin_profile(seed)
+    if protocol is not None:
+        from rig.grip_protocol import load_protocol
+        from rig.sim.profiles import FollowerProfile
+        from rig.sim.session import stream_aligned
+
+        proto = load_protocol(protocol, seed=seed, duration_s=protocol_seconds)
+        prof = stream_aligned(FollowerProfile(proto, seed, wobble=0.03))
+    else:
+        prof = (CsvProfile(profile, periodic=True) if profile is not None
+                else builtin_profile(seed))
     fw = VirtualFirmware(prof, seed=seed, clock_ppm=ppm, speed=speed, rate_hz=rate_hz,
                          faults=FaultConfig(corrupt_rate=corrupt_rate), keep_truth=False)
     port = fw.start()

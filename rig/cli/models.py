@@ -94,6 +94,16 @@ def register(app: typer.Typer) -> None:
             "(frame k uses the flow of k + lead; the CV picks one; 0,1,2,3 searches; forced "
             "to 0 with --filter causal).",
         ),
+        preset: str = typer.Option(
+            "default",
+            "--preset",
+            help="default (the project's pipeline, set by the options above) or paper (the "
+            "paper's method as published: fixed-threshold skin, HSV and flow histograms, one "
+            "ensemble per stream, the Kalman filter from the paper's initial Q and R refined "
+            "by EM; no colour map, stacking or leads: the options --spatial-delta, "
+            "--spatial-lead, --kalman-fit, --kalman-input, --colour-map, --colour-cutoff and "
+            "--temporal-leads are then ignored).",
+        ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not read/write caches."),
         workers: int = typer.Option(
             0, "--workers", help="Feature extraction processes per video (0: the usable "
@@ -103,7 +113,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train the spatial and temporal models and the Kalman fusion on a split's train ranges.
 
-        Example: rig train split.json -o model/
+        Example: rig train split.json -o model/  (the paper's method: --preset paper)
         """
         from dataset.errors import UsageError
         from estimators.features import FeatureParams
@@ -111,7 +121,13 @@ def register(app: typer.Typer) -> None:
         from estimators.fusion import KALMAN_FITS
         from estimators.models import candidate_models
         from estimators.temporal import FLOW_METHODS, TemporalParams
-        from estimators.train import KALMAN_INPUTS, TrainConfig, train_from_split
+        from estimators.train import (
+            KALMAN_INPUTS,
+            PRESETS,
+            TrainConfig,
+            paper_preset,
+            train_from_split,
+        )
 
         families = tuple(m.strip() for m in models.split(",") if m.strip())
         # the colour model's estimate is offered to the spatial ensemble by itself
@@ -122,6 +138,7 @@ def register(app: typer.Typer) -> None:
             ("--kalman-fit", (kalman_fit,), KALMAN_FITS),
             ("--kalman-input", (kalman_input,), KALMAN_INPUTS),
             ("--models", families or ("",), known),
+            ("--preset", (preset,), PRESETS),
         ):
             bad = [v for v in values if v not in allowed]
             if bad:
@@ -154,6 +171,8 @@ def register(app: typer.Typer) -> None:
             )
         except UsageError as exc:
             raise UsageError(f"bad option: {exc}") from exc
+        if preset == "paper":
+            cfg = paper_preset(cfg)
         with _progress() as factory:
             model, path = train_from_split(
                 split,
@@ -197,7 +216,12 @@ def register(app: typer.Typer) -> None:
 
         Example: rig evaluate model/ split.json -o report/
         """
-        from estimators.evaluate import beyond_training, evaluate_episode, write_report
+        from estimators.evaluate import (
+            beyond_training,
+            evaluate_episode,
+            training_label_range,
+            write_report,
+        )
         from estimators.train import ForceModel, load_split_episodes
 
         model = ForceModel.load(model_dir)
@@ -206,7 +230,8 @@ def register(app: typer.Typer) -> None:
                 split, model.config.features, progress=factory, cache=not no_cache,
                 workers=workers or None,
             )
-        results = [evaluate_episode(model, ep) for ep in eps]
+        train_range = training_label_range(eps)
+        results = [evaluate_episode(model, ep, train_range) for ep in eps]
         summary = write_report(results, model, output, plots=not no_plots)
         for r in results:
             m = r.metrics
@@ -216,6 +241,12 @@ def register(app: typer.Typer) -> None:
                 f"fused {m['fused']['r2']:.3f} "
                 f"(smoothed {m['fused_smooth']['r2']:.3f}); fused RMSE "
                 f"{m['fused']['rmse_N']:.3f} N"
+            )
+            f = m["fused"]
+            _common.say(
+                f"  on the {f['n_covered']} of {f['n_frames']} test frames inside the training "
+                f"labels' range: r2 spatial {m['spatial']['r2_covered']:.3f}, fused "
+                f"{f['r2_covered']:.3f}"
             )
             note = beyond_training(r, model)
             if note:

@@ -86,9 +86,32 @@ def render_status(status: Any, output: str) -> Group:
             frac = counts / _FULL_COUNTS
         table.add_row(name, value, bar(frac), sparkline(hist[:, i]) if hist.size else "")
     parts: list[Any] = [head, health, table]
+    guide = getattr(status, "guide", None)
+    if guide is not None:
+        parts.append(render_guide(guide, status.force_N))
     if status.stalled:
         parts.append(Text(f"STALLED: no sample for {status.stall_s:.1f} s", style="bold yellow"))
     return Group(*parts)
+
+
+def render_guide(guide: dict[str, Any], force_N: tuple[float, float] | None) -> Table:
+    """The protocol's part of the live view: the target to follow and the force beside it."""
+    t = Table.grid(padding=(0, 2))
+    for _ in range(3):
+        t.add_column()
+    target = guide["target_N"]
+    phase = Text(f"{guide['phase']}", style="bold cyan")
+    if guide.get("next_phase"):
+        phase.append(f"  ({guide['phase_left_s']:.1f} s, then {guide['next_phase']})",
+                      style="")
+    t.add_row(Text("TARGET", style="bold cyan"), f"{target:6.2f} N", bar(target / _FULL_N))
+    if force_N is not None:
+        mean = 0.5 * (force_N[0] + force_N[1])
+        t.add_row("you (mean)", f"{mean:6.2f} N", bar(mean / _FULL_N))
+    else:
+        t.add_row("you (mean)", "- (give --calibration to see newtons)", "")
+    t.add_row("phase", phase, f"protocol ends in {guide['protocol_left_s']:.0f} s")
+    return t
 
 
 def status_line(status: Any) -> str:
@@ -100,10 +123,12 @@ def status_line(status: Any) -> str:
             chans = f"left={status.force_N[0]:.2f} N right={status.force_N[1]:.2f} N"
         else:
             chans = f"left={status.last_adc[0]} right={status.last_adc[1]}"
+    guide = getattr(status, "guide", None)
+    target = "" if guide is None else f" target={guide['target_N']:.2f} N ({guide['phase']})"
     return (
         f"t={status.elapsed_s:.1f} s samples={status.n_samples} rate={status.rate_hz:.1f} Hz "
         f"LED={led} gaps={status.gaps} missing={status.samples_missing} "
-        f"crc={status.crc_errors} stalls={status.stalls} {chans}"
+        f"crc={status.crc_errors} stalls={status.stalls} {chans}{target}"
     )
 
 
@@ -139,6 +164,13 @@ def record_cmd(
     calibration: Path | None = typer.Option(
         None, "--calibration", help="Calibration JSON: show the live force in newtons."
     ),
+    protocol: str | None = typer.Option(
+        None, "--protocol", help="Guide the participant: a grip protocol, 'builtin' or a CSV "
+        "file (t_s,target_N,phase). The live view shows the target force beside the "
+        "participant's; targets and phase changes are stored as events. Without --duration "
+        "the recording ends with the protocol."),
+    protocol_seed: int = typer.Option(
+        0, "--protocol-seed", help="Seed of the built-in protocol's order and timing."),
     max_samples: int | None = typer.Option(
         None, "--max-samples", help="Stop after this many samples.", hidden=True
     ),
@@ -149,9 +181,26 @@ def record_cmd(
 ) -> None:
     """Record the rig's two FSR channels to a crash-safe HDF5 file until Ctrl-C or --duration.
 
+    With --protocol the participant follows a target force shown in the live view (the
+    built-in protocol: holds at 2-14 N, clench cycles and ramps, every level in every third of
+    the session, so any test block's range is also in the training frames).
+
     Example: rig record --port /dev/ttyACM0 -o s01.h5 --subject s01 --duration 120
+
+    Example: rig record -p /dev/ttyACM0 -o s02.h5 --calibration cal.json --protocol builtin
     """
     from rig.recorder import RecordConfig
+
+    guide = None
+    if protocol is not None:
+        from rig.grip_protocol import load_protocol
+
+        guide = load_protocol(protocol, seed=protocol_seed,
+                              duration_s=duration if duration is not None else 100.0)
+        if duration is None:
+            duration = guide.duration_s
+        if led_ms < duration * 1000:
+            led_ms = int(round(duration * 1000))
 
     config = RecordConfig(
         port=port,
@@ -166,6 +215,7 @@ def record_cmd(
         force=force,
         calibration=calibration,
         min_free_bytes=int(min_free_mb * 2**20),
+        protocol=guide,
     )
     stop = threading.Event()
 

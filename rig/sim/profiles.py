@@ -71,8 +71,9 @@ def _cosine_ramp(n: int) -> np.ndarray:
 
 def random_profile(seed: int = 0, duration_s: float = 100.0, *, max_force_N: float = 15.0,
                    rate_hz: float = 1000.0) -> TabulatedProfile:
-    """The ``random`` profile (the default before the grip protocol): blocks of clench cycles (depth 1.5..max N, 0.3..3 Hz), holds with a
-    little tremor, and rests, both sensors nearly equal (a few % asymmetry that drifts slowly).
+    """The ``random`` profile (the default before the grip protocol): blocks of clench cycles
+    (depth 1.5..max N, 0.3..3 Hz), holds with a little tremor, and rests, both
+    sensors nearly equal (a few % asymmetry that drifts slowly).
 
     Deterministic in ``seed``; periodic (starts and ends at rest). Tabulated at ``rate_hz``.
     Its range is not designed: a session's strongest grips may all fall in one stretch, so a

@@ -69,6 +69,12 @@ class _StreamAligned:
         return self.base(_clamp(t - self.origin_s, self.end_s))
 
 
+def stream_aligned(base) -> _StreamAligned:
+    """``base`` with its time 0 at the firmware's first streamed sample (the LED lights with
+    it), held at its last value after its end: a participant who starts when the LED does."""
+    return _StreamAligned(base, getattr(base, "duration_s", None))
+
+
 def _clamp(t: np.ndarray, end_s: float | None) -> np.ndarray:
     return np.clip(t, 0.0, end_s) if end_s is not None else np.maximum(t, 0.0)
 
