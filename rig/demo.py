@@ -51,10 +51,18 @@ class DemoConfig:
     guard_seconds: float = 1.0
     # Also train and evaluate the paper's method as published (rig train --preset paper).
     paper: bool = True
+    # Force profile of the sessions (rig.sim.profiles.PROFILE_NAMES): "protocol" (default) or
+    # "random" (the default before the grip protocol).
+    profile: str = "protocol"
 
     def __post_init__(self) -> None:
         if not self.duration_s > 0:
             raise UsageError(f"--duration must be > 0 s, got {self.duration_s}")
+        from rig.sim.profiles import PROFILE_NAMES
+
+        if self.profile not in PROFILE_NAMES:
+            raise UsageError(f"--profile must be one of {', '.join(PROFILE_NAMES)}, got "
+                             f"{self.profile!r}")
         if len(self.session_seeds) < 1:
             raise UsageError("at least one session is needed")
         if self.test_seconds + 2 * self.guard_seconds >= self.duration_s:
@@ -119,6 +127,7 @@ def calibrate_virtual_rig(
 
 def run_demo(config: DemoConfig, say: Callable[[str], None]) -> Path:
     """Run every stage; returns the report folder."""
+    from rig.sim.profiles import named_profile
     from rig.sim.session import simulate_session
 
     out = config.out_dir
@@ -130,13 +139,14 @@ def run_demo(config: DemoConfig, say: Callable[[str], None]) -> Path:
     w, h = config.resolution
 
     say(f"[bold]1/6 sessions[/]: {n} synthetic sessions of {config.duration_s:g} s at {w}x{h} "
-        f"into {out}")
+        f"into {out} (profile: {config.profile})")
     sessions = []
     for i, seed in enumerate(config.session_seeds, 1):
         t0 = time.perf_counter()
         res = simulate_session(out / f"session{i}", duration_s=config.duration_s, seed=seed,
                                resolution=config.resolution, rig_seed=config.rig_seed,
-                               preview=(i == 1))
+                               preview=(i == 1),
+                               profile=named_profile(config.profile, seed, config.duration_s))
         sessions.append(res)
         say(f"  session{i} (seed {seed}): {res.n_frames} frames, {res.n_samples} samples, "
             f"MCU clock {1e6 * (1 / res.video_from_mcu_scale - 1):+.0f} ppm, camera started "

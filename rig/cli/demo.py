@@ -35,6 +35,12 @@ def demo(
                               "(about 3x longer: 20-30 minutes on 2 cores)."),
     seed: int = typer.Option(1, "--seed", help="Seed of the first session (the second: +1)."),
     rig_seed: int = typer.Option(7, "--rig-seed", help="Seed of the virtual rig's FSR parts."),
+    profile: str = typer.Option(
+        "protocol", "--profile", help="Force profile of the sessions: protocol (a participant "
+        "following the built-in grip protocol) or random (the earlier default)."),
+    paper: bool = typer.Option(
+        True, "--paper/--no-paper", help="Also train and evaluate the paper's method as "
+        "published (rig train --preset paper) and print its table."),
     live: bool = typer.Option(False, "--live", help="Only stream live samples from the virtual "
                               "rig through the device API and print them."),
     seconds: float = typer.Option(3.0, "--seconds", help="--live: how long to stream (s)."),
@@ -43,7 +49,8 @@ def demo(
     speed: float = typer.Option(1.0, "--speed", help="--live: 1 = real time, 0 = fast."),
 ) -> None:
     """Run the whole pipeline on the virtual rig: two synthetic 100 s sessions, calibration of
-    both sensors, dataset build, split, train, evaluate; prints the paper-style table.
+    both sensors, dataset build, split, train (the project's pipeline and the paper's), evaluate;
+    prints the paper-style tables.
 
     Example: rig demo            (about 5-10 minutes on 2 cores)
     Example: rig demo --live --seconds 5 --every 20
@@ -57,7 +64,8 @@ def demo(
     size = parse_resolution(resolution) if resolution else (
         FULL_RESOLUTION if full else DEMO_RESOLUTION)
     config = DemoConfig(out_dir=output or default_out_dir(), duration_s=duration,
-                        resolution=size, session_seeds=(seed, seed + 1), rig_seed=rig_seed)
+                        resolution=size, session_seeds=(seed, seed + 1), rig_seed=rig_seed,
+                        profile=profile, paper=paper)
     run_demo(config, say)
 
 

@@ -17,8 +17,9 @@ def session(
         None, "--rig-seed", help="Seed of the two FSR parts (default: --seed); sessions of one "
         "bench rig share it, so one calibration serves them all."),
     resolution: str = typer.Option("640x360", "--resolution", help="Video size WxH."),
-    profile: Path | None = typer.Option(
-        None, "--profile", help="Force profile CSV (t_s,left_N,right_N); default: built-in."),
+    profile: str | None = typer.Option(
+        None, "--profile", help="Force profile: protocol (default: a participant following the "
+        "built-in grip protocol), random (the earlier default) or a CSV t_s,left_N,right_N."),
     preview: bool = typer.Option(
         False, "--preview", help="Also write contact-sheet.png (rest, mid-clench, peak)."),
     scene: list[str] = typer.Option(
@@ -33,13 +34,16 @@ def session(
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from rig.sim.profiles import CsvProfile
+    from rig.sim.profiles import PROFILE_NAMES, CsvProfile, named_profile
     from rig.sim.scene import SceneParams
     from rig.sim.session import parse_resolution, simulate_session
 
     size = parse_resolution(resolution)
     params = SceneParams().with_overrides(scene)
-    prof = CsvProfile(profile) if profile is not None else None
+    if profile is None or profile in PROFILE_NAMES:
+        prof = named_profile(profile or PROFILE_NAMES[0], seed, duration)
+    else:
+        prof = CsvProfile(profile)
     kw = dict(duration_s=duration, seed=seed, resolution=size, profile=prof, preview=preview,
               scene_params=params, rig_seed=rig_seed)
     if not err_console.is_terminal:
