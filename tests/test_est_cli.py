@@ -274,3 +274,33 @@ def test_ceiling_benchmark_refuses_a_broken_split_in_one_line(tmp_path: Path, ca
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1, err
+
+
+def test_train_preset_paper(split_file: Path, tmp_path: Path, capsys) -> None:
+    """`rig train --preset paper`: the paper's pipeline, none of the project's additions, and
+    `rig evaluate` scores it, also on the covered test frames."""
+    model = tmp_path / "paper"
+    rc = run(["train", str(split_file), "-o", str(model), "--preset", "paper", "--models",
+              "ridge", "--em-iter", "3"])
+    assert rc == 0, capsys.readouterr().err
+    man = json.loads((model / "manifest.json").read_text())
+    tc = man["train_config"]
+    assert set(man["models"]) == {"spatial", "temporal"}  # no colour map, no stacking
+    assert tc["colour_map"] is False and tc["kalman_input"] == "spatial"
+    assert tc["kalman_fit"] == "em" and man["kalman"]["method_used"] == "em"
+    assert tc["spatial_delta_frames"] == 0 and tc["spatial_lead_frames"] == 0
+    assert tc["spatial_integral_tau_s"] == [] and tc["temporal_lead_frames"] == 0
+    pre = man["feature_params"]["preprocess"]
+    assert pre["adaptive_skin"] is False and pre["hand_check"] is False
+    assert man["feature_params"]["colour"]["enabled"] is False
+    assert np.allclose(man["kalman"]["Q_init"], np.diag([1.0, 1000.0]) * man["kalman"]["scale"])
+    report = tmp_path / "report"
+    assert run(["evaluate", str(model), str(split_file), "-o", str(report), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    for m in summary["episodes"].values():
+        f = m["fused"]
+        assert 0 < f["n_covered"] <= f["n_frames"] and np.isfinite(f["mse_N2_covered"])
+        # the stacked row is the spatial one: the paper has no stacking
+        assert m["stacked"]["mse_N2"] == pytest.approx(m["spatial"]["mse_N2"])
+    assert run(["train", str(split_file), "-o", str(tmp_path / "x"), "--preset", "best"]) == 2
+    assert "--preset" in capsys.readouterr().err
