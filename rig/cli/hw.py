@@ -132,6 +132,13 @@ def simulate(
         "virtual", "--board",
         help="virtual: the Python virtual firmware; uno-bootloader: a blank UNO with its "
         "bootloader in simavr, to flash with `rig flash --tool avrdude --port <path>`."),
+    protocol: str | None = typer.Option(
+        None, "--protocol", help="Play a participant who follows a grip protocol ('builtin' "
+        "or a CSV t_s,target_N,phase) with a lag and an error, from the first sample streamed "
+        "(as `rig record --protocol` shows it); instead of --profile."),
+    protocol_seconds: float = typer.Option(
+        100.0, "--protocol-seconds", help="Length of the built-in protocol, s (match rig "
+        "record's --duration)."),
 ) -> None:
     """Serve the virtual firmware on a pseudo-terminal: prints the port path on stdout, then
     runs until Ctrl-C. Open it like a real port (rig info --port <path>, rig record ...).
@@ -179,9 +186,22 @@ def simulate(
         problems.append(f"--ppm must be within +/-100000, got {ppm}")
     if duration_s is not None and not duration_s > 0:
         problems.append(f"--duration must be > 0 s, got {duration_s}")
+    if protocol is not None and profile is not None:
+        problems.append("give --profile or --protocol, not both")
+    if not protocol_seconds > 0:
+        problems.append(f"--protocol-seconds must be > 0, got {protocol_seconds}")
     if problems:
         raise UsageError("; ".join(problems))
-    prof = CsvProfile(profile, periodic=True) if profile is not None else builtin_profile(seed)
+    if protocol is not None:
+        from rig.grip_protocol import load_protocol
+        from rig.sim.profiles import FollowerProfile
+        from rig.sim.session import stream_aligned
+
+        proto = load_protocol(protocol, seed=seed, duration_s=protocol_seconds)
+        prof = stream_aligned(FollowerProfile(proto, seed, wobble=0.03))
+    else:
+        prof = (CsvProfile(profile, periodic=True) if profile is not None
+                else builtin_profile(seed))
     faults = FaultConfig(corrupt_rate=corrupt_rate, drop_rate=drop_rate, stall_at_s=stall_at,
                          stall_s=stall_s if stall_at is not None else 0.0,
                          disconnect_at_s=disconnect_at)

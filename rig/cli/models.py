@@ -94,6 +94,16 @@ def register(app: typer.Typer) -> None:
             "(frame k uses the flow of k + lead; the CV picks one; 0,1,2,3 searches; forced "
             "to 0 with --filter causal).",
         ),
+        preset: str = typer.Option(
+            "default",
+            "--preset",
+            help="default (the project's pipeline, set by the options above) or paper (the "
+            "paper's method as published: fixed-threshold skin, HSV and flow histograms, one "
+            "ensemble per stream, the Kalman filter from the paper's initial Q and R refined "
+            "by EM; no colour map, stacking or leads: the options --spatial-delta, "
+            "--spatial-lead, --kalman-fit, --kalman-input, --colour-map, --colour-cutoff and "
+            "--temporal-leads are then ignored).",
+        ),
         no_cache: bool = _common.NO_CACHE_OPTION,
         workers: int = _common.WORKERS_OPTION,
         cluster: str | None = _common.CLUSTER_OPTION,
@@ -102,7 +112,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train the spatial and temporal models and the Kalman fusion on a split's train ranges.
 
-        Example: rig train split.json -o model/
+        Example: rig train split.json -o model/  (the paper's method: --preset paper)
         """
         from dataset.errors import UsageError
         from dataset.split import Split
@@ -113,8 +123,10 @@ def register(app: typer.Typer) -> None:
         from estimators.temporal import FLOW_METHODS, TemporalParams
         from estimators.train import (
             KALMAN_INPUTS,
+            PRESETS,
             TrainConfig,
             check_model_output,
+            paper_preset,
             train_from_split,
         )
 
@@ -130,6 +142,7 @@ def register(app: typer.Typer) -> None:
             ("--kalman-fit", (kalman_fit,), KALMAN_FITS),
             ("--kalman-input", (kalman_input,), KALMAN_INPUTS),
             ("--models", families or ("",), known),
+            ("--preset", (preset,), PRESETS),
         ):
             bad = [v for v in values if v not in allowed]
             if bad:
@@ -162,6 +175,8 @@ def register(app: typer.Typer) -> None:
             )
         except UsageError as exc:
             raise UsageError(f"bad option: {exc}") from exc
+        if preset == "paper":
+            cfg = paper_preset(cfg)
         grid = _common.connect_cluster(cluster, ship_videos)
         try:
             with _progress() as factory:
@@ -219,6 +234,7 @@ def register(app: typer.Typer) -> None:
             check_report_output,
             check_split_for_model,
             evaluate_episode,
+            training_label_range,
             write_report,
         )
         from estimators.train import ForceModel, load_split_episodes
@@ -236,7 +252,8 @@ def register(app: typer.Typer) -> None:
         finally:
             if grid is not None:
                 grid.close()
-        results = [evaluate_episode(model, ep) for ep in eps]
+        train_range = training_label_range(eps)
+        results = [evaluate_episode(model, ep, train_range) for ep in eps]
         summary = write_report(results, model, output, plots=not no_plots)
         for r in results:
             m = r.metrics
@@ -246,6 +263,12 @@ def register(app: typer.Typer) -> None:
                 f"fused {m['fused']['r2']:.3f} "
                 f"(smoothed {m['fused_smooth']['r2']:.3f}); fused RMSE "
                 f"{m['fused']['rmse_N']:.3f} N"
+            )
+            f = m["fused"]
+            _common.say(
+                f"  on the {f['n_covered']} of {f['n_frames']} test frames inside the training "
+                f"labels' range: r2 spatial {m['spatial']['r2_covered']:.3f}, fused "
+                f"{f['r2_covered']:.3f}"
             )
             note = beyond_training(r, model)
             if note:
