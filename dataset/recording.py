@@ -1,4 +1,4 @@
-"""The raw recording format, schema ``gripforce.recording`` version 1 (docs/formats/recording.md).
+"""The raw recording format, schema ``gripforce.recording`` version 2 (docs/formats/recording.md).
 
 One HDF5 file per session, written by ``rig record`` while the rig streams:
 
@@ -10,6 +10,11 @@ One HDF5 file per session, written by ``rig record`` while the rig streams:
 - ``events`` (E,) compound (kind, t_host_ns, t_mcu_us, detail JSON): start/stop, LED on/off on
   the MCU clock, sequence gaps, CRC errors, stalls, device loss,
 - ``camera/t_host_ns`` (F,) i8 (optional): host time of each webcam frame.
+- ``sync/mark_ticks`` (M, 2) i8 (version 2, coded sync only): the dark marks the firmware was
+  told to play, ``[dark_start_tick, dark_end_tick)`` in sample ticks since the first sample
+  (:func:`dataset.synccode.mark_schedule_ticks` of the root attrs ``session_id``,
+  ``sync_period_us`` and ``led_ms``). Root attrs ``sync_mode`` ("coded" or "pulse") and
+  ``session_id`` (u32) say how the LED was driven. Version 1 files (no such attrs) are pulse.
 
 Crash safety: samples are buffered in memory and appended to chunked, resizable, uncompressed
 datasets in blocks; each block is followed by an HDF5 flush, and a block is written at least every
@@ -40,7 +45,9 @@ from dataset.errors import FormatError, GripforceError, UsageError
 from dataset.jsonutil import json_default
 
 SCHEMA = "gripforce.recording"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Versions this reader reads (1: before the coded sync; same layout without ``sync/``).
+READABLE_VERSIONS = (1, 2)
 
 #: t_mcu_us value of an event whose MCU time is not known (unwrapped MCU times are >= 0).
 NO_MCU_TIME = -1
@@ -256,7 +263,7 @@ def _to_str(v: Any) -> str:
 
 
 class RecordingWriter:
-    """Append-only writer of a ``gripforce.recording`` v1 file (crash-safe, see module doc).
+    """Append-only writer of a ``gripforce.recording`` v2 file (crash-safe, see module doc).
 
     Samples are given with their raw wire fields; the writer unwraps ``t_mcu_us``, finds sequence
     gaps and LED edges and writes them as events. Use as a context manager; :meth:`close` always
@@ -443,6 +450,18 @@ class RecordingWriter:
         self._cam_buf.extend(values)
         self.n_camera_frames += len(values)
 
+    def set_sync_schedule(self, mark_ticks: np.ndarray, *, period_us: int) -> None:
+        """Store the coded sync's planned marks (``sync/mark_ticks``, see the module doc)."""
+        self._check_open()
+        ticks = np.asarray(mark_ticks, dtype=np.int64).reshape(-1, 2)
+        try:
+            g = self._f.require_group("sync")
+            ds = g.create_dataset("mark_ticks", data=ticks)
+            ds.attrs["columns"] = "dark_start_tick, dark_end_tick (exclusive)"
+            self._f.attrs["sync_period_us"] = int(period_us)
+        except (OSError, RuntimeError, ValueError) as exc:
+            raise self._write_failed(exc) from exc
+
     def set_attrs(self, **attrs: Any) -> None:
         """Set root attributes (e.g. the camera's video file name)."""
         self._check_open()
@@ -610,7 +629,7 @@ class RecordingWriter:
             elif not led[i] and self.led_off_mcu_us is None:
                 self.led_off_mcu_us = int(t[i])
                 kind = "led_off"
-            else:  # a second edge: not expected from firmware v1, keep it anyway
+            else:  # the coded sync's marks (or a second pulse): every switch is kept
                 kind = "led_on" if led[i] else "led_off"
             self.add_event(
                 kind,
@@ -733,6 +752,7 @@ class Recording:
         self.t_mcu_us = np.zeros(0, "<i8")
         self.adc = np.zeros((0, 2), "<u2")
         self.led = np.zeros(0, bool)
+        self.mark_ticks: np.ndarray | None = None
         self.flags = np.zeros(0, "u1")
         self.t_host_ns = np.zeros(0, "<i8")
         self.events: list[Event] = []
@@ -766,10 +786,10 @@ class Recording:
         except (TypeError, ValueError):
             problems.append(f"schema_version {version!r} is not an integer")
             version = -1
-        if version != SCHEMA_VERSION and version != -1:
+        if version not in READABLE_VERSIONS and version != -1:
             problems.append(
-                f"schema_version {version} is not supported (this reader knows {SCHEMA_VERSION}); "
-                "update gripforce"
+                f"schema_version {version} is not supported (this reader knows "
+                f"{', '.join(map(str, READABLE_VERSIONS))}); update gripforce"
             )
         rec = cls()
         rec.path = path
@@ -823,6 +843,12 @@ class Recording:
                         )
                 except OSError as exc:
                     problems.append(f"events cannot be read ({exc})")
+        if "sync/mark_ticks" in f:
+            mt = f["sync/mark_ticks"]
+            if not isinstance(mt, h5py.Dataset) or mt.ndim != 2 or mt.shape[1] != 2:
+                problems.append("sync/mark_ticks is not an (M, 2) dataset")
+            else:
+                rec.mark_ticks = mt[()].astype(np.int64)
         if "camera" in f:
             if "camera/t_host_ns" not in f:
                 problems.append("camera group without camera/t_host_ns")
@@ -906,17 +932,104 @@ class Recording:
     def events_of(self, kind: str) -> list[Event]:
         return [e for e in self.events if e.kind == kind]
 
+    # -- sync -----------------------------------------------------------------------------------
+
+    @property
+    def sync_mode(self) -> str:
+        """"coded" (the LED played the session's marks) or "pulse" (version 1 files too)."""
+        return str(self.attrs.get("sync_mode") or "pulse")
+
+    @property
+    def session_id(self) -> int | None:
+        """The session's 32-bit id (root attr ``session_id``), None in files without one."""
+        v = self.attrs.get("session_id")
+        try:
+            return None if v is None or int(v) < 0 else int(v)
+        except (TypeError, ValueError):
+            return None
+
+    @property
+    def period_us(self) -> int | None:
+        """The MCU sample period (us) the sync schedule was computed with."""
+        v = self.attrs.get("sync_period_us")
+        if v is None and self.rate_hz:
+            v = 4 * round(250_000 / self.rate_hz)
+        try:
+            return None if v is None else int(v)
+        except (TypeError, ValueError):
+            return None
+
+    def tick0_mcu_us(self) -> int:
+        """MCU time (us) of the stream's tick 0 (the first sample, LED on), from the samples.
+
+        Raises:
+            FormatError: no samples or no period to count ticks with.
+        """
+        period = self.period_us
+        if self.n_samples == 0 or not period:
+            raise FormatError(f"{self.path}: no samples or sample period to place the sync ticks")
+        return int(self.t_mcu_us[0]) - int(self.seq_unwrapped()[0]) * period
+
+    def tick_index(self) -> np.ndarray:
+        """(N,) int64 tick number of every sample since the stream's first tick."""
+        period = self.period_us
+        if not period:
+            raise FormatError(f"{self.path}: no sample period to count ticks with")
+        return np.rint((self.t_mcu_us - self.tick0_mcu_us()) / period).astype(np.int64)
+
+    def coded_marks_mcu_us(self) -> np.ndarray:
+        """(M, 2) int64 MCU times (us) of each mark's dark start and end (LED on again).
+
+        Raises:
+            FormatError: the recording is not a coded-sync recording.
+        """
+        if self.sync_mode != "coded" or self.mark_ticks is None:
+            raise FormatError(
+                f"{self.path}: not a coded-sync recording (sync_mode {self.sync_mode!r}); "
+                "it can only be aligned by its LED pulse"
+            )
+        period = self.period_us
+        assert period is not None
+        return self.tick0_mcu_us() + self.mark_ticks * period
+
+    def led_schedule_mismatches(self) -> np.ndarray:
+        """Indices of samples whose LED flag differs from the stored schedule (coded files).
+
+        The schedule says what the firmware was told to play; the flags say what it did. An
+        empty array means they agree tick for tick over every sample received.
+        """
+        from dataset.synccode import led_flags_for_ticks
+
+        sid = self.session_id
+        period = self.period_us
+        led_ms = self.attrs.get("led_ms")
+        if self.sync_mode != "coded" or sid is None or not period or led_ms is None:
+            raise FormatError(f"{self.path}: not a coded-sync recording")
+        ticks = self.tick_index()
+        want = led_flags_for_ticks(int(ticks[-1]) + 1, sid, period, int(led_ms))[ticks]
+        stored = led_flags_for_ticks(int(ticks[-1]) + 1, None, period, int(led_ms))
+        for a, b in self.mark_ticks if self.mark_ticks is not None else ():
+            stored[a:b] = False
+        if not np.array_equal(stored[ticks], want):
+            raise FormatError(f"{self.path}: sync/mark_ticks differs from the schedule of "
+                              f"session_id {sid}: the file was altered")
+        return np.flatnonzero(self.led != want)
+
     def led_edges_mcu_us(self) -> tuple[int, int | None]:
         """MCU times (us, unwrapped) of the LED switching on and off.
 
         Taken from the ``led_on``/``led_off`` events, falling back to the per-sample LED flag.
-        ``off`` is None when the LED was still on at the last sample (stopped early).
+        ``off`` is None when the LED was still on at the last sample (stopped early). In a
+        coded-sync recording ``off`` is the end of the LED window, not a mark.
 
         Raises:
             FormatError: the recording never saw the LED on.
         """
         on = [e.t_mcu_us for e in self.events_of("led_on") if e.t_mcu_us != NO_MCU_TIME]
         off = [e.t_mcu_us for e in self.events_of("led_off") if e.t_mcu_us != NO_MCU_TIME]
+        if self.sync_mode == "coded" and self.mark_ticks is not None and on:
+            dark = set(int(t) for t in self.coded_marks_mcu_us()[:, 0])
+            return on[0], next((t for t in off if t > on[0] and t not in dark), None)
         if on:
             on_us = on[0]
             later = [t for t in off if t > on_us]
@@ -975,6 +1088,9 @@ class Recording:
             "stalls": counts.get("stall", 0),
             "led_on_mcu_us": on_us,
             "led_off_mcu_us": off_us,
+            "sync_mode": self.sync_mode,
+            "session_id": self.session_id,
+            "sync_marks": None if self.mark_ticks is None else int(self.mark_ticks.shape[0]),
             "led_on_s": None if on_us is None or t0 is None else (on_us - t0) * 1e-6,
             "led_off_s": None if off_us is None or t0 is None else (off_us - t0) * 1e-6,
             "events": counts,

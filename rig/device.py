@@ -244,7 +244,7 @@ class Rig:
             raise RigTimeoutError(
                 f"no answer from '{self.url}' within {boot_timeout_s:g} s: is the gripforce "
                 "firmware flashed? Run 'rig flash' (or 'rig ports' to check the port)")
-        if info.protocol_version != p.PROTOCOL_VERSION:
+        if info.protocol_version not in p.SUPPORTED_PROTOCOL_VERSIONS:
             self._mismatch(info.text)
         self.info_cache = info
         # the device may still stream for an earlier host that died without `stop` (a pty or
@@ -409,14 +409,34 @@ class Rig:
         self.info_cache = info
         return info
 
-    def start(self, led_ms: int | None = None) -> None:
-        """Start streaming; the LED is on for ``led_ms`` (default: the device's `led` value)."""
+    def start(self, led_ms: int | None = None, session_id: int | None = None) -> dict[str, str]:
+        """Start streaming; the LED is on for ``led_ms`` (default: the device's `led` value).
+
+        With ``session_id`` (0..4294967295, needs ``led_ms`` and protocol 2) the LED plays the
+        coded sync schedule of that session (dataset/synccode.py); without it the single pulse.
+        Returns the start reply's keys (``rate_hz``, ``led_ms``, ``period_us``, ``sync``, ...).
+        """
         if led_ms is not None and not 1 <= int(led_ms) <= 86_400_000:
             raise UsageError(f"led_ms must be 1..86400000 ms, got {led_ms}")
+        line = "start" if led_ms is None else f"start {int(led_ms)}"
+        if session_id is not None:
+            if led_ms is None:
+                raise UsageError("a coded start needs led_ms as well as the session id")
+            if not 0 <= int(session_id) <= 0xFFFFFFFF:
+                raise UsageError(f"session_id must be 0..4294967295, got {session_id}")
+            proto = self.info_cache.protocol_version if self.info_cache else p.PROTOCOL_VERSION
+            if proto < p.CODED_SYNC_VERSION:
+                raise UsageError(
+                    f"'{self.url}' speaks protocol {proto}, which has no coded sync: flash the "
+                    "current firmware with 'rig flash', or record with --sync pulse")
+            line += f" {int(session_id)}"
         with self._cond:
             self._unbounded = 0
-        self.command("start" if led_ms is None else f"start {int(led_ms)}")
+        reply = self.command(line)
         self._streaming = True
+        kv = p.parse_kv(reply)
+        kv.setdefault("sync", "pulse")  # protocol 1 replies do not say
+        return kv
 
     def stop(self) -> dict[str, int]:
         """Stop streaming. Returns ``{"samples": N, "overflows": M}`` of that stream.

@@ -1,4 +1,4 @@
-"""The gripforce wire protocol, version 1 (docs/PROTOCOL.md): frames, CRC, encoder, decoder.
+"""The gripforce wire protocol, version 2 (docs/PROTOCOL.md): frames, CRC, encoder, decoder.
 
 Pure code: no ports, no threads. The decoder is fed with whatever bytes arrived
 (``Decoder.feed(b) -> list[Frame]``), resynchronises after garbage or a bad CRC, never raises,
@@ -18,7 +18,12 @@ from dataclasses import dataclass, field, fields
 from enum import IntEnum
 from typing import Any
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+#: Protocol versions this host speaks: 1 (pulse sync only) and 2 (adds the coded sync:
+#: ``start <led_ms> <session_id>``).
+SUPPORTED_PROTOCOL_VERSIONS = (1, 2)
+#: First protocol version with the coded sync mode.
+CODED_SYNC_VERSION = 2
 SYNC = b"\xa5\x5a"
 #: sync (2) + type (1) + len (1)
 HEADER_LEN = 4

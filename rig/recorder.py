@@ -37,6 +37,13 @@ from dataset.recording import (
     RecordingWriter,
     unwrap_t_mcu_us,
 )
+from dataset.synccode import (
+    MAX_SESSION_ID,
+    SYNC_CODED,
+    SYNC_MODES,
+    SYNC_PULSE,
+    mark_schedule_ticks,
+)
 from rig.errors import FirmwareMismatchError, RigConnectionError, RigError
 
 #: Firmware major versions this host can record from.
@@ -64,6 +71,12 @@ class RecordConfig:
     rate_hz: int = 100
     # LED on-time from the first sample, ms (firmware range 1..86400000)
     led_ms: int = 100_000
+    # "coded" (the LED plays the session's dark marks, dataset/synccode.py) or "pulse" (one
+    # on/off pulse, protocol 1 firmware); coded falls back to pulse on protocol 1 firmware
+    sync: str = SYNC_CODED
+    # the session's 32-bit id (stored as attr ``session_id``, sent to the firmware in the
+    # coded mode); None: drawn at random
+    session_id: int | None = None
     # free-text subject id and notes, stored as attrs
     subject: str = ""
     notes: str = ""
@@ -97,6 +110,10 @@ class RecordConfig:
             raise UsageError(f"--rate must be an integer 10..1000 Hz, got {self.rate_hz}")
         if not 1 <= int(self.led_ms) <= 86_400_000 or int(self.led_ms) != self.led_ms:
             raise UsageError(f"--led-ms must be an integer 1..86400000 ms, got {self.led_ms}")
+        if self.sync not in SYNC_MODES:
+            raise UsageError(f"--sync must be one of {', '.join(SYNC_MODES)}, got {self.sync!r}")
+        if self.session_id is not None and not 0 <= int(self.session_id) <= MAX_SESSION_ID:
+            raise UsageError(f"session id must be 0..{MAX_SESSION_ID}, got {self.session_id}")
         if not self.stall_s > 0:
             raise UsageError(f"stall_s must be > 0, got {self.stall_s}")
         if not 0 < self.flush_interval_s <= 1.0:
@@ -212,6 +229,25 @@ def check_firmware(info: Any) -> None:
         )
 
 
+def choose_sync(requested: str, protocol_version: int) -> tuple[str, str]:
+    """The sync mode to record with and a note when it differs from the one requested.
+
+    The coded sync needs protocol 2; protocol 1 firmware records the single pulse."""
+    if requested == SYNC_CODED and protocol_version < 2:
+        return SYNC_PULSE, (
+            f"the firmware speaks protocol {protocol_version}, which has no coded sync: "
+            "recording with the single LED pulse (flash the current firmware for the coded "
+            "sync)")
+    return requested, ""
+
+
+def draw_session_id() -> int:
+    """A random 32-bit session id (``secrets``: independent of any seeded generator)."""
+    import secrets
+
+    return secrets.randbits(32)
+
+
 def _open_rig(config: RecordConfig) -> Any:
     from rig.device import Rig  # imported late: the recorder's pure parts need no pyserial
 
@@ -267,7 +303,13 @@ def record(
         check_firmware(info)
         if int(info.rate_hz) != config.rate_hz:
             rig.set_rate(config.rate_hz)
+        sync_mode, sync_note = choose_sync(config.sync, int(info.protocol_version))
+        session_id = (draw_session_id() if config.session_id is None
+                      else int(config.session_id))
         attrs: dict[str, Any] = {
+            "sync_mode": sync_mode,
+            "session_id": session_id,
+            "sync_requested": config.sync,
             "port": str(config.port),
             "rate_hz": int(config.rate_hz),
             "led_ms": int(config.led_ms),
@@ -303,6 +345,10 @@ def record(
             )
         loop = _Loop(config, rig, writer, camera, stop, on_status, to_newtons)
         loop.firmware_version = str(info.firmware_version)
+        loop.sync_mode, loop.session_id = sync_mode, session_id
+        if sync_note:
+            loop.messages.append(sync_note)
+            writer.set_attrs(sync_note=sync_note)
         return loop.run()
     finally:
         if camera is not None:
@@ -351,6 +397,8 @@ class _Loop:
         self.last_sample_host = self.t0
         self.last_status = 0.0
         self.firmware_version = ""
+        self.sync_mode = SYNC_PULSE
+        self.session_id = 0
         self.t_start_ns = time.monotonic_ns()
         self.device_reset = False
         self.hdf5_broken = False
@@ -509,9 +557,21 @@ class _Loop:
         t_host_start_ns = time.monotonic_ns()
         w.set_attrs(start_utc=start_utc, t_host_start_ns=t_host_start_ns)
         self.t_start_ns = t_host_start_ns
-        rig.start(c.led_ms)
+        if self.sync_mode == SYNC_CODED:
+            reply = rig.start(c.led_ms, session_id=self.session_id)
+        else:
+            reply = rig.start(c.led_ms)
         w.add_event("start", t_host_ns=t_host_start_ns, rate_hz=c.rate_hz, led_ms=c.led_ms,
-                    start_utc=start_utc)
+                    start_utc=start_utc, sync=self.sync_mode, session_id=self.session_id)
+        if self.sync_mode == SYNC_CODED:
+            kv = reply if isinstance(reply, dict) else {}
+            if kv.get("sync", SYNC_CODED) != SYNC_CODED:
+                raise FirmwareMismatchError(
+                    f"the firmware answered the coded start with sync={kv.get('sync')}: flash "
+                    "the current firmware with 'rig flash', or record with --sync pulse")
+            period_us = int(kv.get("period_us") or 4 * round(250_000 / c.rate_hz))
+            w.set_sync_schedule(mark_schedule_ticks(self.session_id, period_us, c.led_ms),
+                                period_us=period_us)
         self.t0 = time.monotonic()
         self.last_sample_host = self.t0
         host_limit = None if c.duration_s is None else c.duration_s + max(1.0, 0.01 * c.duration_s)
@@ -604,7 +664,8 @@ class _Loop:
             camera_frames=w.n_camera_frames,
             video_path=None if self.camera is None else self.camera.video_path,
             firmware_version=self.firmware_version,
-            extra={"decoder_stats": self._decoder_stats()},
+            extra={"decoder_stats": self._decoder_stats(), "sync_mode": self.sync_mode,
+                   "session_id": self.session_id},
             hdf5_broken=self.hdf5_broken,
         )
 

@@ -1,8 +1,8 @@
 // gripforce firmware: build-time configuration. Override with -D flags (Makefile / platformio.ini).
 #pragma once
 
-#define GF_FW_VERSION "1.0.0"
-#define GF_PROTOCOL_VERSION 1
+#define GF_FW_VERSION "1.1.0"
+#define GF_PROTOCOL_VERSION 2
 
 #ifndef GF_BAUD
 #define GF_BAUD 115200UL
@@ -30,3 +30,15 @@
 #define GF_MAX_LINE 40
 // OVERFLOW error frames are sent at most this often.
 #define GF_OVERFLOW_REPORT_MS 100
+
+// Coded sync schedule (docs/PROTOCOL.md; the same constants as dataset/synccode.py).
+#define GF_ZERO_SEED 0x9E3779B9UL
+#define GF_LEAD_MS 2000UL
+#define GF_GAP_MIN_MS 500UL
+#define GF_GAP_SPAN_MS 1501UL
+#define GF_MARK_MS_0 70
+#define GF_MARK_MS_1 90
+#define GF_MARK_MS_2 110
+#define GF_MARK_MS_3 130
+#define GF_MIN_MARK_TICKS 3UL
+#define GF_END_GUARD_MS 500UL

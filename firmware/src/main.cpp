@@ -1,9 +1,10 @@
 // gripforce bench rig firmware for the Arduino UNO (ATmega328P, 16 MHz).
 //
-// Wire protocol: docs/PROTOCOL.md (version 1). Sampling runs entirely in interrupts:
+// Wire protocol: docs/PROTOCOL.md (version 2). Sampling runs entirely in interrupts:
 //   TIMER1_COMPA (CTC, prescaler 64 -> 4 us per count): one tick per sample. Timestamps the
-//     tick, switches the sync LED (on at sample 0, off at the first tick >= start + led_ms),
-//     starts the A0 conversion.
+//     tick, switches the sync LED (on at sample 0, off at the first tick >= start + led_ms;
+//     in the coded mode also dark during the marks of the session's schedule), starts the A0
+//     conversion.
 //   ADC: stores A0 and starts A1; stores A1 and pushes the finished sample into the ring.
 // loop() only turns ring entries into frames (Serial.write) and parses command lines; it sleeps
 // (idle mode: timers, ADC and UART keep running) when there is nothing to do.
@@ -59,6 +60,12 @@ volatile uint8_t g_adc_phase = 0;  // 0 idle, 1 converting A0, 2 converting A1
 
 uint32_t g_tick_n = 0;       // ticks since start (ISR only while streaming)
 uint32_t g_led_off_n = 0;    // tick index at which the LED goes off (set before start)
+// Coded sync: the next dark mark [g_mark_start_n, g_mark_end_n) in ticks. Set by loop()
+// (next_mark()) while the ISR is outside a mark; kNoMark when there is none.
+constexpr uint32_t kNoMark = 0xFFFFFFFFUL;
+volatile uint32_t g_mark_start_n = kNoMark;
+volatile uint32_t g_mark_end_n = kNoMark;
+volatile uint8_t g_mark_done = 0;  // set by the ISR at a mark's end: loop() plans the next
 uint32_t g_t0_us = 0;        // micros() at tick 0
 uint32_t g_t_tick_us = 0;    // timestamp of the current tick
 uint32_t g_period_us = 10000;
@@ -73,6 +80,12 @@ uint16_t g_rate_hz = GF_DEFAULT_RATE_HZ;
 uint16_t g_period_ticks = 2500;
 uint32_t g_led_ms = GF_DEFAULT_LED_MS;  // default for the next start
 uint32_t g_stream_led_ms = GF_DEFAULT_LED_MS;
+// Coded sync schedule state (docs/PROTOCOL.md, dataset/synccode.py): xorshift32 state and
+// the end of the last planned mark (ms after tick 0).
+bool g_coded = false;
+uint32_t g_session_id = 0;
+uint32_t g_code_x = 0;
+uint32_t g_code_pos_ms = 0;
 uint32_t g_sent = 0;  // sample frames sent in this stream
 uint32_t g_last_overflow_report_ms = 0;
 bool g_overflow_reported = false;
@@ -103,6 +116,14 @@ ISR(TIMER1_COMPA_vect) {
     g_led_on = 1;
   } else {
     g_t_tick_us += g_period_us;
+  }
+  if (n == g_mark_start_n) {
+    led_off();
+    g_led_on = 0;
+  } else if (n == g_mark_end_n) {
+    led_on();
+    g_led_on = 1;
+    g_mark_done = 1;
   }
   if (n == g_led_off_n) {
     led_off();
@@ -260,10 +281,56 @@ void set_rate(uint16_t hz) {
   g_period_ticks = static_cast<uint16_t>((250000UL + hz / 2) / hz);
 }
 
+uint32_t ceil_ticks(uint32_t ms) {
+  uint64_t us = static_cast<uint64_t>(ms) * 1000;
+  return static_cast<uint32_t>((us + g_period_us - 1) / g_period_us);
+}
+
+// Plans the next mark of the coded schedule (the same arithmetic as
+// dataset/synccode.py:mark_schedule_ticks); kNoMark once the schedule reaches the LED's end.
+void next_mark(uint32_t* start_n, uint32_t* end_n) {
+  *start_n = kNoMark;
+  *end_n = kNoMark;
+  if (!g_coded || g_code_pos_ms == kNoMark) return;
+  uint32_t x = g_code_x;
+  x ^= x << 13;
+  x ^= x >> 17;
+  x ^= x << 5;
+  g_code_x = x;
+  static const uint8_t kMarkMs[4] = {GF_MARK_MS_0, GF_MARK_MS_1, GF_MARK_MS_2, GF_MARK_MS_3};
+  uint32_t start_ms = g_code_pos_ms + GF_GAP_MIN_MS + x % GF_GAP_SPAN_MS;
+  uint32_t end_ms = start_ms + kMarkMs[x >> 30];
+  uint32_t a = ceil_ticks(start_ms);
+  uint32_t b = ceil_ticks(end_ms);
+  if (b < a + GF_MIN_MARK_TICKS) b = a + GF_MIN_MARK_TICKS;
+  uint32_t guard = ceil_ticks(GF_END_GUARD_MS);
+  // start_ms stays below 2^32 for any led_ms <= 86400000 (ms), so no overflow above.
+  if (static_cast<uint64_t>(b) + guard > g_led_off_n) {
+    g_code_pos_ms = kNoMark;
+    return;
+  }
+  g_code_pos_ms = end_ms;
+  *start_n = a;
+  *end_n = b;
+}
+
+void plan_next_mark() {
+  uint32_t a, b;
+  next_mark(&a, &b);
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+    g_mark_start_n = a;
+    g_mark_end_n = b;
+    g_mark_done = 0;
+  }
+}
+
 void timer_start() {
   g_period_us = static_cast<uint32_t>(g_period_ticks) * 4;
   uint64_t led_us = static_cast<uint64_t>(g_stream_led_ms) * 1000;
   g_led_off_n = static_cast<uint32_t>((led_us + g_period_us - 1) / g_period_us);
+  g_code_x = g_session_id ? g_session_id : GF_ZERO_SEED;
+  g_code_pos_ms = GF_LEAD_MS;
+  plan_next_mark();  // kNoMark in the pulse mode
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     g_tick_n = 0;
     g_head = 0;
@@ -291,6 +358,9 @@ void timer_stop() {
   }  // the last conversion finishes within ~220 us
   led_off();
   g_led_on = 0;
+  g_mark_start_n = kNoMark;
+  g_mark_end_n = kNoMark;
+  g_mark_done = 0;
 }
 
 bool drain_one() {
@@ -347,18 +417,43 @@ bool parse_u32(const char* s, uint32_t lo, uint32_t hi, uint32_t* out) {
   return true;
 }
 
+// Parses a 32-bit session id: 1..10 decimal digits, at most 4294967295.
+bool parse_id(const char* s, uint32_t* out) {
+  if (!s || !*s) return false;
+  uint64_t v = 0;
+  uint8_t digits = 0;
+  for (; *s; s++) {
+    if (*s < '0' || *s > '9' || ++digits > 10) return false;
+    v = v * 10 + static_cast<uint8_t>(*s - '0');
+  }
+  if (v > 0xFFFFFFFFULL) return false;
+  *out = static_cast<uint32_t>(v);
+  return true;
+}
+
 void cmd_start(uint8_t argc, char** argv) {
   uint32_t led_ms = g_led_ms;
-  if (argc > 2 || (argc == 2 && !parse_u32(argv[1], 1, GF_MAX_LED_MS, &led_ms))) {
-    return send_error(kBadArgument, PSTR("bad argument: start [led_ms], led_ms 1..86400000"));
+  uint32_t session_id = 0;
+  if (argc > 3 || (argc >= 2 && !parse_u32(argv[1], 1, GF_MAX_LED_MS, &led_ms)) ||
+      (argc == 3 && !parse_id(argv[2], &session_id))) {
+    return send_error(kBadArgument,
+                      PSTR("bad argument: start [led_ms [session_id]], led_ms 1..86400000, "
+                           "session_id 0..4294967295"));
   }
   if (g_streaming) return send_error(kBusy, PSTR("busy: already streaming, send stop first"));
   g_stream_led_ms = led_ms;
+  g_coded = argc == 3;
+  g_session_id = session_id;
   g_sent = 0;
   g_overflow_reported = false;
   Text t;
   t.p(PSTR("ok start")).kv(PSTR("rate_hz"), g_rate_hz).kv(PSTR("led_ms"), led_ms);
   t.kv(PSTR("period_us"), static_cast<uint32_t>(g_period_ticks) * 4);
+  if (g_coded) {
+    t.p(PSTR(" sync=coded")).kv(PSTR("session_id"), session_id);
+  } else {
+    t.p(PSTR(" sync=pulse"));
+  }
   send_text(kReply, t);  // the reply goes out before the first sample frame
   g_streaming = true;
   timer_start();
@@ -481,6 +576,7 @@ void setup() {
 void loop() {
   poll_commands();
   if (g_streaming) {
+    if (g_mark_done) plan_next_mark();
     drain_one();
     report_overflow(false);
   }

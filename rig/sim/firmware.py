@@ -33,11 +33,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dataset.synccode import MAX_SESSION_ID, mark_schedule_ticks
 from rig import protocol as p
 from rig.sim.fsr import FSRSensor, make_sensor_pair
 from rig.sim.profiles import ForceProfile, builtin_profile
 
-FW_VERSION = "1.0.0"
+FW_VERSION = "1.1.0"
 LED_MS_MAX = 86_400_000
 RATE_MIN_HZ, RATE_MAX_HZ = 10, 1000
 #: Output bytes generated ahead of the host in as-fast-as-possible mode.
@@ -201,6 +202,8 @@ class VirtualFirmware:
         self._t0_mcu_us = 0.0
         self._period_us = 0.0
         self._led_off_mcu_us = 0.0
+        self._dark_ticks = np.zeros((0, 2), np.int64)
+        self._next_mark = 0
         self._reset_stream_counters()
         # output
         self._out: deque[tuple[bytes, bool]] = deque()
@@ -530,20 +533,29 @@ class VirtualFirmware:
                 return self._answer_error(E.BAD_ARGUMENT, "info takes no argument")
             return self._answer(self._info_text())
         if cmd == "start":
-            if len(args) > 1:
-                return self._answer_error(E.BAD_ARGUMENT, "usage: start [led_ms]")
+            if len(args) > 2:
+                return self._answer_error(E.BAD_ARGUMENT,
+                                          "usage: start [led_ms [session_id]]")
             led_ms = self._led_ms_default
+            session_id = None
             if args:
                 v = self._int_arg(args[0], 1, LED_MS_MAX)
                 if v is None:
                     return self._answer_error(
                         E.BAD_ARGUMENT, f"led_ms must be 1..{LED_MS_MAX}, got {args[0][:12]}")
                 led_ms = v
+            if len(args) == 2:
+                session_id = self._int_arg(args[1], 0, MAX_SESSION_ID)
+                if session_id is None:
+                    return self._answer_error(
+                        E.BAD_ARGUMENT,
+                        f"session_id must be 0..{MAX_SESSION_ID}, got {args[1][:12]}")
             if self._streaming:
                 return self._answer_error(E.BUSY, "busy: already streaming, send stop first")
+            sync = "pulse" if session_id is None else f"coded session_id={session_id}"
             self._answer(f"ok start rate_hz={self._rate_hz} led_ms={led_ms} "
-                         f"period_us={self.period_us}")
-            self._begin_stream(now, led_ms)
+                         f"period_us={self.period_us} sync={sync}")
+            self._begin_stream(now, led_ms, session_id)
             return None
         if cmd == "stop":
             if args:
@@ -577,14 +589,28 @@ class VirtualFirmware:
 
     # ---------------------------------------------------------------- sampling
 
-    def _begin_stream(self, now: float, led_ms: int) -> None:
+    def _begin_stream(self, now: float, led_ms: int, session_id: int | None = None) -> None:
         self._streaming = True
         self._stream_index += 1
         self._period_us = float(self.period_us)
         # the timer starts with the command; its first interrupt comes one period later
         self._t0_mcu_us = float(self.mcu_time_us(now)) + self._period_us
         self._led_off_mcu_us = self._t0_mcu_us + led_ms * 1000.0
+        # coded sync: the ticks at which the LED is dark for a mark (dataset/synccode.py)
+        self._dark_ticks: np.ndarray = np.zeros((0, 2), np.int64)
+        if session_id is not None:
+            self._dark_ticks = mark_schedule_ticks(session_id, self.period_us, led_ms)
+        self._next_mark = 0
         self._reset_stream_counters()
+
+    def _led_at_tick(self, k: int, t_mcu: float) -> bool:
+        """The LED state of tick ``k`` (pulse window, minus the coded marks)."""
+        if not t_mcu < self._led_off_mcu_us:
+            return False
+        marks = self._dark_ticks
+        while self._next_mark < len(marks) and marks[self._next_mark, 1] <= k:
+            self._next_mark += 1
+        return not (self._next_mark < len(marks) and marks[self._next_mark, 0] <= k)
 
     def _reset_stream_counters(self) -> None:
         """Per-stream counters, zero at boot and at every `start`."""
@@ -654,7 +680,7 @@ class VirtualFirmware:
             f_left, f_right = float(fr[0, 0]), float(fr[1, 1])
         c0 = self.fsr_left.counts(f_left, t_tick)
         c1 = self.fsr_right.counts(f_right, t_a1)
-        led = t_mcu < self._led_off_mcu_us
+        led = self._led_at_tick(k, t_mcu)
         flags = (p.FLAG_LED if led else 0) | (p.FLAG_OVERFLOW if self._overflow_flag else 0)
         self._overflow_flag = False
         t_mcu_int = int(round(t_mcu))
