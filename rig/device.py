@@ -432,11 +432,30 @@ class Rig:
             line += f" {int(session_id)}"
         with self._cond:
             self._unbounded = 0
-        reply = self.command(line)
+        try:
+            reply = self.command(line)
+        except RigTimeoutError:
+            # On a noisy link the reply itself may be what was lost (a bad CRC): samples
+            # arriving now say that the stream started all the same.
+            if not self._samples_arrive(max(0.5, self.reply_timeout_s)):
+                raise
+            self._event("start_reply_lost", {"command": line})
+            reply = f"ok start reply_lost=1 sync={'pulse' if session_id is None else 'coded'}"
         self._streaming = True
         kv = p.parse_kv(reply)
         kv.setdefault("sync", "pulse")  # protocol 1 replies do not say
         return kv
+
+    def _samples_arrive(self, timeout_s: float) -> bool:
+        """Whether samples are (or come within ``timeout_s``) in the queue."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not self._samples:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
 
     def stop(self) -> dict[str, int]:
         """Stop streaming. Returns ``{"samples": N, "overflows": M}`` of that stream.

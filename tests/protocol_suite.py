@@ -163,7 +163,7 @@ def test_suite_info(rig_url: URL) -> None:
     with open_rig(rig_url) as rig:
         info = rig.info()
         assert info.text.startswith("gripforce ")
-        assert info.protocol_version == 1
+        assert info.protocol_version == p.PROTOCOL_VERSION == 2
         assert info.firmware_version
         assert 10 <= info.rate_hz <= 1000
         assert 1 <= info.led_ms <= 86_400_000
@@ -279,6 +279,32 @@ def test_suite_led_timing(rig_url: URL, rate_hz: int, suite_timeout_s: float) ->
         assert rig.info().led_ms == 500
 
 
+@pytest.mark.parametrize("rate_hz", [100, 250])
+def test_suite_coded_sync(rig_url: URL, rate_hz: int, suite_timeout_s: float) -> None:
+    """`start <led_ms> <session_id>`: the LED flags follow the session's mark schedule."""
+    from dataset.synccode import led_flags_for_ticks
+
+    led_ms, session_id = 6000, 4_000_000_007
+    with open_rig(rig_url) as rig:
+        rig.set_rate(rate_hz)
+        reply = rig.start(led_ms, session_id=session_id)
+        assert reply["sync"] == "coded" and reply["session_id"] == str(session_id)
+        got = collect(rig, mcu_span_s=6.3, timeout_s=suite_timeout_s)
+        rig.stop()
+        period_us = int(reply["period_us"])
+        assert [s.seq for s in got[:5]] == list(range(5)) and np.all(seq_steps(got) == 1)
+        led = np.array([s.led for s in got])
+        want = led_flags_for_ticks(len(got), session_id, period_us, led_ms)
+        assert (~want[: led_ms * 1000 // period_us]).sum() >= 3 * 5, "marks were played"
+        np.testing.assert_array_equal(led, want)
+        # the pulse start still plays one pulse
+        assert rig.start(300)["sync"] == "pulse"
+        got = collect(rig, mcu_span_s=0.5, timeout_s=suite_timeout_s)
+        rig.stop()
+        led = np.array([s.led for s in got])
+        assert led[:30].all() and not led[-5:].any()
+
+
 def test_suite_no_gaps_long_stream(rig_url: URL, suite_long_stream_s: float,
                                    suite_timeout_s: float) -> None:
     with open_rig(rig_url) as rig:
@@ -335,7 +361,7 @@ def test_suite_reopen(rig_url: URL, suite_timeout_s: float) -> None:
         rig = open_rig(rig_url)
         try:
             assert rig.read(timeout_s=0.3) == [], "streaming right after open"
-            assert rig.info().protocol_version == 1
+            assert rig.info().protocol_version == 2
             rig.start()
             got = collect(rig, n=10, timeout_s=suite_timeout_s)
             assert got[0].seq == 0 and got[0].led
@@ -377,6 +403,10 @@ def test_suite_open_while_streaming(rig_url: URL, suite_timeout_s: float) -> Non
     ("led 86400001", p.ErrorCode.BAD_ARGUMENT),
     ("start x", p.ErrorCode.BAD_ARGUMENT),
     ("start 0", p.ErrorCode.BAD_ARGUMENT),
+    ("start 1000 4294967296", p.ErrorCode.BAD_ARGUMENT),
+    ("start 1000 12345678901", p.ErrorCode.BAD_ARGUMENT),
+    ("start 1000 -1", p.ErrorCode.BAD_ARGUMENT),
+    ("start 1000 7 9", p.ErrorCode.BAD_ARGUMENT),
     ("info now", p.ErrorCode.BAD_ARGUMENT),
     ("stop now", p.ErrorCode.BAD_ARGUMENT),
 ])
@@ -386,7 +416,7 @@ def test_suite_error_frames(rig_url: URL, line: str, code: p.ErrorCode) -> None:
             rig.command(line)
         assert exc.value.code == code
         # the device is fine afterwards, and sent exactly one answer
-        assert rig.info().protocol_version == 1
+        assert rig.info().protocol_version == 2
         assert rig.command("rate   250").startswith("ok rate_hz=250")
         assert not [e for e in rig.poll_events() if e.kind == "stale_reply"]
 

@@ -60,11 +60,11 @@ def test_info_text_and_json(virtual_firmware: Make, capsys) -> None:
     fw = virtual_firmware()
     assert run(["info", "--port", fw.port]) == 0
     out, _ = capsys.readouterr()
-    assert "firmware   1.0.0" in out and "protocol   1" in out and "pseudo-terminal" in out
+    assert "firmware   1.1.0" in out and "protocol   2" in out and "pseudo-terminal" in out
     assert run(["info", "--port", fw.port, "--json"]) == 0
     out, _ = capsys.readouterr()
     d = json.loads(out)
-    assert d["protocol_version"] == 1 and d["port"] == fw.port and d["fields"]["sim"] == "1"
+    assert d["protocol_version"] == 2 and d["port"] == fw.port and d["fields"]["sim"] == "1"
 
 
 def test_info_errors_are_one_line_exit_2(capsys) -> None:

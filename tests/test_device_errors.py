@@ -111,16 +111,16 @@ def test_loop_url_echo_is_not_a_device() -> None:
         Rig.open("loop://", boot_timeout_s=0.3, reply_timeout_s=0.1)
 
 
-class _Proto2(VirtualFirmware):
+class _Proto3(VirtualFirmware):
     def _info_text(self) -> str:
-        return super()._info_text().replace("proto=1", "proto=2").replace("fw=1.0.0", "fw=2.0.0")
+        return super()._info_text().replace("proto=2", "proto=3").replace("fw=1.1.0", "fw=3.0.0")
 
 
 def test_wrong_protocol_version() -> None:
-    with _Proto2(speed=0) as fw, pytest.raises(FirmwareMismatchError) as exc:
+    with _Proto3(speed=0) as fw, pytest.raises(FirmwareMismatchError) as exc:
         Rig.open(fw.port)
     msg = str(exc.value)
-    assert "protocol 2" in msg and "speaks protocol 1" in msg and "rig flash" in msg
+    assert "protocol 3" in msg and "speaks protocol 2" in msg and "rig flash" in msg
     assert exc.value.exit_code == 2
 
 

@@ -144,7 +144,7 @@ def test_round_trip_wrap_led_and_no_gaps(tmp_path):
     assert kinds.count("led_on") == 1 and kinds.count("led_off") == 1
     assert "gap" not in kinds
     summ = rec.summary()
-    assert summ["samples"] == n and summ["gaps"] == 0 and summ["schema_version"] == 1
+    assert summ["samples"] == n and summ["gaps"] == 0 and summ["schema_version"] == 2
     assert summ["duration_s"] == pytest.approx(800.0)
     assert summ["rate_hz_measured"] == pytest.approx(100.0)
     assert rec.attrs["subject"] == "s01" and rec.attrs["n_samples"] == n

@@ -342,11 +342,11 @@ def test_cli_inspect_and_record_errors(tmp_path, capsys):
     res, _ = _run(tmp_path, FakeRig(per_read=100), max_samples=500, led_ms=2000)
     assert run(["inspect", str(res.path), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["samples"] == 500 and s["schema_version"] == 1 and s["gaps"] == 0
+    assert s["samples"] == 500 and s["schema_version"] == 2 and s["gaps"] == 0
     assert s["led_off_s"] == pytest.approx(2.0)
     assert run(["inspect", str(res.path)]) == 0
     out = capsys.readouterr().out
-    assert "samples         500" in out and "gripforce.recording v1" in out
+    assert "samples         500" in out and "gripforce.recording v2" in out
     bad = tmp_path / "bad.h5"
     bad.write_text("x")
     assert run(["inspect", str(bad)]) == 2

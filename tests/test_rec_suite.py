@@ -93,7 +93,11 @@ class RecorderSuite:
         on, off = rec.led_edges_mcu_us()
         assert on == rec.t_mcu_us[0]
         assert off == rec.t_mcu_us[6000]  # led_ms=60000 at 100 Hz: sample 6000 is the first off
-        assert rec.led[:6000].all() and not rec.led[6000:].any()
+        assert not rec.led[6000:].any()
+        # the coded sync (the default): the LED is dark exactly during the stored marks
+        assert rec.sync_mode == "coded" and len(rec.mark_ticks) >= 25
+        assert rec.led_schedule_mismatches().size == 0
+        assert (~rec.led[:6000]).sum() == (rec.mark_ticks[:, 1] - rec.mark_ticks[:, 0]).sum()
         truth = t.truth() if t.truth else None
         if truth is not None:
             st = truth.stream == truth.stream.max()

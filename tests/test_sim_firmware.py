@@ -248,7 +248,7 @@ def test_hello_on_boot(virtual_firmware: Make) -> None:
             frames += dec.feed(ser.read(400))
         texts = [f.text for f in frames if isinstance(f, (p.Hello, p.Reply))]
         assert texts and all(t == fw.info_text() for t in texts)
-        assert "sim=1" in texts[0] and "proto=1" in texts[0]
+        assert "sim=1" in texts[0] and "proto=2" in texts[0]
         ser.close()
     finally:
         fw.stop()

@@ -130,6 +130,11 @@ def record_cmd(
     ),
     led_ms: int = typer.Option(100_000, "--led-ms", help="LED on-time from the first sample, ms."),
     rate: int = typer.Option(100, "--rate", help="Sample rate, 10..1000 Hz."),
+    sync: str = typer.Option(
+        "coded", "--sync",
+        help="LED sync: 'coded' (dark marks coding the session, docs/sync.md) or 'pulse' "
+        "(one on/off pulse, as in the paper).",
+    ),
     subject: str = typer.Option("", "--subject", help="Subject id, stored in the file."),
     notes: str = typer.Option("", "--notes", help="Free-text notes, stored in the file."),
     camera: str = typer.Option(
@@ -160,6 +165,7 @@ def record_cmd(
         max_samples=max_samples,
         rate_hz=rate,
         led_ms=led_ms,
+        sync=sync,
         subject=subject,
         notes=notes,
         camera=_parse_camera(camera),
@@ -194,6 +200,8 @@ def record_cmd(
         f"{result.path}: {result.gaps} gaps ({result.samples_missing} missing), "
         f"{result.crc_errors} CRC errors, {result.stalls} stalls; ended by {result.end_reason}"
     )
+    if result.extra.get("session_id") is not None:
+        err(f"sync {result.extra.get('sync_mode')}, session id {result.extra['session_id']}")
     if result.video_path is not None:
         err(f"{result.camera_frames} camera frames in {result.video_path}")
     if not result.ok:
@@ -267,6 +275,8 @@ def inspect_cmd(
         f"{s['overflows']} overflows, {s['stalls']} stalls",
         f"LED on          {_fmt(s['led_on_s'])} s (t_mcu_us {_fmt(s['led_on_mcu_us'])})",
         f"LED off         {_fmt(s['led_off_s'])} s (t_mcu_us {_fmt(s['led_off_mcu_us'])})",
+        f"sync            {s['sync_mode']}, session_id {_fmt(s['session_id'])}"
+        + ("" if s["sync_marks"] is None else f", {s['sync_marks']} marks"),
         f"ended by        {s['end_reason'] or '-'}",
     ]
     if s["camera_frames"] is not None:
