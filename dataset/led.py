@@ -599,7 +599,7 @@ def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, lis
         return mask0, []
     rises, falls, initially_on = _transitions(prov, lo, hi)
     if initially_on or len(rises) != 1 or len(falls) > 1:
-        return mask0, []
+        return _select_blocks_coded(grids, y, mask0, prov, lo, hi)
     w = 12
 
     def med(i0: int, i1: int) -> np.ndarray | None:
@@ -625,6 +625,42 @@ def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, lis
     lo2, hi2 = _two_levels(tr)
     r2, f2, on2 = _transitions(tr, lo2, hi2) if hi2 - lo2 >= 4 else ([], [], True)
     if on2 or len(r2) != 1 or len(f2) != len(falls) or abs(r2[0] - rises[0]) > 1:
+        return mask0, []
+    return mask, []
+
+
+def _select_blocks_coded(grids: np.ndarray, y: np.ndarray, mask0: np.ndarray, prov: np.ndarray,
+                         lo: float, hi: float) -> tuple[np.ndarray, list[str]]:
+    """:func:`select_blocks` for a trace with many switches (the coded sync's marks).
+
+    Each block's lit and dark levels are its medians over the frames that are clearly lit
+    (two frames or more from any switch) and clearly dark (inside a dark run, away from its
+    ends); the same rules as for one edge then keep the unsaturated blocks that step."""
+    n = prov.size
+    state = prov > (lo + hi) / 2
+    change = np.flatnonzero(state[1:] != state[:-1]) + 1
+    near = np.zeros(n, bool)
+    for c in change:
+        near[max(0, c - 2) : c + 2] = True
+    lit_f = state & ~near
+    dark_f = ~state & ~near
+    if lit_f.sum() < 3 or dark_f.sum() < 3:
+        return mask0, []
+    lit = np.median(grids[lit_f], axis=0)  # (bh, bw, 3)
+    dark = np.median(grids[dark_f], axis=0)
+    step = (lit - dark) @ LUMA_BGR
+    good = (lit.max(axis=-1) < SATURATION_LEVEL) & (step >= 8.0)
+    if not good.any():
+        return mask0, ["the LED saturates the camera in every block of its region: sub-frame "
+                       "timing may be biased (lower the LED brightness or the exposure)"]
+    mask = good & (step >= 0.2 * step[good].max())
+    # the chosen blocks must switch with the provisional trace
+    tr = y[:, mask].mean(axis=1)
+    lo2, hi2 = _two_levels(tr)
+    if hi2 - lo2 < 4:
+        return mask0, []
+    state2 = tr > (lo2 + hi2) / 2
+    if np.mean(state2 != state) > 0.01:
         return mask0, []
     return mask, []
 
@@ -755,3 +791,208 @@ def _box_from_finder(lf: LedFinder) -> tuple[_Box, np.ndarray, list[np.ndarray]]
     past = [gr[by0:by1, bx0:bx1].astype(np.float32) for gr in lf._grids]
     lf.release()
     return box, mask0, past
+
+
+# ---------------------------------------------------------------------------------------------
+# Coded sync: every switch of the LED (dark marks, the window's start and end)
+
+#: A dark run of the trace at most this long (s) is a mark; longer ones lie outside the LED's
+#: window (the longest mark is 130 ms; a frame or two of slack on each side).
+MAX_MARK_S = 0.25
+#: Floor of an edge's timing uncertainty (s) when it falls inside an exposure: the codec's
+#: error on the partly lit frames (a few % of the step) at a 1/120 s exposure.
+EDGE_SIGMA_FLOOR_S = 0.25e-3
+
+
+@dataclass(frozen=True, kw_only=True)
+class TimedEdge:
+    """One LED switch timed from the partly lit frames (coded sync)."""
+
+    #: "off" (LED goes dark) or "on".
+    kind: str
+    #: "mark" (a dark mark's start or end), "start" (the LED window's first light) or "end".
+    role: str
+    t_video_s: float
+    #: First frame at least half lit (on) / at most half lit (off).
+    frame: int
+    p_prev: float
+    p_frame: float
+    #: The switch fell in the unexposed gap between two exposures (E < T): it is only known
+    #: to lie in that gap, and ``sigma_s`` says so.
+    in_gap: bool
+    #: Timing uncertainty (s, one standard deviation).
+    sigma_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class CodedMarks:
+    """Every LED switch in a coded-sync trace (:func:`find_led_marks`)."""
+
+    edges: tuple[TimedEdge, ...]
+    #: (K, 2) video times (s) of each complete mark's dark start and end (LED on again).
+    marks_video_s: np.ndarray
+    #: Index into ``edges`` of each mark's two edges, (K, 2).
+    mark_edges: np.ndarray
+    off_level: float
+    on_level: float
+    noise: float
+    warnings: tuple[str, ...] = ()
+
+
+def _runs(state: np.ndarray) -> list[tuple[int, int, bool]]:
+    """Runs ``(start, stop, value)`` of a bool array."""
+    change = np.flatnonzero(state[1:] != state[:-1]) + 1
+    bounds = np.concatenate([[0], change, [state.size]])
+    return [(int(a), int(b), bool(state[a])) for a, b in zip(bounds[:-1], bounds[1:],
+                                                               strict=True)]
+
+
+def find_led_marks(
+    brightness: np.ndarray,
+    t_video_s: np.ndarray,
+    exposure_s: float,
+    *,
+    min_contrast: float = 8.0,
+    min_snr: float = 8.0,
+    where: str = "the LED region",
+    level_frames: int = 4,
+) -> CodedMarks:
+    """Time every switch of a coded-sync LED trace to a fraction of a frame.
+
+    The trace is split into lit and dark runs (2-means levels, hysteresis at 25%/75%). A dark
+    run of at most :data:`MAX_MARK_S` between two lit runs is a mark: its start (off) and end
+    (on) are timed with the sub-frame model of :func:`subframe_off_time` /
+    :func:`subframe_on_time`, normalised between the local lit level (median of
+    ``level_frames`` frames beside the edge, clear of it) and the mark's own dark level (the
+    median of its fully dark frames, or of all dark frames of the trace if it has none). A
+    rise after a long dark run is the LED window's start, a fall into one its end. Raises
+    :class:`SyncError` when the trace has no clear two-level LED.
+    """
+    b = np.asarray(brightness, dtype=np.float64)
+    t = np.asarray(t_video_s, dtype=np.float64)
+    if b.ndim != 1 or b.shape != t.shape:
+        raise UsageError(f"brightness and t_video_s must be (F,) arrays, got {b.shape}, {t.shape}")
+    if b.size < 8:
+        raise SyncError(f"video too short to find the LED: {b.size} frames")
+    if not exposure_s > 0:
+        raise UsageError(f"exposure must be > 0 s, got {exposure_s}")
+    period_s = float(np.median(np.diff(t)))
+    if exposure_s > period_s * 1.001:
+        raise UsageError(
+            f"exposure {exposure_s * 1e3:.2f} ms is longer than the frame period "
+            f"{period_s * 1e3:.2f} ms"
+        )
+    lo, hi = _two_levels(b)
+    d = np.diff(b)
+    noise = float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2)) + 1e-6
+    contrast = hi - lo
+    if contrast < max(min_contrast, min_snr * noise):
+        raise SyncError(
+            f"no LED found in {where}: brightness varies by only {contrast:.1f} levels "
+            f"(noise {noise:.2f}); {ROI_HINT}"
+        )
+    # hysteresis state per frame
+    up, down = lo + 0.75 * contrast, lo + 0.25 * contrast
+    state = np.empty(b.size, bool)
+    cur = bool(b[0] > (lo + hi) / 2)
+    for i, v in enumerate(b):
+        if not cur and v > up:
+            cur = True
+        elif cur and v < down:
+            cur = False
+        state[i] = cur
+    runs = _runs(state)
+    # fully dark frames: dark runs without their first and last frame
+    dark_inner = np.zeros(b.size, bool)
+    for a, z, lit in runs:
+        if not lit and z - a >= 3:
+            dark_inner[a + 1 : z - 1] = True
+    global_dark = float(np.median(b[dark_inner])) if dark_inner.any() else lo
+    gap_s = max(period_s - exposure_s, 0.0)
+
+    def lit_level(a: int, z: int, near_end: bool) -> float | None:
+        """Median of up to ``level_frames`` lit frames of run [a, z) beside the edge."""
+        i0, i1 = (max(a, z - 1 - level_frames), z - 1) if near_end else (a + 1, a + 1 + level_frames)
+        seg = b[i0:i1]
+        return float(np.median(seg)) if seg.size else None
+
+    def time_edge(kind: str, role: str, k0: int, lit_lev: float,
+                  dark_lev: float) -> TimedEdge | None:
+        span = lit_lev - dark_lev
+        if span < 0.5 * contrast:
+            return None
+        p = (b - dark_lev) / span
+        k = k0
+        if kind == "on":
+            while k - 1 > 0 and p[k - 1] >= 0.5:
+                k -= 1
+            while k + 1 < b.size and p[k] < 0.5:
+                k += 1
+        else:
+            while k - 1 > 0 and p[k - 1] <= 0.5:
+                k -= 1
+            while k + 1 < b.size and p[k] > 0.5:
+                k += 1
+        if k < 1:
+            return None
+        noise_p = max(3.0 * noise / span, 0.08)
+        s = float(np.clip(p[k - 1], 0, 1) + np.clip(p[k], 0, 1))
+        fn = subframe_on_time if kind == "on" else subframe_off_time
+        te = fn(float(t[k - 1]), float(t[k]), float(p[k - 1]), float(p[k]), exposure_s, noise_p)
+        in_gap = gap_s > 1e-6 and abs(s - 1.0) <= noise_p
+        if in_gap:
+            sigma = max(gap_s / math.sqrt(12.0), EDGE_SIGMA_FLOOR_S)
+        else:
+            sigma = max(exposure_s * math.sqrt(2.0) * noise / span, EDGE_SIGMA_FLOOR_S)
+        return TimedEdge(kind=kind, role=role, t_video_s=float(te), frame=int(k),
+                         p_prev=float(p[k - 1]), p_frame=float(p[k]), in_gap=bool(in_gap),
+                         sigma_s=float(sigma))
+
+    edges: list[TimedEdge] = []
+    marks: list[tuple[float, float]] = []
+    mark_edges: list[tuple[int, int]] = []
+    warnings: list[str] = []
+    skipped = 0
+    for j, (a, z, lit) in enumerate(runs):
+        if lit:
+            continue
+        dur_s = t[z - 1] - t[a] + period_s if z > a else 0.0
+        before = runs[j - 1] if j > 0 else None
+        after = runs[j + 1] if j + 1 < len(runs) else None
+        inner = b[a + 1 : z - 1]
+        if before is not None and after is not None and dur_s <= MAX_MARK_S:
+            dark_lev = float(np.median(inner)) if inner.size else global_dark
+            l_before = lit_level(before[0], before[1], True)
+            l_after = lit_level(after[0], after[1], False)
+            if l_before is None or l_after is None:
+                skipped += 1
+                continue
+            e_off = time_edge("off", "mark", a, l_before, dark_lev)
+            e_on = time_edge("on", "mark", z, l_after, dark_lev)
+            if e_off is None or e_on is None or not e_on.t_video_s > e_off.t_video_s:
+                skipped += 1
+                continue
+            mark_edges.append((len(edges), len(edges) + 1))
+            edges += [e_off, e_on]
+            marks.append((e_off.t_video_s, e_on.t_video_s))
+            continue
+        if dur_s <= MAX_MARK_S:
+            continue  # a short dark run at the video's start or end: cannot tell what it is
+        dark_lev = float(np.median(inner)) if inner.size else global_dark
+        if before is not None:  # the LED window ends here
+            lev = lit_level(before[0], before[1], True)
+            e = None if lev is None else time_edge("off", "end", a, lev, dark_lev)
+            if e is not None:
+                edges.append(e)
+        if after is not None:  # the LED window starts here
+            lev = lit_level(after[0], after[1], False)
+            e = None if lev is None else time_edge("on", "start", z, lev, dark_lev)
+            if e is not None:
+                edges.append(e)
+    if skipped:
+        warnings.append(f"{skipped} dark mark(s) could not be timed (unclear levels)")
+    # runs are in time order, and so are the edges (mark_edges index them)
+    return CodedMarks(edges=tuple(edges), marks_video_s=np.array(marks, np.float64).reshape(-1, 2),
+                      mark_edges=np.array(mark_edges, np.int64).reshape(-1, 2),
+                      off_level=float(global_dark), on_level=float(hi), noise=noise,
+                      warnings=tuple(warnings))

@@ -24,6 +24,9 @@ def session(
     scene: list[str] = typer.Option(
         [], "--scene", help="Change a difficulty setting, NAME=VALUE (repeatable; see "
         "docs/scene.md), e.g. --scene compression_px=2 --scene flicker_depth=0."),
+    sync: str = typer.Option(
+        "coded", "--sync", help="LED sync: 'coded' (dark marks coding the session) or 'pulse' "
+        "(one on/off pulse, as in the paper)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
     """Simulate a session: DIR/video.mov, DIR/recording.h5 (real recorder against the
@@ -41,7 +44,7 @@ def session(
     params = SceneParams().with_overrides(scene)
     prof = CsvProfile(profile) if profile is not None else None
     kw = dict(duration_s=duration, seed=seed, resolution=size, profile=prof, preview=preview,
-              scene_params=params, rig_seed=rig_seed)
+              scene_params=params, rig_seed=rig_seed, sync=sync)
     if not err_console.is_terminal:
         res = simulate_session(output, **kw)
     else:

@@ -223,12 +223,14 @@ def _band_noise(rng: np.random.Generator, t_s: np.ndarray, rms: float, f_lo: flo
 
 def build_timeline(params: SceneParams, camera: CameraParams, *, seed: int,
                    t_video_s: np.ndarray, force_of_video_time, led_on_s: float | None,
-                   led_off_s: float | None, fine_dt_s: float = 1e-3) -> SceneTimeline:
+                   led_off_s: float | None, fine_dt_s: float = 1e-3,
+                   led_dark_s: np.ndarray | None = None) -> SceneTimeline:
     """Per-frame scene state.
 
     ``force_of_video_time(t)`` maps (N,) camera-clock times to (N,2) true force (left=index,
     right=thumb). The LED is on in ``[led_on_s, led_off_s)`` on the camera clock (None: never
-    on / never off). Deterministic in ``seed``.
+    on / never off), except during the (K, 2) ``[start, end)`` intervals of ``led_dark_s``
+    (the coded sync's marks). Deterministic in ``seed``.
     """
     t = np.asarray(t_video_s, dtype=np.float64)
     n = t.size
@@ -273,6 +275,11 @@ def build_timeline(params: SceneParams, camera: CameraParams, *, seed: int,
     g = level * flick
     gain = np.stack([g * (1 - ct), g, g * (1 + ct)], axis=1)
     led = np.zeros(n) if led_on_s is None else exposure_overlap(t, exp_s, led_on_s, led_off_s)
+    if led_on_s is not None and led_dark_s is not None:
+        for d0, d1 in np.asarray(led_dark_s, dtype=np.float64).reshape(-1, 2):
+            near = (t + exp_s > d0) & (t < d1)
+            led[near] -= exposure_overlap(t[near], exp_s, d0, d1)
+        led = np.clip(led, 0.0, 1.0)
     return SceneTimeline(t_video_s=t, force_N=f_exp, blanch=blanch, compression_px=comp,
                          hand=hand, camera=cam, gain_bgr=gain, led=led)
 

@@ -91,16 +91,23 @@ class SessionPlan:
     t_mcu0_us: int
     rate_hz: int
     led_ms: int
+    # LED sync mode ("coded" or "pulse") and the session id the recorder sends
+    sync: str = "coded"
+    session_id: int = 0
 
     @property
     def video_duration_s(self) -> float:
         return self.camera_lead_s + self.duration_s + self.post_s + self.camera_tail_s
 
 
-def plan_session(seed: int, duration_s: float, rate_hz: int = 100) -> SessionPlan:
+def plan_session(seed: int, duration_s: float, rate_hz: int = 100,
+                 sync: str = "coded") -> SessionPlan:
     """Draw the session's lead, clock error, ... from ``seed`` (deterministic)."""
     rng = np.random.default_rng([int(seed), 0x5E5510])
+    # the session id comes from its own stream, so the other draws stay as they were
+    session_id = int(np.random.default_rng([int(seed), 0x51D]).integers(0, 2**32))
     return SessionPlan(
+        sync=sync, session_id=session_id,
         seed=int(seed), duration_s=float(duration_s),
         camera_lead_s=float(rng.uniform(1.0, 10.0)),
         post_s=1.0,
@@ -166,6 +173,7 @@ def _record(plan: SessionPlan, profile, rec_path: Path, fsr_pair, progress: Prog
         cfg = RecordConfig(port=fw.port, output=rec_path,
                            duration_s=plan.duration_s + plan.post_s, rate_hz=plan.rate_hz,
                            led_ms=plan.led_ms, subject=f"virtual-seed-{plan.seed}",
+                           sync=plan.sync, session_id=plan.session_id,
                            notes="rig simulate session (virtual firmware, speed 0)")
         result = record(cfg, on_status=on_status)
         truth = fw.truth
@@ -191,6 +199,7 @@ def simulate_session(
     rate_hz: int = 100,
     camera_lead_s: float | None = None,
     rig_seed: int | None = None,
+    sync: str = "coded",
 ) -> SessionResult:
     """Write video.mov, recording.h5 and truth.h5 of one synthetic session into ``out_dir``.
 
@@ -208,6 +217,8 @@ def simulate_session(
         camera_lead_s: override the seed's camera lead (seconds before the LED; tests).
         rig_seed: seed of the two FSR parts (default: ``seed``). Sessions recorded on the same
             bench rig share it, so one calibration serves them all.
+        sync: the LED sync the recorder asks for: "coded" (dark marks coding the session id,
+            drawn from the seed) or "pulse" (the paper's single pulse).
 
     Returns:
         A :class:`SessionResult` with the paths and the true clock relation.
@@ -226,7 +237,9 @@ def simulate_session(
         raise UsageError(f"{', '.join(existing)} exist already: use an empty output directory")
     scene_params = scene_params or SceneParams()
     camera_params = camera_params or CameraParams()
-    plan = plan_session(seed, duration_s, rate_hz)
+    if sync not in ("coded", "pulse"):
+        raise UsageError(f"--sync must be 'coded' or 'pulse', got {sync!r}")
+    plan = plan_session(seed, duration_s, rate_hz, sync)
     if camera_lead_s is not None:
         if not camera_lead_s > 0:
             raise UsageError(f"camera_lead_s must be > 0, got {camera_lead_s}")
@@ -256,6 +269,8 @@ def simulate_session(
     led_off_mcu_us = led_on_mcu_us + plan.led_ms * 1000.0
     led_on_v = offset + scale * led_on_mcu_us * 1e-6
     led_off_v = offset + scale * led_off_mcu_us * 1e-6
+    dark_mcu_us = _dark_intervals_mcu_us(t_mcu, truth.led[stream0], led_off_mcu_us)
+    dark_v = offset + scale * dark_mcu_us * 1e-6
 
     # 2) the video
     n_frames = n_frames_for(plan.video_duration_s)
@@ -267,13 +282,13 @@ def simulate_session(
     scene = Scene(scene_params, camera_params, seed=seed, size=resolution)
     tl = build_timeline(scene_params, camera_params, seed=seed, t_video_s=t_v,
                         force_of_video_time=force_of_video_time, led_on_s=led_on_v,
-                        led_off_s=led_off_v)
+                        led_off_s=led_off_v, led_dark_s=dark_v)
     render_fps = _render_video(scene, tl, paths["video"], progress)
 
     # 3) the truth
     _write_truth(paths["truth"], plan=plan, tl=tl, truth=truth, stream0=stream0, scale=scale,
                  offset=offset, led=(led_on_v, led_off_v, led_on_mcu_us, led_off_mcu_us),
-                 scene=scene, fsr_pair=fsr_pair, profile=base)
+                 scene=scene, fsr_pair=fsr_pair, profile=base, dark=(dark_mcu_us, dark_v))
     with h5py.File(paths["truth"], "a") as f:
         f.attrs["rig_seed"] = rig_seed  # seed of the FSR parts (make_sensor_pair)
     preview_path = None
@@ -285,6 +300,24 @@ def simulate_session(
         truth_path=paths["truth"], n_frames=n_frames, n_samples=int(stream0.sum()),
         video_from_mcu_offset_s=offset, video_from_mcu_scale=scale, led_on_video_s=led_on_v,
         led_off_video_s=led_off_v, render_fps=render_fps, preview_path=preview_path)
+
+
+def _dark_intervals_mcu_us(t_mcu_us: np.ndarray, led: np.ndarray,
+                           led_off_mcu_us: float) -> np.ndarray:
+    """(K, 2) float MCU times ``[start, end)`` of the LED's dark marks inside its window.
+
+    The LED switches at a sample tick, so a mark starts at the first sample without the LED
+    flag and ends at the next sample with it."""
+    led = np.asarray(led, dtype=bool)
+    t = np.asarray(t_mcu_us, dtype=np.float64)
+    change = np.flatnonzero(led[1:] != led[:-1]) + 1
+    offs = [i for i in change if not led[i] and t[i] < led_off_mcu_us]
+    out = []
+    for i in offs:
+        later = change[change > i]
+        if later.size and led[later[0]]:
+            out.append((t[i], t[later[0]]))
+    return np.array(out, dtype=np.float64).reshape(-1, 2)
 
 
 def _render_video(scene: Scene, tl: SceneTimeline, path: Path,
@@ -308,7 +341,8 @@ def _render_video(scene: Scene, tl: SceneTimeline, path: Path,
 
 
 def _write_truth(path: Path, *, plan: SessionPlan, tl: SceneTimeline, truth, stream0,
-                 scale: float, offset: float, led, scene: Scene, fsr_pair, profile) -> None:
+                 scale: float, offset: float, led, scene: Scene, fsr_pair, profile,
+                 dark) -> None:
     led_on_v, led_off_v, led_on_mcu, led_off_mcu = led
     with h5py.File(path, "w-") as f:
         f.attrs["schema"] = TRUTH_SCHEMA
@@ -326,6 +360,10 @@ def _write_truth(path: Path, *, plan: SessionPlan, tl: SceneTimeline, truth, str
         f.attrs["led_off_video_s"] = led_off_v
         f.attrs["led_on_mcu_us"] = led_on_mcu
         f.attrs["led_off_mcu_us"] = led_off_mcu
+        f.attrs["sync_mode"] = plan.sync
+        f.attrs["session_id"] = plan.session_id
+        f.create_dataset("led_dark_mcu_us", data=dark[0])
+        f.create_dataset("led_dark_video_s", data=dark[1])
         f.attrs["fps_num"] = 60000
         f.attrs["fps_den"] = 1001
         f.attrs["resolution"] = np.array(scene.size, dtype=np.int64)
