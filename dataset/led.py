@@ -912,7 +912,8 @@ def find_led_marks(
 
     def lit_level(a: int, z: int, near_end: bool) -> float | None:
         """Median of up to ``level_frames`` lit frames of run [a, z) beside the edge."""
-        i0, i1 = (max(a, z - 1 - level_frames), z - 1) if near_end else (a + 1, a + 1 + level_frames)
+        n_lev = level_frames
+        i0, i1 = (max(a, z - 1 - n_lev), z - 1) if near_end else (a + 1, a + 1 + n_lev)
         seg = b[i0:i1]
         return float(np.median(seg)) if seg.size else None
 
