@@ -28,6 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 #: Seeds whose MCU clock errors (plan_session) span -427..+402 ppm.
@@ -55,6 +56,95 @@ def render(root: Path, seeds: tuple[int, ...], modes: tuple[str, ...] = MODES) -
             t0 = time.perf_counter()
             simulate_session(d, duration_s=DURATION_S, seed=seed, sync=mode)
             print(f"rendered {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+T = 1001 / 60000
+EXPOSURE_S = 1 / 120
+
+
+def truth_of(d: Path) -> dict:
+    with h5py.File(d / "truth.h5", "r") as f:
+        a = dict(f.attrs)
+        a["t_last_sample_video_s"] = float(f["mcu/t_video_s"][-1])
+        a["n_frames"] = int(f["frames/t_video_s"].shape[0])
+    return a
+
+
+def errors(sync, truth: dict, n_frames: int, first_frame: int = 0) -> tuple[float, float]:
+    """(max mapping error over the video's frames in ms, drift error in ppm)."""
+    t_v = (first_frame + np.arange(n_frames)) * T  # the source video's clock
+    off, scale = float(truth["video_from_mcu_offset_s"]), float(truth["video_from_mcu_scale"])
+    t_mcu_us = (t_v - off) / scale * 1e6
+    fitted = sync.offset_s + sync.scale * t_mcu_us * 1e-6 + first_frame * T
+    return float(np.abs(fitted - t_v).max() * 1e3), (sync.scale - scale) * 1e6
+
+
+def build(rec: Path, video: Path, out: Path):
+    from dataset.build import build_episode
+
+    if out.exists():
+        out.unlink()
+    t0 = time.perf_counter()
+    r = build_episode(rec, video, None, out, raw=True, exposure_s=EXPOSURE_S)
+    return r, time.perf_counter() - t0
+
+
+def cuts(truth: dict) -> dict[str, tuple[int, int]]:
+    """(first frame, frames) of the three partial videos."""
+    on = float(truth["led_on_video_s"])
+    end = float(truth["t_last_sample_video_s"])
+    n = int(truth["n_frames"])
+    late = int(np.ceil((on + 30.0) / T))
+    early = int((end - 30.0) / T)
+    mid = int(((on + end) / 2 - 10.0) / T)
+    return {"starts 30 s late": (late, n - late), "stops 30 s early": (0, early),
+            "middle 20 s": (mid, int(round(20.0 / T)))}
+
+
+def report(root: Path, seeds: tuple[int, ...]) -> None:
+    from rig.sim.session import cut_video
+
+    print(f"## Coded LED sync vs the pulse: {DURATION_S:.0f} s rig.sim.session sessions, "
+          "640x360, 1/120 s shutter at 59.94 fps (scene defaults)")
+    print("mapping error = max over every frame of |fitted - true video time| of the MCU time")
+    print("\n| seed | MCU ppm | coded: map err ms | coded: drift err ppm | coded: edges "
+          "(rejected) | pulse: map err ms | pulse: drift err ppm |")
+    print("|---|---|---|---|---|---|---|")
+    rows = []
+    for seed in seeds:
+        dc, dp = session_dir(root, seed, "coded"), session_dir(root, seed, "pulse")
+        tc, tp = truth_of(dc), truth_of(dp)
+        rc, _ = build(dc / "recording.h5", dc / "video.mov", dc / "ep.h5")
+        rp, _ = build(dp / "recording.h5", dp / "video.mov", dp / "ep.h5")
+        mc, dcp = errors(rc.sync, tc, rc.n_frames)
+        mp, dpp = errors(rp.sync, tp, rp.n_frames)
+        rows.append((mc, dcp, mp, dpp))
+        print(f"| {seed} | {float(tc['mcu_clock_ppm']):+.0f} | {mc:.3f} | {dcp:+.2f} | "
+              f"{rc.sync.n_edges} ({rc.sync.n_rejected}) | {mp:.3f} | {dpp:+.2f} |", flush=True)
+    a = np.array(rows)
+    print(f"| **max** | | **{a[:, 0].max():.3f}** | **{np.abs(a[:, 1]).max():.2f}** | | "
+          f"**{a[:, 2].max():.3f}** | **{np.abs(a[:, 3]).max():.2f}** |")
+
+    print("\n## Partial videos (coded sessions, cut and re-encoded), against the whole "
+          "recording")
+    print("\n| seed | video | frames | marks matched | map err ms | drift err ppm |")
+    print("|---|---|---|---|---|---|")
+    worst: dict[str, list[float]] = {}
+    for seed in seeds:
+        dc = session_dir(root, seed, "coded")
+        tc = truth_of(dc)
+        for name, (first, n) in cuts(tc).items():
+            v = dc / f"cut_{name.split()[0]}_{name.split()[1]}.mov"
+            if not v.exists():
+                cut_video(dc / "video.mov", v, first, n)
+            r, _ = build(dc / "recording.h5", v, dc / "ep_cut.h5")
+            m, dd = errors(r.sync, tc, r.n_frames, first_frame=first)
+            worst.setdefault(name, []).extend([m, abs(dd)])
+            mm = r.sync.marks_matched
+            print(f"| {seed} | {name} | {r.n_frames} | {mm[0]}..{mm[1]} | {m:.3f} | "
+                  f"{dd:+.2f} |", flush=True)
+    for name, w in worst.items():
+        print(f"| **max** | {name} | | | **{max(w[0::2]):.3f}** | **{max(w[1::2]):.2f}** |")
 
 
 def main() -> None:

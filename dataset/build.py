@@ -6,8 +6,11 @@
 2. One sequential pass over the video (``dataset.led.scan_video``): frame times from
    ``CAP_PROP_POS_MSEC``; the LED region found automatically (or ``led_roi``) and its green
    brightness per frame.
-3. LED edges to a fraction of a frame (``dataset.led.find_led_edges``), the clock fit with the
-   spacing check (``dataset.sync.fit_clock``).
+3. LED edges to a fraction of a frame and the clock fit. Pulse recordings: the two edges
+   (``dataset.led.find_led_edges``) and the spacing check (``dataset.sync.fit_clock``). Coded
+   recordings: every mark (``dataset.led.find_led_marks``), matched to the recording's schedule
+   by its pattern and fitted over all edges (``dataset.sync.fit_coded``). With
+   ``recordings_dir`` the recording is the one whose schedule the video's marks match.
 4. Labels per frame (``dataset.labels.frame_labels``) and the episode file
    (``dataset.episode.write_episode``).
 """
@@ -23,10 +26,19 @@ from typing import Any
 
 import numpy as np
 
-from dataset.errors import FormatError, UsageError
+from dataset.errors import FormatError, SyncError, UsageError
 from dataset.labels import Labels, frame_labels, raw_count_flags
-from dataset.led import FinderConfig, LedEdges, Roi, VideoScan, find_led_edges, scan_video
-from dataset.sync import SyncResult, fit_clock
+from dataset.led import (
+    CodedMarks,
+    FinderConfig,
+    LedEdges,
+    Roi,
+    VideoScan,
+    find_led_edges,
+    find_led_marks,
+    scan_video,
+)
+from dataset.sync import MarkMatch, SyncResult, fit_clock, fit_coded, match_marks
 
 #: Default exposure: a 180-degree shutter at 59.94 fps (1/120 s), the usual video setting and
 #: the virtual camera's default. Pass the real shutter time: sub-frame timing depends on it.
@@ -43,17 +55,21 @@ class BuildResult:
     n_valid: int
     fps: float
     sync: SyncResult
-    edges: LedEdges
+    #: The pulse's two edges (LedEdges) or every switch of the coded sync (CodedMarks).
+    edges: LedEdges | CodedMarks
     roi: Roi
     auto_roi: bool
     label_units: str
     label_range: tuple[float, float]
     warnings: tuple[str, ...] = field(default_factory=tuple)
     timings_s: dict[str, float] = field(default_factory=dict)
+    #: The recording used (the one found in ``recordings_dir``, or the one given).
+    recording: Path | None = None
 
     def summary(self) -> dict[str, Any]:
         return {
             "out": str(self.out),
+            "recording": None if self.recording is None else str(self.recording),
             "content_sha256": self.content_sha256,
             "n_frames": self.n_frames,
             "n_valid": self.n_valid,
@@ -106,8 +122,50 @@ def _calibrated_force(rec: Any, calibration: Path) -> tuple[np.ndarray, np.ndarr
     return force, flags, json.loads(calibration.read_text(encoding="utf-8"))
 
 
+def _rec_marks_s(rec: Any) -> np.ndarray:
+    return rec.coded_marks_mcu_us() * 1e-6
+
+
+def find_matching_recording(
+    marks: CodedMarks, directory: Path, *, video_name: str = "the video"
+) -> tuple[Path, Any, MarkMatch]:
+    """The coded recording in ``directory`` (``*.h5``, not recursive) whose mark schedule the
+    video's marks match; raises :class:`SyncError` when none or more than one does."""
+    from dataset.recording import Recording
+
+    if not directory.is_dir():
+        raise UsageError(f"--recordings {directory}: not a directory")
+    found: list[tuple[Path, Any, MarkMatch]] = []
+    tried = 0
+    pulse = 0
+    for path in sorted(directory.glob("*.h5")):
+        try:
+            rec = Recording.open(path)
+        except FormatError:
+            continue  # episodes and other files live there too
+        if rec.sync_mode != "coded" or rec.mark_ticks is None or rec.n_samples < 2:
+            pulse += 1
+            continue
+        tried += 1
+        m = match_marks(marks.marks_video_s, _rec_marks_s(rec))
+        if m.accepted():
+            found.append((path, rec, m))
+    if not found:
+        extra = f" ({pulse} pulse-sync recordings cannot be matched by code)" if pulse else ""
+        raise SyncError(
+            f"none of the {tried} coded recordings in {directory} matches the LED code of "
+            f"{video_name} ({marks.marks_video_s.shape[0]} marks seen){extra}; pass "
+            "--recording FILE if it is stored elsewhere"
+        )
+    if len(found) > 1:
+        names = ", ".join(p.name for p, _, _ in found)
+        raise SyncError(f"several recordings in {directory} match {video_name}: {names}; "
+                        "pass --recording FILE")
+    return found[0]
+
+
 def build_episode(
-    recording: str | os.PathLike[str],
+    recording: str | os.PathLike[str] | None,
     video: str | os.PathLike[str],
     calibration: str | os.PathLike[str] | None,
     out: str | os.PathLike[str],
@@ -118,14 +176,20 @@ def build_episode(
     exposure_s: float = DEFAULT_EXPOSURE_S,
     tolerance_ppm: float = 5000.0,
     finder: FinderConfig | None = None,
+    recordings_dir: str | os.PathLike[str] | None = None,
 ) -> BuildResult:
     """Build one episode file (see the module docstring). Returns a :class:`BuildResult`.
+
+    Pass either ``recording`` or ``recordings_dir`` (a folder of coded recordings: the one
+    whose LED code the video shows is used).
 
     ``progress(frames_done, frames_total)`` is called during the video pass.
     Raises UsageError / FormatError / CalibrationError / SyncError (all exit 2 in the CLI).
     """
     t0 = time.perf_counter()
-    recording, video, out = Path(recording), Path(video), Path(out)
+    if (recording is None) == (recordings_dir is None):
+        raise UsageError("pass one of --recording FILE or --recordings DIR")
+    video, out = Path(video), Path(out)
     if out.exists():
         raise UsageError(f"{out} already exists; choose another name or delete it")
     if not out.parent.is_dir():
@@ -139,7 +203,34 @@ def build_episode(
     if not video.is_file():
         raise UsageError(f"video {str(video)!r} does not exist")
 
-    rec = _load_recording(recording)
+    if recordings_dir is not None and not Path(recordings_dir).is_dir():
+        raise UsageError(f"--recordings {recordings_dir}: not a directory")
+    if recording is not None:
+        recording = Path(recording)
+        rec = _load_recording(recording)
+        t_rec = time.perf_counter()
+        scan: VideoScan = scan_video(video, roi=led_roi, finder=finder, progress=progress)
+    else:
+        scan = scan_video(video, roi=led_roi, finder=finder, progress=progress)
+        t_rec = time.perf_counter()
+    t_scan = time.perf_counter()
+    if scan.n_frames >= 2:
+        period = float(np.median(np.diff(scan.t_video_s)))
+    else:
+        raise FormatError(f"{video}: only {scan.n_frames} frame(s)")
+    if not 0 < exposure_s <= period * 1.001:
+        raise UsageError(
+            f"exposure must be in (0, {period * 1e3:.2f}] ms (one frame), got {exposure_s * 1e3:g}"
+        )
+    where = f"the LED region {scan.roi.as_text()} of {video.name}"
+    match: MarkMatch | None = None
+    marks: CodedMarks | None = None
+    if recording is None:
+        marks = find_led_marks(scan.brightness, scan.t_video_s, exposure_s, where=where)
+        recording, rec, match = find_matching_recording(marks, Path(recordings_dir),
+                                                        video_name=video.name)
+        if rec.n_samples < 2:
+            raise FormatError(f"{recording}: the recording has {rec.n_samples} samples")
     led_ms = _led_ms(rec)
     on_mcu_us, off_mcu_us = rec.led_edges_mcu_us()
     if raw:
@@ -151,21 +242,62 @@ def build_episode(
         assert calibration is not None
         force, flags, cal_json = _calibrated_force(rec, Path(calibration))
         units = "N"
-    t_rec = time.perf_counter()
-
-    scan: VideoScan = scan_video(video, roi=led_roi, finder=finder, progress=progress)
-    t_scan = time.perf_counter()
-    if scan.n_frames >= 2:
-        period = float(np.median(np.diff(scan.t_video_s)))
-    else:
-        raise FormatError(f"{video}: only {scan.n_frames} frame(s)")
-    if not 0 < exposure_s <= period * 1.001:
-        raise UsageError(
-            f"exposure must be in (0, {period * 1e3:.2f}] ms (one frame), got {exposure_s * 1e3:g}"
-        )
-    where = f"the LED region {scan.roi.as_text()} of {video.name}"
-    edges = find_led_edges(scan.brightness, scan.t_video_s, exposure_s, where=where)
     rate_hz = rec.rate_hz or 100.0
+    order_ok = np.all(np.diff(rec.t_mcu_us) > 0)
+    if not order_ok:
+        raise FormatError(f"{recording}: t_mcu_us is not strictly increasing")
+    if rec.sync_mode == "coded":
+        labels, sync, edges = _coded_sync_labels(
+            rec, scan, marks, match, force, flags, exposure_s, period, where, rate_hz,
+            on_mcu_us, off_mcu_us, led_ms)
+        t_lab = time.perf_counter()
+    else:
+        labels, sync, edges = _pulse_sync_labels(
+            rec, scan, force, flags, exposure_s, period, where, rate_hz, on_mcu_us,
+            off_mcu_us, led_ms, tolerance_ppm)
+        t_lab = time.perf_counter()
+    return _write(out, scan, labels, sync, edges, rec, recording, video, exposure_s, period,
+                  units, cal_json, t0, t_rec, t_scan, t_lab)
+
+
+def _coded_sync_labels(rec, scan, marks, match, force, flags, exposure_s, period, where,
+                       rate_hz, on_mcu_us, off_mcu_us, led_ms):
+    """Labels through the coded sync: every mark matched and fitted; a frame is valid
+    wherever the recording covers it (the LED's window and marks do not matter)."""
+    if marks is None:
+        marks = find_led_marks(scan.brightness, scan.t_video_s, exposure_s, where=where)
+    sync = fit_coded(video_edges=marks, rec_marks_mcu_us=rec.coded_marks_mcu_us(),
+                     on_mcu_us=on_mcu_us, off_mcu_us=off_mcu_us, led_ms=led_ms,
+                     frame_period_s=period, session_id=rec.session_id, match=match,
+                     where=f"{where} and {rec.path.name}")
+    bad = rec.led_schedule_mismatches()
+    if bad.size:
+        sync = _with_warning(sync, f"{bad.size} samples' LED flags differ from the stored "
+                                   "schedule: the firmware did not play the code it was sent")
+    labels = frame_labels(
+        frame_t_video_s=scan.t_video_s,
+        exposure_s=exposure_s,
+        sample_t_video_s=sync.mcu_to_video_s(rec.t_mcu_us),
+        force=force,
+        sample_flags=flags,
+        led_on_video_s=-np.inf,
+        led_off_video_s=None,
+        fps=1.0 / period,
+        max_gap_s=1.5 / rate_hz,
+    )
+    return labels, sync, marks
+
+
+def _with_warning(sync: SyncResult, text: str) -> SyncResult:
+    from dataclasses import replace
+
+    return replace(sync, warnings=(*sync.warnings, text))
+
+
+def _pulse_sync_labels(rec, scan, force, flags, exposure_s, period, where, rate_hz, on_mcu_us,
+                       off_mcu_us, led_ms, tolerance_ppm):
+    """Labels through the paper's pulse: its two edges, valid inside the LED window."""
+    edges = find_led_edges(scan.brightness, scan.t_video_s, exposure_s, where=where)
     sync = fit_clock(
         on_mcu_us=on_mcu_us,
         off_mcu_us=off_mcu_us,
@@ -179,9 +311,6 @@ def build_episode(
         sample_period_s=1.0 / rate_hz,
     )
     sample_t_video = sync.mcu_to_video_s(rec.t_mcu_us)
-    order_ok = np.all(np.diff(rec.t_mcu_us) > 0)
-    if not order_ok:
-        raise FormatError(f"{recording}: t_mcu_us is not strictly increasing")
     led_off_video = sync.mcu_to_video_s(off_mcu_us).item() if off_mcu_us is not None else None
     if edges.off is not None:
         led_off_video = edges.off.t_video_s
@@ -196,8 +325,11 @@ def build_episode(
         fps=1.0 / period,
         max_gap_s=1.5 / rate_hz,
     )
-    t_lab = time.perf_counter()
+    return labels, sync, edges
 
+
+def _write(out, scan, labels, sync, edges, rec, recording, video, exposure_s, period, units,
+           cal_json, t0, t_rec, t_scan, t_lab) -> BuildResult:
     from dataset.episode import EpisodeData, file_sha256, write_episode
 
     frames = {
@@ -215,8 +347,6 @@ def build_episode(
         "roi": list(scan.roi.as_tuple()),
         "auto_roi": scan.auto_roi,
         "found_at_frame": scan.found_at_frame,
-        "on": asdict(edges.on),
-        "off": None if edges.off is None else asdict(edges.off),
         "off_level": edges.off_level,
         "on_level": edges.on_level,
         "noise": edges.noise,
@@ -224,6 +354,13 @@ def build_episode(
         "blocks_used": scan.blocks_used,
         "block_px": scan.block_px,
     }
+    if isinstance(edges, LedEdges):
+        led_info["on"] = asdict(edges.on)
+        led_info["off"] = None if edges.off is None else asdict(edges.off)
+    else:
+        led_info["marks"] = int(edges.marks_video_s.shape[0])
+        led_info["edges"] = len(edges.edges)
+        led_info["edges_in_gap"] = int(sum(e.in_gap for e in edges.edges))
     warnings = tuple(scan.warnings) + tuple(edges.warnings) + tuple(sync.warnings)
     if not rec.complete:
         warnings += (f"recording was not closed cleanly: {rec.recovered_note}",)
@@ -237,8 +374,9 @@ def build_episode(
     }
     sync_d = sync.to_dict()
     sync_d["exposure_s"] = exposure_s
-    sync_d["led_on_frame"] = edges.on.frame
-    sync_d["led_off_frame"] = None if edges.off is None else edges.off.frame
+    if isinstance(edges, LedEdges):
+        sync_d["led_on_frame"] = edges.on.frame
+        sync_d["led_off_frame"] = None if edges.off is None else edges.off.frame
     data = EpisodeData(
         frames=frames,
         fps=1.0 / period,
@@ -274,6 +412,7 @@ def build_episode(
         label_units=units,
         label_range=rng,
         warnings=warnings,
+        recording=recording,
         timings_s={
             "recording": t_rec - t0,
             "video_pass": t_scan - t_rec,

@@ -42,6 +42,11 @@ LUMA_BGR = np.array([0.114, 0.587, 0.299])
 #: Hint for the no-LED-found errors so users know what to pass.
 ROI_HINT = "pass --led-roi x,y,w,h (pixels) around the LED"
 
+#: Dark-mark search (:meth:`LedFinder._dips`): frames between the dip and its lit windows, and
+#: the windows' length.
+DIP_MARGIN = 9
+DIP_WINDOW = 10
+
 
 @dataclass(frozen=True, kw_only=True)
 class Roi:
@@ -438,9 +443,46 @@ class LedFinder:
             self.best_frame = int(ks[i_best[0]] + first)
         self._checked_to = k_hi
         if not seed_ok.any():
-            return
+            # No step up: a coded-sync LED that was lit before the video began shows its
+            # dark marks instead (a single darker frame between two steady, equal levels).
+            seed_ok, flat, step, ks = self._dips(slab, cs, cs2, ks)
+            if not seed_ok.any():
+                return
+        self._region(seed_ok, flat, step, ks, first)
+
+    def _dips(self, slab: np.ndarray, cs: np.ndarray, cs2: np.ndarray, ks: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Dark-mark candidates at the frames ``ks`` of ``slab``: (seed_ok, flat, step, ks)
+        for the frames with both windows inside the slab.
+
+        Frame k is darker than the means of ``DIP_WINDOW`` frames that end ``DIP_MARGIN``
+        frames before it and start ``DIP_MARGIN`` frames after it (a mark lasts at most 130 ms:
+        8 frames at 60 fps), by ``min_step`` and ``min_score`` times their larger standard
+        deviation, both windows agree within a quarter of the step, and the dip is green."""
+        cfg = self.config
+        m, w = DIP_MARGIN, DIP_WINDOW
+        ks = ks[(ks - m - w >= 0) & (ks + m + 1 + w < cs.shape[0])]
+        shape = (len(ks), *slab.shape[1:3])
+        if ks.size == 0:
+            return np.zeros(shape, bool), np.zeros(shape, bool), np.zeros(shape), ks
+        pre = (cs[ks - m] - cs[ks - m - w]) / w
+        post = (cs[ks + m + 1 + w] - cs[ks + m + 1]) / w
+        pre_var = (cs2[ks - m] - cs2[ks - m - w]) / w - pre[..., 1] ** 2
+        post_var = (cs2[ks + m + 1 + w] - cs2[ks + m + 1]) / w - post[..., 1] ** 2
+        sd = np.sqrt(np.maximum(np.maximum(pre_var, post_var), 0.0))
+        d = np.minimum(pre, post) - slab[ks]
+        step = d[..., 1]
+        level_ok = np.abs(pre[..., 1] - post[..., 1]) <= 0.25 * step
+        flat = (step >= cfg.min_step) & (step >= cfg.min_score * (sd + 0.5)) & level_ok
+        green = step - np.maximum(d[..., 0], d[..., 2]) >= cfg.min_greenness * step
+        return flat & green, flat, step, ks
+
+    def _region(self, seed_ok: np.ndarray, flat: np.ndarray, step: np.ndarray, ks: np.ndarray,
+                first: int) -> None:
+        """The LED region from the first candidate frame whose blocks form a small region."""
         import cv2
 
+        cfg = self.config
         for kk in np.flatnonzero(seed_ok.any(axis=(1, 2))):
             st = np.where(seed_ok[kk], step[kk], 0.0)
             by, bx = np.unravel_index(int(np.argmax(st)), st.shape)
@@ -822,6 +864,10 @@ class TimedEdge:
     in_gap: bool
     #: Timing uncertainty (s, one standard deviation).
     sigma_s: float
+    #: The video times (s) between which the switch must lie: the unexposed gap (widened by
+    #: the noise) for an edge in a gap, else +/- 3 sigma around ``t_video_s``.
+    lo_s: float = 0.0
+    hi_s: float = 0.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -943,11 +989,14 @@ def find_led_marks(
         in_gap = gap_s > 1e-6 and abs(s - 1.0) <= noise_p
         if in_gap:
             sigma = max(gap_s / math.sqrt(12.0), EDGE_SIGMA_FLOOR_S)
+            lo_s = float(t[k - 1]) + exposure_s * (1.0 - noise_p)
+            hi_s = float(t[k]) + exposure_s * noise_p
         else:
             sigma = max(exposure_s * math.sqrt(2.0) * noise / span, EDGE_SIGMA_FLOOR_S)
+            lo_s, hi_s = float(te) - 3 * sigma, float(te) + 3 * sigma
         return TimedEdge(kind=kind, role=role, t_video_s=float(te), frame=int(k),
                          p_prev=float(p[k - 1]), p_frame=float(p[k]), in_gap=bool(in_gap),
-                         sigma_s=float(sigma))
+                         sigma_s=float(sigma), lo_s=lo_s, hi_s=hi_s)
 
     edges: list[TimedEdge] = []
     marks: list[tuple[float, float]] = []

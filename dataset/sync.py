@@ -49,6 +49,21 @@ class SyncResult:
     spacing_mcu_s: float | None = None
     spacing_video_s: float | None = None
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    #: "pulse" (the two edges above) or "coded" (every edge of the matched marks).
+    sync_mode: str = "pulse"
+    #: Coded sync: the recording's session id, the edges fitted / rejected as outliers, the
+    #: marks of the recording's schedule the video covers (first, last index), and the
+    #: residual RMS / max (s) of the fitted edges timed inside an exposure (an edge in the gap
+    #: between exposures is only known to lie in that gap).
+    session_id: int | None = None
+    n_edges: int = 0
+    n_rejected: int = 0
+    marks_matched: tuple[int, int] | None = None
+    residual_rms_s: float | None = None
+    residual_max_s: float | None = None
+    #: Coded sync: where the residuals step (a video that dropped or duplicated frames):
+    #: (video time s, step s) of each step found.
+    residual_steps: tuple[tuple[float, float], ...] = field(default_factory=tuple)
 
     @property
     def drift_ppm(self) -> float:
@@ -72,6 +87,9 @@ class SyncResult:
         kw = {k: v for k, v in d.items() if k in keys}
         kw["residuals_s"] = tuple(kw.get("residuals_s", ()))
         kw["warnings"] = tuple(kw.get("warnings", ()))
+        if kw.get("marks_matched") is not None:
+            kw["marks_matched"] = tuple(kw["marks_matched"])
+        kw["residual_steps"] = tuple(tuple(x) for x in kw.get("residual_steps", ()))
         return cls(**kw)
 
 
@@ -186,4 +204,266 @@ def fit_clock(
         spacing_mcu_s=spacing_mcu,
         spacing_video_s=spacing_video,
         warnings=tuple(warnings),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Coded sync: match the video's marks to the recording's schedule, fit every edge
+
+#: Largest clock disagreement the mark matching allows (ppm): a ceramic resonator (500 ppm)
+#: plus the camera's own clock error.
+MATCH_TOLERANCE_PPM = 1000.0
+#: Slack of a mark's position (s) and of its length (s) in the matching.
+MATCH_SLACK_S = 0.025
+MATCH_LENGTH_SLACK_S = 0.012
+#: A match needs at least this many marks, and this fraction of the video's marks.
+MIN_MATCHED_MARKS = 6
+MIN_MATCHED_FRACTION = 0.5
+#: Residuals larger than this many sigma (after the robust fit) are outliers.
+OUTLIER_SIGMA = 5.0
+#: Most residuals kept in SyncResult.residuals_s (evenly spaced over the edges).
+MAX_STORED_RESIDUALS = 1000
+
+
+@dataclass(frozen=True, kw_only=True)
+class MarkMatch:
+    """How the video's marks line up with a recording's schedule (:func:`match_marks`)."""
+
+    #: (P, 2) index pairs (video mark, recording mark).
+    pairs: np.ndarray
+    #: Marks in the video, and the best score of another alignment (for ambiguity).
+    n_video: int
+    runner_up: int
+    #: Video time minus MCU time (s) of the alignment (scale 1).
+    offset_s: float
+
+    @property
+    def score(self) -> int:
+        return int(self.pairs.shape[0])
+
+    def accepted(self) -> bool:
+        need = max(MIN_MATCHED_MARKS, int(np.ceil(MIN_MATCHED_FRACTION * self.n_video)))
+        return self.score >= need and self.score >= 2 * self.runner_up
+
+
+def match_marks(video_marks_s: np.ndarray, rec_marks_s: np.ndarray, *,
+                tolerance_ppm: float = MATCH_TOLERANCE_PPM, max_anchors: int = 16) -> MarkMatch:
+    """Find where the video's marks sit in the recording's schedule, by their pattern.
+
+    ``video_marks_s``: (n, 2) dark start and end of each mark seen (video clock, s);
+    ``rec_marks_s``: (M, 2) the same for the recording's schedule (MCU clock, s). For anchor
+    marks spread over the video, every recording mark of a similar length is tried as its
+    partner; an alignment scores the video marks that then land on a recording mark of the
+    same length (within ``MATCH_SLACK_S`` plus ``tolerance_ppm`` of the distance from the
+    anchor). Nothing assumes the video shows the first or last mark, nor every mark.
+    """
+    v = np.asarray(video_marks_s, dtype=np.float64).reshape(-1, 2)
+    r = np.asarray(rec_marks_s, dtype=np.float64).reshape(-1, 2)
+    n, m = v.shape[0], r.shape[0]
+    empty = MarkMatch(pairs=np.zeros((0, 2), np.int64), n_video=n, runner_up=0, offset_s=0.0)
+    if n == 0 or m == 0:
+        return empty
+    vs, vd = v[:, 0], v[:, 1] - v[:, 0]
+    rs, rd = r[:, 0], r[:, 1] - r[:, 0]
+    tol = tolerance_ppm * 1e-6
+    results: list[tuple[int, float, int, int]] = []  # score, offset, anchor, partner
+    for i in np.unique(np.linspace(0, n - 1, min(n, max_anchors)).round().astype(int)):
+        ks = np.flatnonzero(np.abs(rd - vd[i]) <= MATCH_LENGTH_SLACK_S)
+        if ks.size == 0:
+            continue
+        off = vs[i] - rs[ks]  # (K,)
+        # for every candidate and video mark: the nearest recording mark
+        want = vs[None, :] - off[:, None]  # (K, n) in MCU time
+        idx = np.clip(np.searchsorted(rs, want), 1, m - 1)
+        nearer = np.where(np.abs(rs[idx - 1] - want) < np.abs(rs[idx] - want), idx - 1, idx)
+        err = np.abs(rs[nearer] - want)
+        slack = MATCH_SLACK_S + tol * np.abs(vs[None, :] - vs[i])
+        ok = (err <= slack) & (np.abs(rd[nearer] - vd[None, :]) <= MATCH_LENGTH_SLACK_S)
+        scores = ok.sum(axis=1)
+        for kk in np.argsort(scores)[::-1][:3]:
+            results.append((int(scores[kk]), float(off[kk]), int(i), int(ks[kk])))
+    if not results:
+        return empty
+    results.sort(key=lambda x: -x[0])
+    best = results[0]
+    runner = max((sc for sc, o, _, _ in results if abs(o - best[1]) > 0.2), default=0)
+    # the pairs of the best alignment (one recording mark per video mark)
+    score, off, i, _ = best
+    want = vs - off
+    idx = np.clip(np.searchsorted(rs, want), 1, m - 1) if m > 1 else np.zeros(n, np.int64)
+    nearer = (np.where(np.abs(rs[idx - 1] - want) < np.abs(rs[idx] - want), idx - 1, idx)
+              if m > 1 else idx)
+    err = np.abs(rs[nearer] - want)
+    slack = MATCH_SLACK_S + tol * np.abs(vs - vs[i])
+    ok = (err <= slack) & (np.abs(rd[nearer] - vd) <= MATCH_LENGTH_SLACK_S)
+    j = np.flatnonzero(ok)
+    k = nearer[j]
+    _, first = np.unique(k, return_index=True)  # a recording mark pairs with one video mark
+    pairs = np.stack([j[first], k[first]], axis=1).astype(np.int64)
+    return MarkMatch(pairs=pairs, n_video=n, runner_up=int(runner), offset_s=float(off))
+
+
+def _weighted_line(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> tuple[float, float]:
+    """Weighted least-squares ``y = a + b x``; returns (a, b)."""
+    sw = np.sqrt(w)
+    A = np.stack([sw, sw * x], axis=1)
+    (a, b), *_ = np.linalg.lstsq(A, sw * y, rcond=None)
+    return float(a), float(b)
+
+
+def residual_steps(t_video_s: np.ndarray, residuals_s: np.ndarray, *, min_step_s: float,
+                   min_side: int = 4) -> list[tuple[float, float]]:
+    """Steps in a residual series (time-ordered): where the video's clock jumps against the
+    recording's, as a dropped or duplicated frame does. Returns (video time, step s) pairs:
+    the split with the largest median difference, then recursively on both sides."""
+    t = np.asarray(t_video_s, dtype=np.float64)
+    r = np.asarray(residuals_s, dtype=np.float64)
+    order = np.argsort(t)
+    t, r = t[order], r[order]
+    out: list[tuple[float, float]] = []
+
+    def split(lo: int, hi: int) -> None:
+        if hi - lo < 2 * min_side:
+            return
+        best, best_s = 0.0, -1
+        for s in range(lo + min_side, hi - min_side + 1):
+            d = float(np.median(r[s:hi]) - np.median(r[lo:s]))
+            if abs(d) > abs(best):
+                best, best_s = d, s
+        if best_s < 0 or abs(best) < min_step_s:
+            return
+        out.append((float((t[best_s - 1] + t[best_s]) / 2), best))
+        split(lo, best_s)
+        split(best_s, hi)
+
+    split(0, t.size)
+    return sorted(out)
+
+
+def fit_coded(
+    *,
+    video_edges,  # dataset.led.CodedMarks
+    rec_marks_mcu_us: np.ndarray,
+    on_mcu_us: int,
+    off_mcu_us: int | None,
+    led_ms: float,
+    frame_period_s: float,
+    session_id: int | None,
+    match: MarkMatch | None = None,
+    where: str = "the video",
+    tolerance_ppm: float = MATCH_TOLERANCE_PPM,
+) -> SyncResult:
+    """Fit offset and drift over every edge of the matched marks (coded sync).
+
+    The video's marks are matched to the recording's schedule (:func:`match_marks`; a pair
+    whose patterns do not line up is refused with :class:`SyncError`), every matched edge
+    (each mark's start and end, and the LED window's start and end when both files show them)
+    is paired with its MCU tick, and ``t_video = offset + scale * t_mcu`` is fitted by robust
+    least squares (``scipy.optimize.least_squares``, soft-L1 loss, each edge weighted by its
+    timing uncertainty: an edge in the unexposed gap between exposures counts for little),
+    then by weighted least squares over the edges within :data:`OUTLIER_SIGMA` of the robust
+    fit. Steps in the residuals (dropped or duplicated frames) are reported as warnings.
+    """
+    from scipy.optimize import least_squares
+
+    rec = np.asarray(rec_marks_mcu_us, dtype=np.int64).reshape(-1, 2)
+    if match is None:
+        match = match_marks(video_edges.marks_video_s, rec * 1e-6, tolerance_ppm=tolerance_ppm)
+    sid = "" if session_id is None else f" (session_id {session_id})"
+    if not match.accepted():
+        raise SyncError(
+            f"the LED code in {where} does not match the recording{sid}: at best "
+            f"{match.score} of its {match.n_video} dark marks line up with the recording's "
+            f"schedule (another alignment: {match.runner_up}); are the video and the recording "
+            "from the same session?"
+        )
+    edges = video_edges.edges
+    xs: list[float] = []  # MCU us
+    used: list = []  # the TimedEdge of each
+    for j, k in match.pairs:
+        e_off, e_on = video_edges.mark_edges[j]
+        for ei, t_mcu in ((e_off, rec[k, 0]), (e_on, rec[k, 1])):
+            xs.append(float(t_mcu))
+            used.append(edges[ei])
+    x = np.asarray(xs)
+    y = np.array([e.t_video_s for e in used])
+    s = np.array([e.sigma_s for e in used])
+    # first guess from the marks, then the window's start and end edges if they line up
+    x_ref = float(np.mean(x))
+    a0, b0 = _weighted_line((x - x_ref) * 1e-6, y, 1 / s**2)
+    for e in edges:
+        t_mcu = {"start": on_mcu_us, "end": off_mcu_us}.get(e.role)
+        if t_mcu is None:
+            continue
+        pred = a0 + b0 * (t_mcu - x_ref) * 1e-6
+        if abs(pred - e.t_video_s) < 0.5 * frame_period_s + 3 * e.sigma_s:
+            x = np.append(x, float(t_mcu))
+            y = np.append(y, e.t_video_s)
+            s = np.append(s, e.sigma_s)
+            used.append(e)
+    xr = (x - x_ref) * 1e-6
+    gap = np.array([e.in_gap for e in used])
+    lo = np.array([e.lo_s for e in used])
+    hi = np.array([e.hi_s for e in used])
+    floor = float(np.min(s))
+
+    def fun(p: np.ndarray) -> np.ndarray:
+        return (p[0] + p[1] * xr - y) / s
+
+    robust = least_squares(fun, x0=[a0, b0], loss="soft_l1", f_scale=2.0,
+                           x_scale=[1e-3, 1e-6])
+    keep = np.abs(fun(robust.x)) <= OUTLIER_SIGMA
+    if keep.sum() < 2:
+        keep[:] = True
+    a, b = _weighted_line(xr[keep], y[keep], 1 / s[keep] ** 2)
+    if gap.any() and (~gap & keep).sum() >= 2:
+        # Refine: an edge in an exposure gap only says "somewhere in this gap": a residual
+        # of zero inside it, growing outside it; the other edges as before.
+        def fun2(p: np.ndarray) -> np.ndarray:
+            pred = p[0] + p[1] * xr
+            out = (pred - y) / s
+            outside = np.maximum(lo - pred, 0.0) + np.maximum(pred - hi, 0.0)
+            return np.where(gap, outside / floor, out)[keep]
+
+        ref = least_squares(fun2, x0=[a, b], loss="soft_l1", f_scale=2.0,
+                            x_scale=[1e-3, 1e-6])
+        a, b = float(ref.x[0]), float(ref.x[1])
+    res = a + b * xr - y  # model minus measured (s)
+    offset = a - b * x_ref * 1e-6
+    warnings: list[str] = []
+    precise = s < 0.5 * frame_period_s / np.sqrt(3)  # not in an exposure gap
+    steps = residual_steps(y[precise], res[precise], min_step_s=max(0.4 * frame_period_s, 1e-3))
+    for t_s, step in steps:
+        warnings.append(
+            f"the edge residuals step by {step * 1e3:+.1f} ms near {t_s:.2f} s of video: the "
+            "video dropped or duplicated frames there, labels on one side are off by that much"
+        )
+    fine = keep & ~gap  # the residual figures: edges timed inside an exposure
+    n_rej = int((~keep).sum())
+    if n_rej:
+        warnings.append(f"{n_rej} of {keep.size} LED edges rejected as outliers")
+    stored = res[keep]
+    if stored.size > MAX_STORED_RESIDUALS:
+        stored = stored[np.linspace(0, stored.size - 1, MAX_STORED_RESIDUALS).astype(int)]
+    on_v = float(offset + b * on_mcu_us * 1e-6)
+    off_v = None if off_mcu_us is None else float(offset + b * off_mcu_us * 1e-6)
+    return SyncResult(
+        offset_s=float(offset),
+        scale=float(b),
+        mode=MODE_FULL,
+        led_on_mcu_us=int(on_mcu_us),
+        led_off_mcu_us=None if off_mcu_us is None else int(off_mcu_us),
+        led_on_video_s=on_v,
+        led_off_video_s=off_v,
+        residuals_s=tuple(float(r) for r in stored),
+        led_ms=float(led_ms),
+        warnings=tuple(warnings),
+        sync_mode="coded",
+        session_id=session_id,
+        n_edges=int(keep.sum()),
+        n_rejected=n_rej,
+        marks_matched=(int(match.pairs[:, 1].min()), int(match.pairs[:, 1].max())),
+        residual_rms_s=float(np.sqrt(np.mean(res[fine] ** 2))) if fine.any() else None,
+        residual_max_s=float(np.abs(res[fine]).max()) if fine.any() else None,
+        residual_steps=tuple((float(t_s), float(st)) for t_s, st in steps),
     )

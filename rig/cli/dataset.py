@@ -22,7 +22,11 @@ dataset_app = typer.Typer(
 
 @dataset_app.command("build")
 def build(
-    recording: Path = typer.Option(..., "--recording", "-r", help="Raw recording (rig record)."),
+    recording: Path | None = typer.Option(
+        None, "--recording", "-r", help="Raw recording (rig record)."),
+    recordings: Path | None = typer.Option(
+        None, "--recordings", help="Folder of coded recordings: use the one whose LED code "
+        "the video shows (instead of --recording)."),
     video: Path = typer.Option(..., "--video", "-v", help="The camera's video of the session."),
     calibration: Path | None = typer.Option(
         None, "--calibration", "-c", help="Calibration JSON (rig calibrate)."
@@ -40,14 +44,14 @@ def build(
     """Align a recording to its video through the LED and write an episode.
 
     Example: rig dataset build --recording s01.h5 --video MVI_0001.MOV --calibration cal.json
-    -o ep01.h5
+    -o ep01.h5  (or --recordings sessions/ to find the recording by the video's LED code)
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from dataset.build import build_episode
     from rig.cli._common import err_console
 
-    kw = dict(led_roi=led_roi, raw=raw, exposure_s=exposure_ms * 1e-3)
+    kw = dict(led_roi=led_roi, raw=raw, exposure_s=exposure_ms * 1e-3, recordings_dir=recordings)
     if not err_console.is_terminal:
         res = build_episode(recording, video, calibration, output, **kw)
     else:
@@ -62,12 +66,23 @@ def build(
 
             res = build_episode(recording, video, calibration, output, progress=progress, **kw)
     s = res.sync
-    say(
-        f"LED {'found' if res.auto_roi else 'given'} at {res.roi.as_text()}; on at "
-        f"{s.led_on_video_s:.4f} s"
-        + (f", off at {s.led_off_video_s:.4f} s" if s.led_off_video_s is not None else "")
-        + f"; clock {s.mode}: offset {s.offset_s:.6f} s, drift {s.drift_ppm:+.1f} ppm"
-    )
+    if recordings is not None:
+        say(f"recording {res.recording} matches the video's LED code")
+    if s.sync_mode == "coded":
+        say(
+            f"LED {'found' if res.auto_roi else 'given'} at {res.roi.as_text()}; coded sync, "
+            f"session {s.session_id}: marks {s.marks_matched[0]}..{s.marks_matched[1]} "
+            f"matched, {s.n_edges} edges fitted ({s.n_rejected} rejected), residual RMS "
+            f"{(s.residual_rms_s or 0) * 1e3:.2f} ms; offset {s.offset_s:.6f} s, drift "
+            f"{s.drift_ppm:+.1f} ppm"
+        )
+    else:
+        say(
+            f"LED {'found' if res.auto_roi else 'given'} at {res.roi.as_text()}; on at "
+            f"{s.led_on_video_s:.4f} s"
+            + (f", off at {s.led_off_video_s:.4f} s" if s.led_off_video_s is not None else "")
+            + f"; clock {s.mode}: offset {s.offset_s:.6f} s, drift {s.drift_ppm:+.1f} ppm"
+        )
     for w in res.warnings:
         say(f"[yellow]warning[/yellow]: {w}")
     say(

@@ -320,6 +320,33 @@ def _dark_intervals_mcu_us(t_mcu_us: np.ndarray, led: np.ndarray,
     return np.array(out, dtype=np.float64).reshape(-1, 2)
 
 
+def cut_video(src: str | Path, dst: str | Path, first_frame: int, n_frames: int,
+              camera: CameraParams | None = None) -> int:
+    """Copy frames ``first_frame .. first_frame + n_frames - 1`` of a session's video into a
+    new video (decoded and encoded again with the scene's encoder settings, like a camera
+    file trimmed in an editor). Frame ``i`` of the cut is frame ``first_frame + i`` of the
+    source: its time is ``FRAME_PERIOD_S * first_frame`` earlier. Returns the frames written."""
+    cap = cv2.VideoCapture(str(src))
+    if not cap.isOpened():
+        raise UsageError(f"cannot read {src}")
+    try:
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        written = 0
+        with VideoWriter(dst, (w, h), camera or CameraParams()) as vw:
+            i = 0
+            while written < n_frames:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                if i >= first_frame:
+                    vw.write(frame)
+                    written += 1
+                i += 1
+    finally:
+        cap.release()
+    return written
+
+
 def _render_video(scene: Scene, tl: SceneTimeline, path: Path,
                   progress: ProgressFn | None) -> float:
     import time
