@@ -16,7 +16,7 @@ video that starts 30 s after the recording, one that stops 30 s before its end, 
 stretch from the middle; each cut is aligned against the full recording.
 
 Usage: .venv/bin/python benchmarks/bench_sync.py [--sessions DIR] [--seeds 10,13,...]
-       [--render-only] [--quick]
+       [--render-only [--modes coded,pulse]] [--quick]
 DIR keeps the rendered sessions (rendering takes minutes each); default: a temporary folder.
 """
 
@@ -153,12 +153,13 @@ def main() -> None:
     ap.add_argument("--seeds", default=",".join(map(str, SEEDS)), help="comma-separated seeds")
     ap.add_argument("--render-only", action="store_true", help="only render the sessions")
     ap.add_argument("--quick", action="store_true", help="first two seeds only")
+    ap.add_argument("--modes", default=",".join(MODES), help="modes to render (coded,pulse)")
     a = ap.parse_args()
     seeds = tuple(int(s) for s in a.seeds.split(","))[: 2 if a.quick else None]
     with tempfile.TemporaryDirectory() as tmp:
         root = a.sessions or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        render(root, seeds)
+        render(root, seeds, tuple(a.modes.split(",")))
         if a.render_only:
             return
         report(root, seeds)

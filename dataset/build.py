@@ -38,7 +38,14 @@ from dataset.led import (
     find_led_marks,
     scan_video,
 )
-from dataset.sync import MarkMatch, SyncResult, fit_clock, fit_coded, match_marks
+from dataset.sync import (
+    MIN_MATCHED_MARKS,
+    MarkMatch,
+    SyncResult,
+    fit_clock,
+    fit_coded,
+    match_marks,
+)
 
 #: Default exposure: a 180-degree shutter at 59.94 fps (1/120 s), the usual video setting and
 #: the virtual camera's default. Pass the real shutter time: sub-frame timing depends on it.
@@ -266,10 +273,15 @@ def _coded_sync_labels(rec, scan, marks, match, force, flags, exposure_s, period
     wherever the recording covers it (the LED's window and marks do not matter)."""
     if marks is None:
         marks = find_led_marks(scan.brightness, scan.t_video_s, exposure_s, where=where)
-    sync = fit_coded(video_edges=marks, rec_marks_mcu_us=rec.coded_marks_mcu_us(),
-                     on_mcu_us=on_mcu_us, off_mcu_us=off_mcu_us, led_ms=led_ms,
-                     frame_period_s=period, session_id=rec.session_id, match=match,
-                     where=f"{where} and {rec.path.name}")
+    rec_marks = rec.coded_marks_mcu_us()
+    if rec_marks.shape[0] >= MIN_MATCHED_MARKS:
+        sync = fit_coded(video_edges=marks, rec_marks_mcu_us=rec_marks,
+                         on_mcu_us=on_mcu_us, off_mcu_us=off_mcu_us, led_ms=led_ms,
+                         frame_period_s=period, session_id=rec.session_id, match=match,
+                         where=f"{where} and {rec.path.name}")
+    else:
+        sync = _short_coded_sync(rec, scan, marks, exposure_s, period, where, rate_hz,
+                                 on_mcu_us, off_mcu_us, led_ms)
     bad = rec.led_schedule_mismatches()
     if bad.size:
         sync = _with_warning(sync, f"{bad.size} samples' LED flags differ from the stored "
@@ -286,6 +298,36 @@ def _coded_sync_labels(rec, scan, marks, match, force, flags, exposure_s, period
         max_gap_s=1.5 / rate_hz,
     )
     return labels, sync, marks
+
+
+def _short_coded_sync(rec, scan, marks, exposure_s, period, where, rate_hz, on_mcu_us,
+                      off_mcu_us, led_ms) -> SyncResult:
+    """A coded session too short for its marks to identify it (under about 10 s): aligned
+    by the LED window's start and end, as in the pulse mode (with its spacing check)."""
+    from dataclasses import replace
+
+    start = [e for e in marks.edges if e.role == "start"]
+    end = [e for e in marks.edges if e.role == "end"]
+    if not start:
+        raise SyncError(
+            f"{rec.path.name} has only {rec.mark_ticks.shape[0]} sync marks (too short a "
+            f"session to be matched by its code) and {where} does not show the LED light up"
+        )
+    sync = fit_clock(
+        on_mcu_us=on_mcu_us,
+        off_mcu_us=off_mcu_us,
+        on_video_s=start[0].t_video_s,
+        off_video_s=end[-1].t_video_s if end else None,
+        led_ms=led_ms,
+        frame_period_s=period,
+        video_end_s=float(scan.t_video_s[-1] + exposure_s),
+        mcu_end_us=int(rec.t_mcu_us[-1]),
+        sample_period_s=1.0 / rate_hz,
+    )
+    note = (f"only {rec.mark_ticks.shape[0]} sync marks (a short session): aligned by the "
+            "LED window's start and end")
+    return replace(sync, sync_mode="coded", session_id=rec.session_id,
+                   warnings=(*sync.warnings, note))
 
 
 def _with_warning(sync: SyncResult, text: str) -> SyncResult:
