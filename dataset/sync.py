@@ -315,7 +315,8 @@ def residual_steps(t_video_s: np.ndarray, residuals_s: np.ndarray, *, min_step_s
                    min_side: int = 4) -> list[tuple[float, float]]:
     """Steps in a residual series (time-ordered): where the video's clock jumps against the
     recording's, as a dropped or duplicated frame does. Returns (video time, step s) pairs:
-    the split with the largest median difference, then recursively on both sides."""
+    the split into two levels with the least absolute deviation, kept when the levels' medians
+    differ by ``min_step_s`` or more, then recursively on both sides."""
     t = np.asarray(t_video_s, dtype=np.float64)
     r = np.asarray(residuals_s, dtype=np.float64)
     order = np.argsort(t)
@@ -325,12 +326,17 @@ def residual_steps(t_video_s: np.ndarray, residuals_s: np.ndarray, *, min_step_s
     def split(lo: int, hi: int) -> None:
         if hi - lo < 2 * min_side:
             return
-        best, best_s = 0.0, -1
+        # the split that best explains the residuals as two levels (least absolute deviations)
+        best_cost, best_s = np.inf, -1
         for s in range(lo + min_side, hi - min_side + 1):
-            d = float(np.median(r[s:hi]) - np.median(r[lo:s]))
-            if abs(d) > abs(best):
-                best, best_s = d, s
-        if best_s < 0 or abs(best) < min_step_s:
+            a, b = r[lo:s], r[s:hi]
+            cost = float(np.abs(a - np.median(a)).sum() + np.abs(b - np.median(b)).sum())
+            if cost < best_cost:
+                best_cost, best_s = cost, s
+        if best_s < 0:
+            return
+        best = float(np.median(r[best_s:hi]) - np.median(r[lo:best_s]))
+        if abs(best) < min_step_s:
             return
         out.append((float((t[best_s - 1] + t[best_s]) / 2), best))
         split(lo, best_s)
