@@ -79,14 +79,32 @@ def errors(sync, truth: dict, n_frames: int, first_frame: int = 0) -> tuple[floa
     return float(np.abs(fitted - t_v).max() * 1e3), (sync.scale - scale) * 1e6
 
 
-def build(rec: Path, video: Path, out: Path):
+def measure(root: Path, rec: Path, video: Path, truth: dict, first_frame: int = 0) -> dict:
+    """Build and score one video (cached in DIR/results.json: reruns only build new ones)."""
+    import json
+
     from dataset.build import build_episode
 
+    cache_path = root / "results.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    key = f"{rec.parent.name}/{video.name}"
+    if key in cache:
+        return cache[key]
+    out = video.with_suffix(".ep.h5")
     if out.exists():
         out.unlink()
     t0 = time.perf_counter()
     r = build_episode(rec, video, None, out, raw=True, exposure_s=EXPOSURE_S)
-    return r, time.perf_counter() - t0
+    m, dd = errors(r.sync, truth, r.n_frames, first_frame)
+    s = r.sync
+    res = {"map_err_ms": m, "drift_err_ppm": dd, "frames": r.n_frames, "edges": s.n_edges,
+           "rejected": s.n_rejected, "marks": list(s.marks_matched or (0, 0)),
+           "build_s": time.perf_counter() - t0}
+    out.unlink()
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    cache[key] = res
+    cache_path.write_text(json.dumps(cache, indent=1))
+    return res
 
 
 def cuts(truth: dict) -> dict[str, tuple[int, int]]:
@@ -113,23 +131,28 @@ def report(root: Path, seeds: tuple[int, ...]) -> None:
     rows = []
     for seed in seeds:
         dc, dp = session_dir(root, seed, "coded"), session_dir(root, seed, "pulse")
-        tc, tp = truth_of(dc), truth_of(dp)
-        rc, _ = build(dc / "recording.h5", dc / "video.mov", dc / "ep.h5")
-        rp, _ = build(dp / "recording.h5", dp / "video.mov", dp / "ep.h5")
-        mc, dcp = errors(rc.sync, tc, rc.n_frames)
-        mp, dpp = errors(rp.sync, tp, rp.n_frames)
-        rows.append((mc, dcp, mp, dpp))
-        print(f"| {seed} | {float(tc['mcu_clock_ppm']):+.0f} | {mc:.3f} | {dcp:+.2f} | "
-              f"{rc.sync.n_edges} ({rc.sync.n_rejected}) | {mp:.3f} | {dpp:+.2f} |", flush=True)
+        tc = truth_of(dc)
+        c = measure(root, dc / "recording.h5", dc / "video.mov", tc)
+        if (dp / "truth.h5").exists():
+            p = measure(root, dp / "recording.h5", dp / "video.mov", truth_of(dp))
+            pm, pd = f"{p['map_err_ms']:.3f}", f"{p['drift_err_ppm']:+.2f}"
+            rows.append((c["map_err_ms"], c["drift_err_ppm"], p["map_err_ms"],
+                         p["drift_err_ppm"]))
+        else:
+            pm = pd = "n/a"
+            rows.append((c["map_err_ms"], c["drift_err_ppm"], np.nan, np.nan))
+        print(f"| {seed} | {float(tc['mcu_clock_ppm']):+.0f} | {c['map_err_ms']:.3f} | "
+              f"{c['drift_err_ppm']:+.2f} | {c['edges']} ({c['rejected']}) | {pm} | {pd} |",
+              flush=True)
     a = np.array(rows)
     print(f"| **max** | | **{a[:, 0].max():.3f}** | **{np.abs(a[:, 1]).max():.2f}** | | "
-          f"**{a[:, 2].max():.3f}** | **{np.abs(a[:, 3]).max():.2f}** |")
+          f"**{np.nanmax(a[:, 2]):.3f}** | **{np.nanmax(np.abs(a[:, 3])):.2f}** |")
 
     print("\n## Partial videos (coded sessions, cut and re-encoded), against the whole "
           "recording")
     print("\n| seed | video | frames | marks matched | map err ms | drift err ppm |")
     print("|---|---|---|---|---|---|")
-    worst: dict[str, list[float]] = {}
+    worst: dict[str, list[tuple[float, float]]] = {}
     for seed in seeds:
         dc = session_dir(root, seed, "coded")
         tc = truth_of(dc)
@@ -137,14 +160,14 @@ def report(root: Path, seeds: tuple[int, ...]) -> None:
             v = dc / f"cut_{name.split()[0]}_{name.split()[1]}.mov"
             if not v.exists():
                 cut_video(dc / "video.mov", v, first, n)
-            r, _ = build(dc / "recording.h5", v, dc / "ep_cut.h5")
-            m, dd = errors(r.sync, tc, r.n_frames, first_frame=first)
-            worst.setdefault(name, []).extend([m, abs(dd)])
-            mm = r.sync.marks_matched
-            print(f"| {seed} | {name} | {r.n_frames} | {mm[0]}..{mm[1]} | {m:.3f} | "
-                  f"{dd:+.2f} |", flush=True)
+            r = measure(root, dc / "recording.h5", v, tc, first_frame=first)
+            worst.setdefault(name, []).append((r["map_err_ms"], abs(r["drift_err_ppm"])))
+            mk = r["marks"]
+            print(f"| {seed} | {name} | {r['frames']} | {mk[0]}..{mk[1]} | "
+                  f"{r['map_err_ms']:.3f} | {r['drift_err_ppm']:+.2f} |", flush=True)
     for name, w in worst.items():
-        print(f"| **max** | {name} | | | **{max(w[0::2]):.3f}** | **{max(w[1::2]):.2f}** |")
+        print(f"| **max** | {name} | | | **{max(x for x, _ in w):.3f}** | "
+              f"**{max(y for _, y in w):.2f}** |")
 
 
 def main() -> None:
@@ -153,13 +176,16 @@ def main() -> None:
     ap.add_argument("--seeds", default=",".join(map(str, SEEDS)), help="comma-separated seeds")
     ap.add_argument("--render-only", action="store_true", help="only render the sessions")
     ap.add_argument("--quick", action="store_true", help="first two seeds only")
+    ap.add_argument("--no-render", action="store_true",
+                    help="report on the sessions there are (pulse columns n/a if missing)")
     ap.add_argument("--modes", default=",".join(MODES), help="modes to render (coded,pulse)")
     a = ap.parse_args()
     seeds = tuple(int(s) for s in a.seeds.split(","))[: 2 if a.quick else None]
     with tempfile.TemporaryDirectory() as tmp:
         root = a.sessions or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        render(root, seeds, tuple(a.modes.split(",")))
+        if not a.no_render:
+            render(root, seeds, tuple(a.modes.split(",")))
         if a.render_only:
             return
         report(root, seeds)

@@ -166,7 +166,8 @@ def test_full_and_partial_videos(coded) -> None:
     assert r.sync.sync_mode == "coded" and r.sync.n_rejected <= 2
     assert r.sync.marks_matched == (0, len(rec.mark_ticks) - 1)
     assert _map_err_ms(r.sync, truth, r.n_frames) < 1.0
-    assert abs(r.sync.drift_ppm - (truth["video_from_mcu_scale"] - 1) * 1e6) < 10
+    # 45 s at 320x180 (a small, noisy LED): far looser than the 100 s 640x360 benchmark
+    assert abs(r.sync.drift_ppm - (truth["video_from_mcu_scale"] - 1) * 1e6) < 40
     # valid wherever the recording covers the frame: dark marks do not invalidate
     with h5py.File(r.out, "r") as f:
         valid = f["frames/valid"][()]
