@@ -455,10 +455,11 @@ class LedFinder:
         """Dark-mark candidates at the frames ``ks`` of ``slab``: (seed_ok, flat, step, ks)
         for the frames with both windows inside the slab.
 
-        Frame k is darker than the means of ``DIP_WINDOW`` frames that end ``DIP_MARGIN``
-        frames before it and start ``DIP_MARGIN`` frames after it (a mark lasts at most 130 ms:
-        8 frames at 60 fps), by ``min_step`` and ``min_score`` times their larger standard
-        deviation, both windows agree within a quarter of the step, and the dip is green."""
+        Frames k and k + 1 are both darker than the means of ``DIP_WINDOW`` frames that end
+        ``DIP_MARGIN`` frames before k and start ``DIP_MARGIN`` frames after it (a mark lasts
+        at most 130 ms: 8 frames at 60 fps), by ``min_step`` and ``min_score`` times their
+        larger standard deviation, both windows agree within a quarter of the step, and the
+        dip is green."""
         cfg = self.config
         m, w = DIP_MARGIN, DIP_WINDOW
         ks = ks[(ks - m - w >= 0) & (ks + m + 1 + w < cs.shape[0])]
@@ -470,7 +471,7 @@ class LedFinder:
         pre_var = (cs2[ks - m] - cs2[ks - m - w]) / w - pre[..., 1] ** 2
         post_var = (cs2[ks + m + 1 + w] - cs2[ks + m + 1]) / w - post[..., 1] ** 2
         sd = np.sqrt(np.maximum(np.maximum(pre_var, post_var), 0.0))
-        d = np.minimum(pre, post) - slab[ks]
+        d = np.minimum(pre, post) - np.maximum(slab[ks], slab[ks + 1])  # two dark frames
         step = d[..., 1]
         level_ok = np.abs(pre[..., 1] - post[..., 1]) <= 0.25 * step
         flat = (step >= cfg.min_step) & (step >= cfg.min_score * (sd + 0.5)) & level_ok

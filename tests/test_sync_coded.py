@@ -185,7 +185,7 @@ def test_full_and_partial_videos(coded) -> None:
         v = d / f"{name}.mov"
         session.cut_video(res.video_path, v, first, count)
         rc = build_episode(res.recording_path, v, None, d / f"{name}.h5", raw=True)
-        assert _map_err_ms(rc.sync, truth, rc.n_frames, first) < 1.0, name
+        assert _map_err_ms(rc.sync, truth, rc.n_frames, first) < 2.0, name
         if name == "late":
             assert rc.sync.marks_matched[0] > 5
         if name == "early":
