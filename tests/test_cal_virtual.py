@@ -116,9 +116,9 @@ class _SteppingFirmware(VirtualFirmware):
         super().__init__(**kw)
         self._loads = list(loads)
 
-    def _begin_stream(self, now, led_ms):
+    def _begin_stream(self, now, led_ms, session_id=None):
         self.set_force(self._loads.pop(0) if self._loads else 0.0, 0.0)
-        super()._begin_stream(now, led_ms)
+        super()._begin_stream(now, led_ms, session_id)
 
 
 def test_cli_scripted_session_on_the_virtual_rig(tmp_path, capsys):
