@@ -17,7 +17,7 @@ import pytest
 from test_fw_common import SimHarness, expected_code, open_rig, wait_for, write_profile
 
 from rig.errors import DeviceError
-from rig.protocol import ErrorCode, parse_kv
+from rig.protocol import PROTOCOL_VERSION, ErrorCode, parse_kv
 
 pytestmark = pytest.mark.firmware
 
@@ -253,7 +253,8 @@ def test_reopen_after_close(harness):
         try:
             assert rig.hello, "the harness resets the MCU on open, like the UNO's DTR"
             kv = parse_kv(rig.hello.text)
-            assert kv["proto"] == "1" and kv["rate_hz"] == "100" and kv["led_pin"] == "7"
+            assert kv["proto"] == str(PROTOCOL_VERSION)
+            assert kv["rate_hz"] == "100" and kv["led_pin"] == "7"
             rig.start()
             samples = _read_n(rig, 20, timeout_s=20)
             assert samples[0].seq == 0 and samples[0].led
