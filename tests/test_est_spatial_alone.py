@@ -5,6 +5,7 @@ model; "spatial" is the paper's fusion)."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -61,6 +62,10 @@ def test_without_integrals_the_two_are_one(tmp_path) -> None:
     est = joblib.load(d / "estimators.joblib")
     del est["spatial_alone"]
     joblib.dump(est, d / "estimators.joblib")
+    # such a model also predates the manifest's file checksums
+    man = json.loads((d / "manifest.json").read_text())
+    del man["files"]
+    (d / "manifest.json").write_text(json.dumps(man))
     old = ForceModel.load(d)
     assert old.spatial_alone is None
     q = old.predict_episode(ep, ep.test)

@@ -29,8 +29,10 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("led_glitch")
     calibrate_memory(5, d / "cal.json")
     for name, faults in (("clean", None), ("flip", FaultConfig(led_flip_at_seq=FLIP_SEQ))):
+        # the paper's single pulse: its two edges are all the clock fit has, so one false
+        # edge would move it (a coded session's marks are checked in test_sync_coded)
         simulate_session(d / name, duration_s=4.0, seed=5, resolution=(160, 90),
-                         camera_lead_s=0.5, faults=faults)
+                         camera_lead_s=0.5, faults=faults, sync="pulse")
     return {"root": d, "clean": d / "clean", "flip": d / "flip"}
 
 
