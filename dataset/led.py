@@ -212,6 +212,23 @@ def _transitions(b: np.ndarray, lo: float, hi: float) -> tuple[list[int], list[i
     return rises, falls, initial
 
 
+def _half_crossing(p: np.ndarray, k: int, kind: str) -> int:
+    """The first frame past half-way of a step in the normalised trace ``p`` (0 dark, 1 lit),
+    searched from frame ``k`` (near the step): back while the frame before is already past
+    half-way, then forward until this one is."""
+    if kind == "on":
+        while k - 1 > 0 and p[k - 1] >= 0.5:
+            k -= 1
+        while k + 1 < p.size and p[k] < 0.5:
+            k += 1
+    else:
+        while k - 1 > 0 and p[k - 1] <= 0.5:
+            k -= 1
+        while k + 1 < p.size and p[k] > 0.5:
+            k += 1
+    return k
+
+
 def find_led_edges(
     brightness: np.ndarray,
     t_video_s: np.ndarray,
@@ -285,17 +302,7 @@ def find_led_edges(
             raise SyncError(f"LED {kind} edge at frame {k_state} is not a clean step")
         p = (b - off_lev) / span
         # k = first frame past half-way, searched back from the hysteresis crossing.
-        k = k_state
-        if kind == "on":
-            while k - 1 > 0 and p[k - 1] >= 0.5:
-                k -= 1
-            while k + 1 < b.size and p[k] < 0.5:
-                k += 1
-        else:
-            while k - 1 > 0 and p[k - 1] <= 0.5:
-                k -= 1
-            while k + 1 < b.size and p[k] > 0.5:
-                k += 1
+        k = _half_crossing(p, k_state, kind)
         if k < 1:
             raise SyncError(f"LED {kind} edge is at the first frame; cannot time it")
         noise_p = max(3.0 * noise / span, 0.08)
@@ -966,17 +973,7 @@ def find_led_marks(
         if span < 0.5 * contrast:
             return None
         p = (b - dark_lev) / span
-        k = k0
-        if kind == "on":
-            while k - 1 > 0 and p[k - 1] >= 0.5:
-                k -= 1
-            while k + 1 < b.size and p[k] < 0.5:
-                k += 1
-        else:
-            while k - 1 > 0 and p[k - 1] <= 0.5:
-                k -= 1
-            while k + 1 < b.size and p[k] > 0.5:
-                k += 1
+        k = _half_crossing(p, k0, kind)
         if k < 1:
             return None
         noise_p = max(3.0 * noise / span, 0.08)
