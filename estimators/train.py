@@ -134,10 +134,12 @@ class TrainConfig:
     # Kalman Q, R: "em" (the paper), "supervised" (against the labels) or "auto" (the one
     # with the lower training-block MSE)
     kalman_fit: str = "auto"
-    # what the Kalman filter observes as force: "stacked" (the spatial model with the temporal
-    # integrals; its training CV is the lower on every set measured) or "spatial" (the
-    # spatial stream alone, the paper's fusion; docs/results.md compares the two)
-    kalman_input: str = "stacked"
+    # what the Kalman filter observes as force: "spatial" (the spatial stream alone, the
+    # paper's fusion: the filter then combines two independent streams, and the fused row
+    # shows what the filter and the temporal stream add to the picture) or "stacked" (the
+    # spatial model with the temporal integrals, which already holds the temporal stream:
+    # the filter would count that evidence twice)
+    kalman_input: str = "spatial"
     # label range for scaling the paper's covariances (None: the training label range)
     label_range_N: float | None = None
     seed: int = 0

@@ -90,7 +90,7 @@ def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> Non
     assert len(rows) == 10 and {"mse_N2", "r2", "rmse_N", "mse_adc"} <= set(rows[0])
     assert "Spatial + temporal integrals (stacked" in text
     assert "spatial alone: ensemble weights" in text
-    assert "The Kalman filter observes the stacked model" in text
+    assert "The Kalman filter observes the spatial stream" in text
     assert "the RTS smoother is its fused estimate" in text
     assert (report / "time_ep1.png").stat().st_size > 1000
     assert (report / "scatter_ep2.png").stat().st_size > 1000

@@ -1,7 +1,7 @@
 """The paper's spatial stream is reported on its own: ``spatial_N`` comes from a model that never
 sees the temporal stream, ``stacked_N`` from the one with the temporal integrals stacked in.
-The Kalman filter observes the one ``TrainConfig.kalman_input`` names (default: the stacked
-model; "spatial" is the paper's fusion)."""
+The Kalman filter observes the one ``TrainConfig.kalman_input`` names (default: the spatial
+stream, the paper's fusion; "stacked" observes the stacked model)."""
 
 from __future__ import annotations
 

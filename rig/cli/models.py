@@ -68,11 +68,11 @@ def register(app: typer.Typer) -> None:
             "auto", "--kalman-fit", help="Kalman Q, R: em (the paper), supervised, or auto."
         ),
         kalman_input: str = typer.Option(
-            "stacked",
+            "spatial",
             "--kalman-input",
-            help="What the Kalman filter observes as the force: stacked (the spatial model "
-            "with the temporal integrals, the lower training CV) or spatial (the spatial "
-            "stream alone, the paper's fusion).",
+            help="What the Kalman filter observes as the force: spatial (the spatial stream "
+            "alone, the paper's fusion of two independent streams) or stacked (the spatial "
+            "model with the temporal integrals, which already holds the temporal stream).",
         ),
         colour_map: bool = typer.Option(
             True,
