@@ -12,7 +12,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dataset import recording as recmod
 from dataset.errors import FormatError, UsageError
 from dataset.recording import (
     NO_MCU_TIME,
@@ -263,7 +262,7 @@ def _fake_usage(free):
 
 
 def test_full_disk_refused_before_creating(tmp_path, monkeypatch):
-    monkeypatch.setattr(recmod.shutil, "disk_usage", _fake_usage(10 * 2**20))
+    monkeypatch.setattr(shutil, "disk_usage", _fake_usage(10 * 2**20))
     with pytest.raises(DiskSpaceError, match="not enough free disk space"):
         RecordingWriter(tmp_path / "d.h5", min_free_bytes=64 * 2**20)
     assert not (tmp_path / "d.h5").exists()
@@ -276,12 +275,12 @@ def test_disk_filling_up_stops_and_keeps_what_was_written(tmp_path, monkeypatch)
     w.append(s["seq"][:100], s["t_mcu_us_raw"][:100], s["adc"][:100], s["flags"][:100],
              s["t_host_ns"][:100])
     assert w.n_written == 100
-    monkeypatch.setattr(recmod.shutil, "disk_usage", _fake_usage(1 * 2**20))
+    monkeypatch.setattr(shutil, "disk_usage", _fake_usage(1 * 2**20))
     with pytest.raises(DiskSpaceError, match="disk almost full"):
         w.append(s["seq"][100:200], s["t_mcu_us_raw"][100:200], s["adc"][100:200],
                  s["flags"][100:200], s["t_host_ns"][100:200])
     assert w.closed
-    monkeypatch.setattr(recmod.shutil, "disk_usage", shutil.disk_usage)
+    monkeypatch.setattr(shutil, "disk_usage", shutil.disk_usage)
     rec = Recording.open(p)
     # the margin is spent on writing the buffered samples: nothing received is lost
     assert rec.complete and rec.n_samples == 200

@@ -4,6 +4,7 @@ stalls, device loss, full disk, camera timestamps, the CLI's live view and inspe
 from __future__ import annotations
 
 import json
+import shutil
 import threading
 import time
 from collections import namedtuple
@@ -274,7 +275,7 @@ def _usage(free):
 
 
 def test_full_disk_at_start_refused(tmp_path, monkeypatch):
-    monkeypatch.setattr(recmod.shutil, "disk_usage", _usage(2**20))
+    monkeypatch.setattr(shutil, "disk_usage", _usage(2**20))
     rig = FakeRig()
     with pytest.raises(recmod.DiskSpaceError, match="not enough free disk space"):
         _run(tmp_path, rig, max_samples=10)
@@ -284,17 +285,17 @@ def test_full_disk_at_start_refused(tmp_path, monkeypatch):
 def test_disk_filling_up_mid_recording(tmp_path, monkeypatch):
     rig = FakeRig(per_read=50)
     calls = {"n": 0}
-    real = recmod.shutil.disk_usage
+    real = shutil.disk_usage
 
     def usage(p):
         calls["n"] += 1
         return real(p) if calls["n"] < 4 else _usage(2**20)(p)
 
-    monkeypatch.setattr(recmod.shutil, "disk_usage", usage)
+    monkeypatch.setattr(shutil, "disk_usage", usage)
     res, _ = _run(tmp_path, rig, flush_interval_s=0.05)
     assert not res.ok and res.end_reason == "disk_full" and "disk almost full" in res.message
     assert rig.stopped
-    monkeypatch.setattr(recmod.shutil, "disk_usage", real)
+    monkeypatch.setattr(shutil, "disk_usage", real)
     rec = Recording.open(res.path)
     assert rec.complete and rec.n_samples == res.n_samples > 0
     assert rec.attrs["end_reason"] == "disk_low"
