@@ -114,82 +114,33 @@ def fit_clock(
     tol = tolerance_ppm * 1e-6
     slack_s = 2 * frame_period_s + 2 * sample_period_s
     led_s = led_ms * 1e-3
-    warnings: list[str] = []
-    if off_mcu_us is not None:
-        spacing_mcu = (off_mcu_us - on_mcu_us) * 1e-6
-        if abs(spacing_mcu - led_s) > tol * led_s + 2 * sample_period_s:
-            raise SyncError(
-                f"the recording's LED was on for {spacing_mcu:.3f} s but its led_ms says "
-                f"{led_s:.3f} s: the recording is damaged or not from this firmware"
-            )
-    else:
-        spacing_mcu = None
-
-    def mismatch(what: str) -> SyncError:
-        return SyncError(
-            f"LED spacing inconsistent: {what}; are the video and the recording from the same "
-            f"session? (led_ms={led_ms:g})"
-        )
-
-    if off_video_s is not None:
-        spacing_video = off_video_s - on_video_s
-        expected = spacing_mcu if spacing_mcu is not None else led_s
-        if abs(spacing_video - expected) > tol * expected + slack_s:
-            raise mismatch(
-                f"the video's LED was on for {spacing_video:.3f} s, the recording's for "
-                f"{expected:.3f} s (tolerance {tolerance_ppm:g} ppm)"
-            )
-    else:
-        spacing_video = None
-
+    spacing_mcu = _spacing_mcu(on_mcu_us, off_mcu_us, led_s, tol, sample_period_s)
+    spacing_video = _spacing_video(on_video_s, off_video_s, spacing_mcu, led_s, led_ms=led_ms,
+                                   tol=tol, slack_s=slack_s, tolerance_ppm=tolerance_ppm)
     if spacing_mcu is not None and spacing_video is not None:
+        assert off_mcu_us is not None and off_video_s is not None
         scale = spacing_video / spacing_mcu
         offset = on_video_s - scale * on_mcu_us * 1e-6
         res_on = offset + scale * on_mcu_us * 1e-6 - on_video_s
-        res_off = offset + scale * off_mcu_us * 1e-6 - off_video_s  # type: ignore[operator]
+        res_off = offset + scale * off_mcu_us * 1e-6 - off_video_s
         return SyncResult(
             offset_s=offset,
             scale=scale,
             mode=MODE_FULL,
             led_on_mcu_us=int(on_mcu_us),
-            led_off_mcu_us=int(off_mcu_us),  # type: ignore[arg-type]
+            led_off_mcu_us=int(off_mcu_us),
             led_on_video_s=float(on_video_s),
-            led_off_video_s=float(off_video_s),  # type: ignore[arg-type]
+            led_off_video_s=float(off_video_s),
             residuals_s=(float(res_on), float(res_off)),
             led_ms=float(led_ms),
             spacing_mcu_s=spacing_mcu,
             spacing_video_s=spacing_video,
         )
-
-    # Offset only: check that the missing edge really could not have been seen.
-    if spacing_mcu is not None and spacing_video is None:
-        latest = on_video_s + spacing_mcu * (1 + tol) + slack_s
-        if video_end_s > latest:
-            raise mismatch(
-                f"the recording's LED went off {spacing_mcu:.3f} s after it lit, but the video "
-                f"runs {video_end_s - on_video_s:.3f} s past the on edge without an off edge"
-            )
-        warnings.append(
-            "the video ends before the LED went off: offset only, drift assumed 0 "
-            f"(error grows by up to {tolerance_ppm * 1e-3:g} ms per s after the on edge)"
-        )
-    elif spacing_video is not None and spacing_mcu is None:
-        rec_len = (mcu_end_us - on_mcu_us) * 1e-6
-        if rec_len > spacing_video * (1 + tol) + slack_s:
-            raise mismatch(
-                f"the video's LED went off {spacing_video:.3f} s after it lit, but the recording "
-                f"runs {rec_len:.3f} s past its on edge with the LED still on"
-            )
-        warnings.append(
-            "the recording ends before the LED went off: offset only, drift assumed 0"
-        )
-    else:
-        rec_len = (mcu_end_us - on_mcu_us) * 1e-6
-        if rec_len > led_s * (1 + tol) + slack_s and video_end_s - on_video_s > led_s * (
-            1 + tol
-        ) + slack_s:
-            raise mismatch("neither file shows the LED going off although both run long enough")
-        warnings.append("no off edge in either file: offset only, drift assumed 0")
+    warning = _offset_only_warning(
+        spacing_mcu, spacing_video, on_video_s=on_video_s, on_mcu_us=on_mcu_us,
+        video_end_s=video_end_s, mcu_end_us=mcu_end_us, led_ms=led_ms, tol=tol,
+        slack_s=slack_s, tolerance_ppm=tolerance_ppm,
+    )
     offset = on_video_s - on_mcu_us * 1e-6
     return SyncResult(
         offset_s=offset,
@@ -203,8 +154,83 @@ def fit_clock(
         led_ms=float(led_ms),
         spacing_mcu_s=spacing_mcu,
         spacing_video_s=spacing_video,
-        warnings=tuple(warnings),
+        warnings=(warning,),
     )
+
+
+def _spacing_mismatch(what: str, led_ms: float) -> SyncError:
+    """The error for LED spacings that do not agree between the video and the recording."""
+    return SyncError(
+        f"LED spacing inconsistent: {what}; are the video and the recording from the same "
+        f"session? (led_ms={led_ms:g})"
+    )
+
+
+def _spacing_mcu(on_mcu_us: int, off_mcu_us: int | None, led_s: float, tol: float,
+                 sample_period_s: float) -> float | None:
+    """How long (s) the recording's LED was on, checked against its ``led_ms``; None without
+    an off edge."""
+    if off_mcu_us is None:
+        return None
+    spacing_mcu = (off_mcu_us - on_mcu_us) * 1e-6
+    if abs(spacing_mcu - led_s) > tol * led_s + 2 * sample_period_s:
+        raise SyncError(
+            f"the recording's LED was on for {spacing_mcu:.3f} s but its led_ms says "
+            f"{led_s:.3f} s: the recording is damaged or not from this firmware"
+        )
+    return spacing_mcu
+
+
+def _spacing_video(on_video_s: float, off_video_s: float | None, spacing_mcu: float | None,
+                   led_s: float, *, led_ms: float, tol: float, slack_s: float,
+                   tolerance_ppm: float) -> float | None:
+    """How long (s) the video's LED was on, checked against the recording's spacing (or
+    ``led_s`` without one); None without an off edge."""
+    if off_video_s is None:
+        return None
+    spacing_video = off_video_s - on_video_s
+    expected = spacing_mcu if spacing_mcu is not None else led_s
+    if abs(spacing_video - expected) > tol * expected + slack_s:
+        raise _spacing_mismatch(
+            f"the video's LED was on for {spacing_video:.3f} s, the recording's for "
+            f"{expected:.3f} s (tolerance {tolerance_ppm:g} ppm)", led_ms
+        )
+    return spacing_video
+
+
+def _offset_only_warning(spacing_mcu: float | None, spacing_video: float | None, *,
+                         on_video_s: float, on_mcu_us: int, video_end_s: float,
+                         mcu_end_us: int, led_ms: float, tol: float, slack_s: float,
+                         tolerance_ppm: float) -> str:
+    """With an off edge missing from one file or both: check that it really could not have
+    been seen (a :class:`SyncError` if that file runs long enough to show it) and say why the
+    fit is offset only."""
+    led_s = led_ms * 1e-3
+    if spacing_mcu is not None and spacing_video is None:
+        latest = on_video_s + spacing_mcu * (1 + tol) + slack_s
+        if video_end_s > latest:
+            raise _spacing_mismatch(
+                f"the recording's LED went off {spacing_mcu:.3f} s after it lit, but the video "
+                f"runs {video_end_s - on_video_s:.3f} s past the on edge without an off edge",
+                led_ms,
+            )
+        return ("the video ends before the LED went off: offset only, drift assumed 0 "
+                f"(error grows by up to {tolerance_ppm * 1e-3:g} ms per s after the on edge)")
+    rec_len = (mcu_end_us - on_mcu_us) * 1e-6
+    if spacing_video is not None and spacing_mcu is None:
+        if rec_len > spacing_video * (1 + tol) + slack_s:
+            raise _spacing_mismatch(
+                f"the video's LED went off {spacing_video:.3f} s after it lit, but the recording "
+                f"runs {rec_len:.3f} s past its on edge with the LED still on", led_ms
+            )
+        return "the recording ends before the LED went off: offset only, drift assumed 0"
+    if rec_len > led_s * (1 + tol) + slack_s and video_end_s - on_video_s > led_s * (
+        1 + tol
+    ) + slack_s:
+        raise _spacing_mismatch(
+            "neither file shows the LED going off although both run long enough", led_ms
+        )
+    return "no off edge in either file: offset only, drift assumed 0"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -370,80 +396,36 @@ def fit_coded(
     then by weighted least squares over the edges within :data:`OUTLIER_SIGMA` of the robust
     fit. Steps in the residuals (dropped or duplicated frames) are reported as warnings.
     """
-    from scipy.optimize import least_squares
-
     rec = np.asarray(rec_marks_mcu_us, dtype=np.int64).reshape(-1, 2)
     if match is None:
         match = match_marks(video_edges.marks_video_s, rec * 1e-6, tolerance_ppm=tolerance_ppm)
-    sid = "" if session_id is None else f" (session_id {session_id})"
     if not match.accepted():
+        sid = "" if session_id is None else f" (session_id {session_id})"
         raise SyncError(
             f"the LED code in {where} does not match the recording{sid}: at best "
             f"{match.score} of its {match.n_video} dark marks line up with the recording's "
             f"schedule (another alignment: {match.runner_up}); are the video and the recording "
             "from the same session?"
         )
-    edges = video_edges.edges
-    xs: list[float] = []  # MCU us
-    used: list = []  # the TimedEdge of each
-    for j, k in match.pairs:
-        e_off, e_on = video_edges.mark_edges[j]
-        for ei, t_mcu in ((e_off, rec[k, 0]), (e_on, rec[k, 1])):
-            xs.append(float(t_mcu))
-            used.append(edges[ei])
-    x = np.asarray(xs)
-    y = np.array([e.t_video_s for e in used])
-    s = np.array([e.sigma_s for e in used])
-    # first guess from the marks, then the window's start and end edges if they line up
+    x, y, s, used = _paired_edges(video_edges, rec, match)
     x_ref = float(np.mean(x))
     a0, b0 = _weighted_line((x - x_ref) * 1e-6, y, 1 / s**2)
-    for e in edges:
-        t_mcu = {"start": on_mcu_us, "end": off_mcu_us}.get(e.role)
-        if t_mcu is None:
-            continue
-        pred = a0 + b0 * (t_mcu - x_ref) * 1e-6
-        if abs(pred - e.t_video_s) < 0.5 * frame_period_s + 3 * e.sigma_s:
-            x = np.append(x, float(t_mcu))
-            y = np.append(y, e.t_video_s)
-            s = np.append(s, e.sigma_s)
-            used.append(e)
+    x, y, s, used = _add_window_edges(video_edges.edges, x, y, s, used, x_ref=x_ref, a0=a0,
+                                      b0=b0, on_mcu_us=on_mcu_us, off_mcu_us=off_mcu_us,
+                                      frame_period_s=frame_period_s)
     xr = (x - x_ref) * 1e-6
     gap = np.array([e.in_gap for e in used])
-    lo = np.array([e.lo_s for e in used])
-    hi = np.array([e.hi_s for e in used])
-    floor = float(np.min(s))
-
-    def fun(p: np.ndarray) -> np.ndarray:
-        return (p[0] + p[1] * xr - y) / s
-
-    robust = least_squares(fun, x0=[a0, b0], loss="soft_l1", f_scale=2.0,
-                           x_scale=[1e-3, 1e-6])
-    keep = np.abs(fun(robust.x)) <= OUTLIER_SIGMA
-    if keep.sum() < 2:
-        keep[:] = True
-    a, b = _weighted_line(xr[keep], y[keep], 1 / s[keep] ** 2)
-    if gap.any() and (~gap & keep).sum() >= 2:
-        # Refine: an edge in an exposure gap only says "somewhere in this gap": a residual
-        # of zero inside it, growing outside it; the other edges as before.
-        def fun2(p: np.ndarray) -> np.ndarray:
-            pred = p[0] + p[1] * xr
-            out = (pred - y) / s
-            outside = np.maximum(lo - pred, 0.0) + np.maximum(pred - hi, 0.0)
-            return np.where(gap, outside / floor, out)[keep]
-
-        ref = least_squares(fun2, x0=[a, b], loss="soft_l1", f_scale=2.0,
-                            x_scale=[1e-3, 1e-6])
-        a, b = float(ref.x[0]), float(ref.x[1])
+    a, b, keep = _robust_line(xr, y, s, gap, np.array([e.lo_s for e in used]),
+                              np.array([e.hi_s for e in used]), a0, b0)
     res = a + b * xr - y  # model minus measured (s)
     offset = a - b * x_ref * 1e-6
-    warnings: list[str] = []
     precise = s < 0.5 * frame_period_s / np.sqrt(3)  # not in an exposure gap
     steps = residual_steps(y[precise], res[precise], min_step_s=max(0.4 * frame_period_s, 1e-3))
-    for t_s, step in steps:
-        warnings.append(
-            f"the edge residuals step by {step * 1e3:+.1f} ms near {t_s:.2f} s of video: the "
-            "video dropped or duplicated frames there, labels on one side are off by that much"
-        )
+    warnings = [
+        f"the edge residuals step by {step * 1e3:+.1f} ms near {t_s:.2f} s of video: the "
+        "video dropped or duplicated frames there, labels on one side are off by that much"
+        for t_s, step in steps
+    ]
     fine = keep & ~gap  # the residual figures: edges timed inside an exposure
     n_rej = int((~keep).sum())
     if n_rej:
@@ -473,3 +455,75 @@ def fit_coded(
         residual_max_s=float(np.abs(res[fine]).max()) if fine.any() else None,
         residual_steps=tuple((float(t_s), float(st)) for t_s, st in steps),
     )
+
+
+def _paired_edges(video_edges, rec: np.ndarray, match: MarkMatch
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    """Both edges of every matched mark: (MCU times us, video times s, sigmas s, the
+    TimedEdge of each)."""
+    edges = video_edges.edges
+    xs: list[float] = []  # MCU us
+    used: list = []  # the TimedEdge of each
+    for j, k in match.pairs:
+        e_off, e_on = video_edges.mark_edges[j]
+        for ei, t_mcu in ((e_off, rec[k, 0]), (e_on, rec[k, 1])):
+            xs.append(float(t_mcu))
+            used.append(edges[ei])
+    x = np.asarray(xs)
+    y = np.array([e.t_video_s for e in used])
+    s = np.array([e.sigma_s for e in used])
+    return x, y, s, used
+
+
+def _add_window_edges(edges, x: np.ndarray, y: np.ndarray, s: np.ndarray, used: list, *,
+                      x_ref: float, a0: float, b0: float, on_mcu_us: int,
+                      off_mcu_us: int | None, frame_period_s: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    """The marks' edges plus the LED window's start and end edges that line up with the first
+    guess ``t_video = a0 + b0 * (t_mcu - x_ref)`` (within half a frame and 3 sigma)."""
+    used = list(used)
+    for e in edges:
+        t_mcu = {"start": on_mcu_us, "end": off_mcu_us}.get(e.role)
+        if t_mcu is None:
+            continue
+        pred = a0 + b0 * (t_mcu - x_ref) * 1e-6
+        if abs(pred - e.t_video_s) < 0.5 * frame_period_s + 3 * e.sigma_s:
+            x = np.append(x, float(t_mcu))
+            y = np.append(y, e.t_video_s)
+            s = np.append(s, e.sigma_s)
+            used.append(e)
+    return x, y, s, used
+
+
+def _robust_line(xr: np.ndarray, y: np.ndarray, s: np.ndarray, gap: np.ndarray,
+                 lo: np.ndarray, hi: np.ndarray, a0: float, b0: float
+                 ) -> tuple[float, float, np.ndarray]:
+    """``y = a + b xr`` by soft-L1 least squares from ``(a0, b0)``, then weighted least squares
+    over the edges within :data:`OUTLIER_SIGMA`; refined with the in-gap edges (``gap``) as
+    intervals ``[lo, hi]`` when two other edges or more are kept. Returns (a, b, kept)."""
+    from scipy.optimize import least_squares
+
+    floor = float(np.min(s))
+
+    def fun(p: np.ndarray) -> np.ndarray:
+        return (p[0] + p[1] * xr - y) / s
+
+    robust = least_squares(fun, x0=[a0, b0], loss="soft_l1", f_scale=2.0,
+                           x_scale=[1e-3, 1e-6])
+    keep = np.abs(fun(robust.x)) <= OUTLIER_SIGMA
+    if keep.sum() < 2:
+        keep[:] = True
+    a, b = _weighted_line(xr[keep], y[keep], 1 / s[keep] ** 2)
+    if gap.any() and (~gap & keep).sum() >= 2:
+        # Refine: an edge in an exposure gap only says "somewhere in this gap": a residual
+        # of zero inside it, growing outside it; the other edges as before.
+        def fun2(p: np.ndarray) -> np.ndarray:
+            pred = p[0] + p[1] * xr
+            out = (pred - y) / s
+            outside = np.maximum(lo - pred, 0.0) + np.maximum(pred - hi, 0.0)
+            return np.where(gap, outside / floor, out)[keep]
+
+        ref = least_squares(fun2, x0=[a, b], loss="soft_l1", f_scale=2.0,
+                            x_scale=[1e-3, 1e-6])
+        a, b = float(ref.x[0]), float(ref.x[1])
+    return a, b, keep
