@@ -385,34 +385,8 @@ def _write(out, scan, labels, sync, edges, rec, recording, video, exposure_s, pe
         "flags": labels.flags,
         "led_brightness": scan.brightness,
     }
-    led_info = {
-        "roi": list(scan.roi.as_tuple()),
-        "auto_roi": scan.auto_roi,
-        "found_at_frame": scan.found_at_frame,
-        "off_level": edges.off_level,
-        "on_level": edges.on_level,
-        "noise": edges.noise,
-        "exposure_s": exposure_s,
-        "blocks_used": scan.blocks_used,
-        "block_px": scan.block_px,
-    }
-    if isinstance(edges, LedEdges):
-        led_info["on"] = asdict(edges.on)
-        led_info["off"] = None if edges.off is None else asdict(edges.off)
-    else:
-        led_info["marks"] = int(edges.marks_video_s.shape[0])
-        led_info["edges"] = len(edges.edges)
-        led_info["edges_in_gap"] = int(sum(e.in_gap for e in edges.edges))
-    warnings = tuple(scan.warnings) + tuple(edges.warnings) + tuple(sync.warnings)
-    n_glitch = len(rec.events_of("led_glitch"))
-    if n_glitch:
-        warnings += (
-            f"{n_glitch} one-sample LED flip{'s' if n_glitch > 1 else ''} in the recording "
-            "(corrupted samples: the firmware never switches the LED for one sample) ignored "
-            "by the alignment",
-        )
-    if not rec.complete:
-        warnings += (f"recording was not closed cleanly: {rec.recovered_note}",)
+    led_info = _led_info(scan, edges, exposure_s)
+    warnings = _build_warnings(scan, edges, sync, rec)
     raw_arrays = {
         "seq": rec.seq,
         "t_mcu_us": rec.t_mcu_us,
@@ -472,3 +446,43 @@ def _write(out, scan, labels, sync, edges, rec, recording, video, exposure_s, pe
             "total": t_end - t0,
         },
     )
+
+
+def _led_info(scan, edges, exposure_s: float) -> dict:
+    """The episode's ``led`` attribute: where the LED was found, its levels and its edges (the
+    pulse's two edges, or the coded marks' counts)."""
+    led_info = {
+        "roi": list(scan.roi.as_tuple()),
+        "auto_roi": scan.auto_roi,
+        "found_at_frame": scan.found_at_frame,
+        "off_level": edges.off_level,
+        "on_level": edges.on_level,
+        "noise": edges.noise,
+        "exposure_s": exposure_s,
+        "blocks_used": scan.blocks_used,
+        "block_px": scan.block_px,
+    }
+    if isinstance(edges, LedEdges):
+        led_info["on"] = asdict(edges.on)
+        led_info["off"] = None if edges.off is None else asdict(edges.off)
+    else:
+        led_info["marks"] = int(edges.marks_video_s.shape[0])
+        led_info["edges"] = len(edges.edges)
+        led_info["edges_in_gap"] = int(sum(e.in_gap for e in edges.edges))
+    return led_info
+
+
+def _build_warnings(scan, edges, sync, rec) -> tuple[str, ...]:
+    """The video scan's, the LED edges' and the sync's warnings, then the recording's LED
+    glitches and an unclean end."""
+    warnings = tuple(scan.warnings) + tuple(edges.warnings) + tuple(sync.warnings)
+    n_glitch = len(rec.events_of("led_glitch"))
+    if n_glitch:
+        warnings += (
+            f"{n_glitch} one-sample LED flip{'s' if n_glitch > 1 else ''} in the recording "
+            "(corrupted samples: the firmware never switches the LED for one sample) ignored "
+            "by the alignment",
+        )
+    if not rec.complete:
+        warnings += (f"recording was not closed cleanly: {rec.recovered_note}",)
+    return warnings

@@ -146,73 +146,13 @@ class Recording:
     @classmethod
     def _from_file(cls, path: Path, f: h5py.File) -> Recording:
         problems: list[str] = []
-        schema = to_str(f.attrs.get("schema", ""))
-        if schema != SCHEMA:
-            got = f"schema {schema!r}" if schema else "no 'schema' attribute"
-            raise FormatError(f"{path} is not a gripforce recording ({got}, expected {SCHEMA!r})")
-        version = f.attrs.get("schema_version")
-        try:
-            version = int(version)
-        except (TypeError, ValueError):
-            problems.append(f"schema_version {version!r} is not an integer")
-            version = -1
-        if version not in READABLE_VERSIONS and version != -1:
-            problems.append(
-                f"schema_version {version} is not supported (this reader knows "
-                f"{', '.join(map(str, READABLE_VERSIONS))}); update gripforce"
-            )
         rec = cls()
         rec.path = path
-        rec.schema_version = version
+        rec.schema_version = _schema_version(path, f, problems)
         rec.attrs = {k: _attr_py(v) for k, v in f.attrs.items()}
         rec.complete = bool(rec.attrs.get("complete", False))
-        arrays: dict[str, np.ndarray] = {}
-        for name, (dtype, tail) in FSR_FIELDS.items():
-            key = f"fsr/{name}"
-            if key not in f:
-                problems.append(f"missing dataset {key}")
-                continue
-            ds = f[key]
-            if not isinstance(ds, h5py.Dataset):
-                problems.append(f"{key} is not a dataset")
-                continue
-            if ds.dtype != dtype:
-                problems.append(f"{key} has dtype {ds.dtype}, expected {dtype}")
-            if ds.ndim != 1 + len(tail) or tuple(ds.shape[1:]) != tail:
-                want = "(N, " + ", ".join(map(str, tail)) + ")" if tail else "(N,)"
-                problems.append(f"{key} has shape {ds.shape}, expected {want}")
-                continue
-            try:
-                arrays[name] = ds[()]
-            except OSError as exc:
-                problems.append(f"{key} cannot be read ({exc})")
-        events: list[Event] = []
-        if "events" not in f:
-            problems.append("missing dataset events")
-        else:
-            ev = f["events"]
-            names = set(ev.dtype.names or ())
-            need = set(EVENT_DTYPE.names or ())
-            if not need <= names:
-                problems.append(f"events lacks fields {sorted(need - names)}")
-            else:
-                try:
-                    for row in ev[()]:
-                        try:
-                            detail = json.loads(to_str(row["detail"]) or "{}")
-                        except json.JSONDecodeError:
-                            detail = {"raw": to_str(row["detail"])}
-                            problems.append(f"events: detail is not JSON: {detail['raw']!r}")
-                        events.append(
-                            Event(
-                                kind=to_str(row["kind"]),
-                                t_host_ns=int(row["t_host_ns"]),
-                                t_mcu_us=int(row["t_mcu_us"]),
-                                detail=detail,
-                            )
-                        )
-                except OSError as exc:
-                    problems.append(f"events cannot be read ({exc})")
+        arrays = _read_fsr(f, problems)
+        events = _read_events(f, problems)
         if "sync/mark_ticks" in f:
             mt = f["sync/mark_ticks"]
             if not isinstance(mt, h5py.Dataset) or mt.ndim != 2 or mt.shape[1] != 2:
@@ -224,23 +164,7 @@ class Recording:
                 problems.append("camera group without camera/t_host_ns")
             else:
                 rec.camera_t_host_ns = f["camera/t_host_ns"][()].astype(np.int64)
-        lengths = {name: a.shape[0] for name, a in arrays.items()}
-        if lengths and len(set(lengths.values())) > 1:
-            if rec.complete:
-                problems.append(f"fsr datasets differ in length: {lengths}")
-            else:
-                n = min(lengths.values())
-                rec.recovered_note = f"datasets trimmed to {n} rows after an unclean end: {lengths}"
-                arrays = {k: v[:n] for k, v in arrays.items()}
-        if not rec.complete and "t_host_ns" in arrays and not problems:
-            # rows allocated by a write that never reached the disk hold the fill value 0
-            host = arrays["t_host_ns"]
-            written = np.flatnonzero(host != 0)
-            n = int(written[-1]) + 1 if written.size else 0
-            if n < host.shape[0]:
-                note = f"{host.shape[0] - n} unwritten rows at the end dropped"
-                rec.recovered_note = f"{rec.recovered_note}; {note}" if rec.recovered_note else note
-                arrays = {k: v[:n] for k, v in arrays.items()}
+        arrays, rec.recovered_note = _trim_unclean(arrays, rec.complete, problems)
         if problems:
             raise FormatError(f"{path}: invalid gripforce recording: " + "; ".join(problems))
         rec.seq = arrays["seq"]
@@ -497,3 +421,109 @@ def _attr_py(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return v.tolist()
     return v
+
+
+def _schema_version(path: Path, f: h5py.File, problems: list[str]) -> int:
+    """The file's schema version; refuses another schema at once, and adds an unreadable
+    version to ``problems`` (reported with the file's other problems)."""
+    schema = to_str(f.attrs.get("schema", ""))
+    if schema != SCHEMA:
+        got = f"schema {schema!r}" if schema else "no 'schema' attribute"
+        raise FormatError(f"{path} is not a gripforce recording ({got}, expected {SCHEMA!r})")
+    version = f.attrs.get("schema_version")
+    try:
+        version = int(version)
+    except (TypeError, ValueError):
+        problems.append(f"schema_version {version!r} is not an integer")
+        version = -1
+    if version not in READABLE_VERSIONS and version != -1:
+        problems.append(
+            f"schema_version {version} is not supported (this reader knows "
+            f"{', '.join(map(str, READABLE_VERSIONS))}); update gripforce"
+        )
+    return version
+
+
+def _read_fsr(f: h5py.File, problems: list[str]) -> dict[str, np.ndarray]:
+    """The ``fsr`` datasets that have the layout of :data:`FSR_FIELDS`, by name; what is
+    missing or wrong is added to ``problems``."""
+    arrays: dict[str, np.ndarray] = {}
+    for name, (dtype, tail) in FSR_FIELDS.items():
+        key = f"fsr/{name}"
+        if key not in f:
+            problems.append(f"missing dataset {key}")
+            continue
+        ds = f[key]
+        if not isinstance(ds, h5py.Dataset):
+            problems.append(f"{key} is not a dataset")
+            continue
+        if ds.dtype != dtype:
+            problems.append(f"{key} has dtype {ds.dtype}, expected {dtype}")
+        if ds.ndim != 1 + len(tail) or tuple(ds.shape[1:]) != tail:
+            want = "(N, " + ", ".join(map(str, tail)) + ")" if tail else "(N,)"
+            problems.append(f"{key} has shape {ds.shape}, expected {want}")
+            continue
+        try:
+            arrays[name] = ds[()]
+        except OSError as exc:
+            problems.append(f"{key} cannot be read ({exc})")
+    return arrays
+
+
+def _read_events(f: h5py.File, problems: list[str]) -> list[Event]:
+    """The events table as :class:`Event` rows; what is missing or unreadable is added to
+    ``problems`` (a detail that is not JSON is kept as ``{"raw": text}``)."""
+    events: list[Event] = []
+    if "events" not in f:
+        problems.append("missing dataset events")
+        return events
+    ev = f["events"]
+    names = set(ev.dtype.names or ())
+    need = set(EVENT_DTYPE.names or ())
+    if not need <= names:
+        problems.append(f"events lacks fields {sorted(need - names)}")
+        return events
+    try:
+        for row in ev[()]:
+            try:
+                detail = json.loads(to_str(row["detail"]) or "{}")
+            except json.JSONDecodeError:
+                detail = {"raw": to_str(row["detail"])}
+                problems.append(f"events: detail is not JSON: {detail['raw']!r}")
+            events.append(
+                Event(
+                    kind=to_str(row["kind"]),
+                    t_host_ns=int(row["t_host_ns"]),
+                    t_mcu_us=int(row["t_mcu_us"]),
+                    detail=detail,
+                )
+            )
+    except OSError as exc:
+        problems.append(f"events cannot be read ({exc})")
+    return events
+
+
+def _trim_unclean(arrays: dict[str, np.ndarray], complete: bool, problems: list[str]
+                  ) -> tuple[dict[str, np.ndarray], str]:
+    """(arrays, recovered note). Datasets of different lengths are a problem in a complete
+    file; in one the recorder did not close they are trimmed to the shortest, and (when
+    nothing else is wrong) rows at the end that were never written (host time 0) dropped."""
+    note = ""
+    lengths = {name: a.shape[0] for name, a in arrays.items()}
+    if lengths and len(set(lengths.values())) > 1:
+        if complete:
+            problems.append(f"fsr datasets differ in length: {lengths}")
+        else:
+            n = min(lengths.values())
+            note = f"datasets trimmed to {n} rows after an unclean end: {lengths}"
+            arrays = {k: v[:n] for k, v in arrays.items()}
+    if not complete and "t_host_ns" in arrays and not problems:
+        # rows allocated by a write that never reached the disk hold the fill value 0
+        host = arrays["t_host_ns"]
+        written = np.flatnonzero(host != 0)
+        n = int(written[-1]) + 1 if written.size else 0
+        if n < host.shape[0]:
+            dropped = f"{host.shape[0] - n} unwritten rows at the end dropped"
+            note = f"{note}; {dropped}" if note else dropped
+            arrays = {k: v[:n] for k, v in arrays.items()}
+    return arrays, note
