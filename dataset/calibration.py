@@ -77,6 +77,7 @@ from dataset.calibration_curves import (
 from dataset.calibration_fit import fit_sensor, utc_now
 from dataset.errors import CalibrationError, FormatError, UsageError
 from dataset.jsonutil import read_json_file, write_new_text
+from dataset.schema import check_schema
 
 __all__ = [
     "FLAG_BELOW_BREAK",
@@ -183,16 +184,8 @@ class Calibration:
     def from_dict(cls, d: Any, *, where: str = "calibration") -> Calibration:
         if not isinstance(d, dict):
             raise FormatError(f"{where}: not a JSON object")
-        if d.get("schema") != SCHEMA:
-            raise FormatError(
-                f"{where}: schema is {d.get('schema')!r}, expected {SCHEMA!r} (not a gripforce "
-                "calibration file)"
-            )
-        if d.get("schema_version") != SCHEMA_VERSION:
-            raise FormatError(
-                f"{where}: schema_version {d.get('schema_version')!r} is not supported "
-                f"(this gripforce reads version {SCHEMA_VERSION})"
-            )
+        check_schema(where, d.get("schema"), d.get("schema_version"), expected_name=SCHEMA,
+                     supported_versions=(SCHEMA_VERSION,), what="calibration", key="key")
         sensors = d.get("sensors")
         if not isinstance(sensors, dict) or not sensors:
             raise FormatError(f"{where}: 'sensors' must be a non-empty object")

@@ -24,6 +24,7 @@ import numpy as np
 
 from dataset.errors import FormatError, UsageError
 from dataset.jsonutil import json_default
+from dataset.schema import check_schema
 
 SCHEMA = "gripforce.episode"
 SCHEMA_VERSION = 1
@@ -206,17 +207,9 @@ class Episode:
         try:
             with fh:
                 attrs = {k: _attr(v) for k, v in fh.attrs.items()}
-                if attrs.get("schema") != SCHEMA:
-                    raise FormatError(
-                        f"{p}: schema is {attrs.get('schema')!r}, expected {SCHEMA!r} "
-                        "(not a gripforce episode; build one with rig dataset build)"
-                    )
-                ver = attrs.get("schema_version")
-                if not isinstance(ver, int) or ver > SCHEMA_VERSION:
-                    raise FormatError(
-                        f"{p}: episode schema_version {ver!r} is newer than this gripforce "
-                        f"reads ({SCHEMA_VERSION}); update gripforce"
-                    )
+                check_schema(p, attrs.get("schema"), attrs.get("schema_version"),
+                             expected_name=SCHEMA, supported_versions=(SCHEMA_VERSION,),
+                             what="episode", hint="build one with rig dataset build")
                 problems = [f"missing frames/{k}" for k in HASHED_FRAME_FIELDS
                             if f"frames/{k}" not in fh]
                 problems += [f"missing attribute {k}" for k in

@@ -56,6 +56,7 @@ from dataset.recording_format import (
     unwrap_t_mcu_us,
 )
 from dataset.recording_writer import DiskSpaceError, RecordingWriteError, RecordingWriter
+from dataset.schema import check_schema
 
 __all__ = [
     "CHUNK_ROWS",
@@ -148,7 +149,7 @@ class Recording:
         problems: list[str] = []
         rec = cls()
         rec.path = path
-        rec.schema_version = _schema_version(path, f, problems)
+        rec.schema_version = _schema_version(path, f)
         rec.attrs = {k: _attr_py(v) for k, v in f.attrs.items()}
         rec.complete = bool(rec.attrs.get("complete", False))
         arrays = _read_fsr(f, problems)
@@ -423,25 +424,11 @@ def _attr_py(v: Any) -> Any:
     return v
 
 
-def _schema_version(path: Path, f: h5py.File, problems: list[str]) -> int:
-    """The file's schema version; refuses another schema at once, and adds an unreadable
-    version to ``problems`` (reported with the file's other problems)."""
-    schema = to_str(f.attrs.get("schema", ""))
-    if schema != SCHEMA:
-        got = f"schema {schema!r}" if schema else "no 'schema' attribute"
-        raise FormatError(f"{path} is not a gripforce recording ({got}, expected {SCHEMA!r})")
-    version = f.attrs.get("schema_version")
-    try:
-        version = int(version)
-    except (TypeError, ValueError):
-        problems.append(f"schema_version {version!r} is not an integer")
-        version = -1
-    if version not in READABLE_VERSIONS and version != -1:
-        problems.append(
-            f"schema_version {version} is not supported (this reader knows "
-            f"{', '.join(map(str, READABLE_VERSIONS))}); update gripforce"
-        )
-    return version
+def _schema_version(path: Path, f: h5py.File) -> int:
+    """The file's schema version, after :func:`dataset.schema.check_schema`."""
+    return check_schema(path, f.attrs.get("schema"), f.attrs.get("schema_version"),
+                        expected_name=SCHEMA, supported_versions=READABLE_VERSIONS,
+                        what="recording")
 
 
 def _read_fsr(f: h5py.File, problems: list[str]) -> dict[str, np.ndarray]:

@@ -39,6 +39,7 @@ import numpy as np
 
 from dataset.errors import FormatError, UsageError
 from dataset.jsonutil import read_json_file, write_new_text
+from dataset.schema import check_schema
 
 SCHEMA = "gripforce.split"
 SCHEMA_VERSION = 2
@@ -150,14 +151,10 @@ class Split:
         p = Path(path)
         hint = "give the split JSON made by rig dataset split"
         d = read_json_file(p, "split", hint)
-        if not isinstance(d, dict) or d.get("schema") != SCHEMA:
-            raise FormatError(f"{p}: not a gripforce split (schema {d.get('schema')!r}); {hint}"
-                              if isinstance(d, dict) else f"{p}: not a gripforce split; {hint}")
-        if d.get("schema_version") not in READ_VERSIONS:
-            raise FormatError(f"{p}: split schema_version {d.get('schema_version')!r} is not "
-                              f"supported (this gripforce reads versions "
-                              f"{', '.join(map(str, READ_VERSIONS))}); make a new split with "
-                              "rig dataset split or update gripforce")
+        if not isinstance(d, dict):
+            raise FormatError(f"{p}: not a gripforce split; {hint}")
+        check_schema(p, d.get("schema"), d.get("schema_version"), expected_name=SCHEMA,
+                     supported_versions=READ_VERSIONS, what="split", key="key", hint=hint)
         base = p.resolve().parent
         eps = []
         try:

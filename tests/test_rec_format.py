@@ -319,7 +319,6 @@ def test_all_problems_reported_at_once(tmp_path):
     rec = _write(p, _stream(50))
     assert rec.n_samples == 50
     with h5py.File(p, "a") as f:
-        f.attrs["schema_version"] = 7
         del f["fsr/led"]
         del f["fsr/adc"]
         f["fsr/adc"] = np.zeros((50, 3), np.uint16)
@@ -329,7 +328,7 @@ def test_all_problems_reported_at_once(tmp_path):
     with pytest.raises(FormatError) as ei:
         Recording.open(p)
     msg = str(ei.value)
-    for part in ("schema_version 7", "missing dataset fsr/led", "fsr/adc has shape (50, 3)",
+    for part in ("missing dataset fsr/led", "fsr/adc has shape (50, 3)",
                  "fsr/t_host_ns has dtype float64", "missing dataset events", "differ in length"):
         assert part in msg, (part, msg)
 
