@@ -96,6 +96,21 @@ class _Box:
 SATURATION_LEVEL = 245.0
 
 
+#: What :func:`select_blocks` warns when every block of the LED's region saturates.
+SATURATED_WARNING = ("the LED saturates the camera in every block of its region: sub-frame "
+                     "timing may be biased (lower the LED brightness or the exposure)")
+
+
+def _linear_blocks(step: np.ndarray, lit_max: np.ndarray) -> np.ndarray | None:
+    """The blocks that step by 8 levels or more, stay below :data:`SATURATION_LEVEL` when lit
+    (``lit_max``: their brightest channel) and step by at least a fifth of the strongest such
+    block; None when no block qualifies."""
+    good = (lit_max < SATURATION_LEVEL) & (step >= 8.0)
+    if not good.any():
+        return None
+    return good & (step >= 0.2 * step[good].max())
+
+
 def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, list[str]]:
     """Choose the LED blocks whose brightness is linear in the lit fraction.
 
@@ -131,11 +146,9 @@ def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, lis
     steps = np.stack([(lit - d) @ LUMA_BGR for d, lit in pairs])  # (edges, bh, bw)
     lit_max = np.stack([lit.max(axis=-1) for _, lit in pairs]).max(axis=0)
     step = steps.min(axis=0)
-    good = (lit_max < SATURATION_LEVEL) & (step >= 8.0)
-    if not good.any():
-        return mask0, ["the LED saturates the camera in every block of its region: sub-frame "
-                       "timing may be biased (lower the LED brightness or the exposure)"]
-    mask = good & (step >= 0.2 * step[good].max())
+    mask = _linear_blocks(step, lit_max)
+    if mask is None:
+        return mask0, [SATURATED_WARNING]
     # The chosen blocks must show the same single on (and off) edge as the provisional trace.
     tr = y[:, mask].mean(axis=1)
     lo2, hi2 = two_levels(tr)
@@ -165,11 +178,9 @@ def _select_blocks_coded(grids: np.ndarray, y: np.ndarray, mask0: np.ndarray, pr
     lit = np.median(grids[lit_f], axis=0)  # (bh, bw, 3)
     dark = np.median(grids[dark_f], axis=0)
     step = (lit - dark) @ LUMA_BGR
-    good = (lit.max(axis=-1) < SATURATION_LEVEL) & (step >= 8.0)
-    if not good.any():
-        return mask0, ["the LED saturates the camera in every block of its region: sub-frame "
-                       "timing may be biased (lower the LED brightness or the exposure)"]
-    mask = good & (step >= 0.2 * step[good].max())
+    mask = _linear_blocks(step, lit.max(axis=-1))
+    if mask is None:
+        return mask0, [SATURATED_WARNING]
     # the chosen blocks must switch with the provisional trace
     tr = y[:, mask].mean(axis=1)
     lo2, hi2 = two_levels(tr)
