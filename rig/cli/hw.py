@@ -158,17 +158,52 @@ def simulate(
     if board not in ("virtual", "uno-bootloader"):
         raise UsageError(f"unknown --board {board!r}: use virtual or uno-bootloader")
     if board == "uno-bootloader":
-        given = [name for name, value, default in (
-            ("--profile", profile, None), ("--seed", seed, 0), ("--ppm", ppm, 250.0),
-            ("--corrupt-rate", corrupt_rate, 0.0), ("--rate", rate_hz, 100)) if value != default]
-        if given:
-            raise UsageError(f"{', '.join(given)} apply to the virtual rig, not to --board "
-                             "uno-bootloader (its firmware is whatever you flash)")
+        _check_uno_options(profile, seed, ppm, corrupt_rate, rate_hz)
         _serve_uno(speed, duration_s)
         return
-    from rig.sim.firmware import FaultConfig, VirtualFirmware
-    from rig.sim.profiles import CsvProfile, builtin_profile
+    problems = _virtual_option_problems(
+        profile=profile, ppm=ppm, speed=speed, corrupt_rate=corrupt_rate, drop_rate=drop_rate,
+        stall_at=stall_at, stall_s=stall_s, disconnect_at=disconnect_at, rate_hz=rate_hz,
+        duration_s=duration_s, protocol=protocol, protocol_seconds=protocol_seconds,
+    )
+    if problems:
+        raise UsageError("; ".join(problems))
+    prof = _virtual_profile(profile, seed, protocol, protocol_seconds)
+    _serve_virtual(
+        prof, seed=seed, ppm=ppm, speed=speed, corrupt_rate=corrupt_rate, drop_rate=drop_rate,
+        stall_at=stall_at, stall_s=stall_s, disconnect_at=disconnect_at, rate_hz=rate_hz,
+        duration_s=duration_s,
+    )
 
+
+def _check_uno_options(
+    profile: Path | None, seed: int, ppm: float, corrupt_rate: float, rate_hz: int
+) -> None:
+    """Refuse the virtual rig's options on ``--board uno-bootloader``."""
+    given = [name for name, value, default in (
+        ("--profile", profile, None), ("--seed", seed, 0), ("--ppm", ppm, 250.0),
+        ("--corrupt-rate", corrupt_rate, 0.0), ("--rate", rate_hz, 100)) if value != default]
+    if given:
+        raise UsageError(f"{', '.join(given)} apply to the virtual rig, not to --board "
+                         "uno-bootloader (its firmware is whatever you flash)")
+
+
+def _virtual_option_problems(
+    *,
+    profile: Path | None,
+    ppm: float,
+    speed: float,
+    corrupt_rate: float,
+    drop_rate: float,
+    stall_at: float | None,
+    stall_s: float,
+    disconnect_at: float | None,
+    rate_hz: int,
+    duration_s: float | None,
+    protocol: str | None,
+    protocol_seconds: float,
+) -> list[str]:
+    """Every bad value among the virtual rig's options, one message each."""
     problems = []
     if not (speed >= 0 and math.isfinite(speed)):
         problems.append(f"--speed must be >= 0, got {speed}")
@@ -190,18 +225,44 @@ def simulate(
         problems.append("give --profile or --protocol, not both")
     if not protocol_seconds > 0:
         problems.append(f"--protocol-seconds must be > 0, got {protocol_seconds}")
-    if problems:
-        raise UsageError("; ".join(problems))
+    return problems
+
+
+def _virtual_profile(
+    profile: Path | None, seed: int, protocol: str | None, protocol_seconds: float
+) -> Any:
+    """The force profile the virtual rig plays: a protocol follower, a CSV or the built-in."""
+    from rig.sim.profiles import CsvProfile, builtin_profile
+
     if protocol is not None:
         from rig.grip_protocol import load_protocol
         from rig.sim.profiles import FollowerProfile
         from rig.sim.session import stream_aligned
 
         proto = load_protocol(protocol, seed=seed, duration_s=protocol_seconds)
-        prof = stream_aligned(FollowerProfile(proto, seed, wobble=0.03))
-    else:
-        prof = (CsvProfile(profile, periodic=True) if profile is not None
-                else builtin_profile(seed))
+        return stream_aligned(FollowerProfile(proto, seed, wobble=0.03))
+    return (CsvProfile(profile, periodic=True) if profile is not None
+            else builtin_profile(seed))
+
+
+def _serve_virtual(
+    prof: Any,
+    *,
+    seed: int,
+    ppm: float,
+    speed: float,
+    corrupt_rate: float,
+    drop_rate: float,
+    stall_at: float | None,
+    stall_s: float,
+    disconnect_at: float | None,
+    rate_hz: int,
+    duration_s: float | None,
+) -> None:
+    """Serve the virtual firmware on a pseudo-terminal until Ctrl-C, the duration or a
+    disconnect, then print what it served and injected."""
+    from rig.sim.firmware import FaultConfig, VirtualFirmware
+
     faults = FaultConfig(corrupt_rate=corrupt_rate, drop_rate=drop_rate, stall_at_s=stall_at,
                          stall_s=stall_s if stall_at is not None else 0.0,
                          disconnect_at_s=disconnect_at)
@@ -219,14 +280,7 @@ def simulate(
             say(f"virtual rig on [bold]{port}[/] (speed {speed:g}, clock {ppm:+g} ppm, seed "
                 f"{seed}{''.join(', ' + x for x in injecting)}); "
                 + ("Ctrl-C to stop" if duration_s is None else f"for {duration_s:g} s"))
-            end = None if duration_s is None else time.monotonic() + duration_s
-            while end is None or time.monotonic() < end:
-                time.sleep(0.05 if end is None else min(0.05, max(end - time.monotonic(), 0)))
-                if fw.error is not None:
-                    raise fw.error
-                if fw.disconnected:
-                    say("the virtual rig disconnected (--disconnect-at)")
-                    break
+            _wait_served(fw, duration_s)
         except KeyboardInterrupt:
             pass
     finally:
@@ -235,6 +289,18 @@ def simulate(
     err(f"served {st.commands} commands, {st.samples_sent} samples"
         + (f", {st.samples_dropped} dropped (host too slow)" if st.samples_dropped else ""))
     err(injected_summary(st))
+
+
+def _wait_served(fw: Any, duration_s: float | None) -> None:
+    """Wait for the duration (None: forever), a disconnect or the firmware's error (raised)."""
+    end = None if duration_s is None else time.monotonic() + duration_s
+    while end is None or time.monotonic() < end:
+        time.sleep(0.05 if end is None else min(0.05, max(end - time.monotonic(), 0)))
+        if fw.error is not None:
+            raise fw.error
+        if fw.disconnected:
+            say("the virtual rig disconnected (--disconnect-at)")
+            break
 
 
 def injected_summary(st: Any) -> str:

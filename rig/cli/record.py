@@ -204,17 +204,7 @@ def record_cmd(
     """
     from rig.recorder import RecordConfig
 
-    guide = None
-    if protocol is not None:
-        from rig.grip_protocol import load_protocol
-
-        guide = load_protocol(protocol, seed=protocol_seed,
-                              duration_s=duration if duration is not None else 100.0)
-        if duration is None:
-            duration = guide.duration_s
-        if led_ms < duration * 1000:
-            led_ms = int(round(duration * 1000))
-
+    guide, duration, led_ms = _load_guide(protocol, protocol_seed, duration, led_ms)
     config = RecordConfig(
         port=port,
         output=output,
@@ -236,6 +226,31 @@ def record_cmd(
         from rig.lsl import FsrOutlet, newtons_function
 
         outlet = FsrOutlet(name=lsl_name, to_newtons=newtons_function(calibration))
+    result = _record_until_signal(config, output.name, outlet)
+    _report_record(result, outlet, lsl_name)
+
+
+def _load_guide(
+    protocol: str | None, protocol_seed: int, duration: float | None, led_ms: int
+) -> tuple[Any, float | None, int]:
+    """The grip protocol of ``--protocol`` (None without it) and the duration and LED on-time
+    it implies: the protocol's length without --duration, the LED on for the whole of it."""
+    if protocol is None:
+        return None, duration, led_ms
+    from rig.grip_protocol import load_protocol
+
+    guide = load_protocol(protocol, seed=protocol_seed,
+                          duration_s=duration if duration is not None else 100.0)
+    if duration is None:
+        duration = guide.duration_s
+    if led_ms < duration * 1000:
+        led_ms = int(round(duration * 1000))
+    return guide, duration, led_ms
+
+
+def _record_until_signal(config: Any, name: str, outlet: Any | None) -> Any:
+    """Record with the live view; the first SIGINT/SIGTERM stops the recording cleanly, a
+    second one stops it harder. A broken HDF5 file exits at once (see :func:`_exit_now`)."""
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -249,7 +264,7 @@ def record_cmd(
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
     try:
-        result = _record_with_view(config, stop, output.name, outlet)
+        return _record_with_view(config, stop, name, outlet)
     except RecordingWriteError as exc:
         if exc.hdf5_broken:
             err(f"error: {exc}")
@@ -258,6 +273,10 @@ def record_cmd(
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
+
+
+def _report_record(result: Any, outlet: Any | None, lsl_name: str) -> None:
+    """The closing lines of `rig record` on stderr; exit 1 when the recording failed."""
     err(
         f"{result.n_samples} samples ({result.duration_s:.2f} s MCU time) written to "
         f"{result.path}: {result.gaps} gaps ({result.samples_missing} missing), "
