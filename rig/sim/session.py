@@ -241,21 +241,10 @@ def simulate_session(
     if not duration_s > 0:
         raise UsageError(f"--duration must be > 0 s, got {duration_s}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {k: out / n for k, n in (("video", "video.mov"), ("rec", "recording.h5"),
-                                     ("truth", "truth.h5"))}
-    existing = [str(p) for p in paths.values() if p.exists()]
-    if existing:
-        raise UsageError(f"{', '.join(existing)} exist already: use an empty output directory")
+    paths = _session_paths(out)
     scene_params = scene_params or SceneParams()
     camera_params = camera_params or CameraParams()
-    if sync not in ("coded", "pulse"):
-        raise UsageError(f"--sync must be 'coded' or 'pulse', got {sync!r}")
-    plan = plan_session(seed, duration_s, rate_hz, sync)
-    if camera_lead_s is not None:
-        if not camera_lead_s > 0:
-            raise UsageError(f"camera_lead_s must be > 0, got {camera_lead_s}")
-        plan = replace(plan, camera_lead_s=float(camera_lead_s))
+    plan = _checked_plan(seed, duration_s, rate_hz, sync, camera_lead_s)
     base = profile if profile is not None else builtin_profile(seed, duration_s)
     end_s = getattr(base, "duration_s", None)
     fw_profile = _StreamAligned(base, end_s)
@@ -264,8 +253,86 @@ def simulate_session(
 
     # 1) the recording (fast; the firmware's truth fixes the clocks)
     truth = _record(plan, fw_profile, paths["rec"], fsr_pair, progress, faults)
+    clock = _recorded_clock(plan, truth, paths["rec"])
+
+    # 2) the video
+    n_frames = n_frames_for(plan.video_duration_s)
+    t_v = frame_times_s(n_frames)
+
+    def force_of_video_time(tv: np.ndarray) -> np.ndarray:
+        return np.asarray(base(_clamp(np.asarray(tv) - plan.camera_lead_s, end_s)))
+
+    scene = Scene(scene_params, camera_params, seed=seed, size=resolution)
+    tl = build_timeline(scene_params, camera_params, seed=seed, t_video_s=t_v,
+                        force_of_video_time=force_of_video_time, led_on_s=clock.led_on_v,
+                        led_off_s=clock.led_off_v, led_dark_s=clock.dark_v)
+    render_fps = _render_video(scene, tl, paths["video"], progress)
+
+    # 3) the truth
+    _write_truth(paths["truth"], plan=plan, tl=tl, truth=truth, stream0=clock.stream0,
+                 scale=clock.scale, offset=clock.offset,
+                 led=(clock.led_on_v, clock.led_off_v, clock.led_on_mcu_us,
+                      clock.led_off_mcu_us),
+                 scene=scene, fsr_pair=fsr_pair, profile=base,
+                 dark=(clock.dark_mcu_us, clock.dark_v))
+    with h5py.File(paths["truth"], "a") as f:
+        f.attrs["rig_seed"] = rig_seed  # seed of the FSR parts (make_sensor_pair)
+    preview_path = None
+    if preview:
+        preview_path = write_contact_sheet(scene, tl, out / "contact-sheet.png",
+                                           t_lo=clock.led_on_v, t_hi=clock.led_off_v)
+    return SessionResult(
+        out_dir=out, video_path=paths["video"], recording_path=paths["rec"],
+        truth_path=paths["truth"], n_frames=n_frames, n_samples=int(clock.stream0.sum()),
+        video_from_mcu_offset_s=clock.offset, video_from_mcu_scale=clock.scale,
+        led_on_video_s=clock.led_on_v, led_off_video_s=clock.led_off_v,
+        render_fps=render_fps, preview_path=preview_path)
+
+
+def _session_paths(out: Path) -> dict[str, Path]:
+    """Create ``out``; the paths of its video, recording and truth, which must not exist."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {k: out / n for k, n in (("video", "video.mov"), ("rec", "recording.h5"),
+                                     ("truth", "truth.h5"))}
+    existing = [str(p) for p in paths.values() if p.exists()]
+    if existing:
+        raise UsageError(f"{', '.join(existing)} exist already: use an empty output directory")
+    return paths
+
+
+def _checked_plan(seed: int, duration_s: float, rate_hz: int, sync: str,
+                  camera_lead_s: float | None) -> SessionPlan:
+    """The seed's :class:`SessionPlan`, with ``camera_lead_s`` when given (checked)."""
+    if sync not in ("coded", "pulse"):
+        raise UsageError(f"--sync must be 'coded' or 'pulse', got {sync!r}")
+    plan = plan_session(seed, duration_s, rate_hz, sync)
+    if camera_lead_s is not None:
+        if not camera_lead_s > 0:
+            raise UsageError(f"camera_lead_s must be > 0, got {camera_lead_s}")
+        plan = replace(plan, camera_lead_s=float(camera_lead_s))
+    return plan
+
+
+@dataclass(frozen=True)
+class _RecordedClock:
+    """How the recorded samples sit on the video's clock (see :func:`_recorded_clock`)."""
+
+    stream0: np.ndarray  # the truth log's samples that the recording kept (bool mask)
+    scale: float  # video seconds per MCU second
+    offset: float  # video time of MCU time 0, s
+    led_on_mcu_us: float
+    led_off_mcu_us: float
+    led_on_v: float  # the LED's on and off edges in video time, s
+    led_off_v: float
+    dark_mcu_us: np.ndarray  # (K, 2) the LED's dark marks, MCU us and video s
+    dark_v: np.ndarray
+
+
+def _recorded_clock(plan: SessionPlan, truth, rec_path: Path) -> _RecordedClock:
+    """Match the recording's samples to the firmware's truth log and place the LED window
+    and its dark marks on the video's clock."""
     # the samples the recorder kept (the firmware may have sent a few more before `stop`)
-    with h5py.File(paths["rec"], "r") as rf:
+    with h5py.File(rec_path, "r") as rf:
         rec_t_mcu = rf["fsr/t_mcu_us"][:]
     stream0 = (truth.stream == truth.stream[0]) & np.isin(truth.t_mcu_us, rec_t_mcu)
     if int(stream0.sum()) != rec_t_mcu.size:
@@ -279,39 +346,12 @@ def simulate_session(
     offset = plan.camera_lead_s - t_true_on - plan.t_mcu0_us * 1e-6 * scale
     led_on_mcu_us = float(t_mcu[0])
     led_off_mcu_us = led_on_mcu_us + plan.led_ms * 1000.0
-    led_on_v = offset + scale * led_on_mcu_us * 1e-6
-    led_off_v = offset + scale * led_off_mcu_us * 1e-6
     dark_mcu_us = _dark_intervals_mcu_us(t_mcu, truth.led[stream0], led_off_mcu_us)
-    dark_v = offset + scale * dark_mcu_us * 1e-6
-
-    # 2) the video
-    n_frames = n_frames_for(plan.video_duration_s)
-    t_v = frame_times_s(n_frames)
-
-    def force_of_video_time(tv: np.ndarray) -> np.ndarray:
-        return np.asarray(base(_clamp(np.asarray(tv) - plan.camera_lead_s, end_s)))
-
-    scene = Scene(scene_params, camera_params, seed=seed, size=resolution)
-    tl = build_timeline(scene_params, camera_params, seed=seed, t_video_s=t_v,
-                        force_of_video_time=force_of_video_time, led_on_s=led_on_v,
-                        led_off_s=led_off_v, led_dark_s=dark_v)
-    render_fps = _render_video(scene, tl, paths["video"], progress)
-
-    # 3) the truth
-    _write_truth(paths["truth"], plan=plan, tl=tl, truth=truth, stream0=stream0, scale=scale,
-                 offset=offset, led=(led_on_v, led_off_v, led_on_mcu_us, led_off_mcu_us),
-                 scene=scene, fsr_pair=fsr_pair, profile=base, dark=(dark_mcu_us, dark_v))
-    with h5py.File(paths["truth"], "a") as f:
-        f.attrs["rig_seed"] = rig_seed  # seed of the FSR parts (make_sensor_pair)
-    preview_path = None
-    if preview:
-        preview_path = write_contact_sheet(scene, tl, out / "contact-sheet.png",
-                                           t_lo=led_on_v, t_hi=led_off_v)
-    return SessionResult(
-        out_dir=out, video_path=paths["video"], recording_path=paths["rec"],
-        truth_path=paths["truth"], n_frames=n_frames, n_samples=int(stream0.sum()),
-        video_from_mcu_offset_s=offset, video_from_mcu_scale=scale, led_on_video_s=led_on_v,
-        led_off_video_s=led_off_v, render_fps=render_fps, preview_path=preview_path)
+    return _RecordedClock(
+        stream0=stream0, scale=scale, offset=offset, led_on_mcu_us=led_on_mcu_us,
+        led_off_mcu_us=led_off_mcu_us, led_on_v=offset + scale * led_on_mcu_us * 1e-6,
+        led_off_v=offset + scale * led_off_mcu_us * 1e-6, dark_mcu_us=dark_mcu_us,
+        dark_v=offset + scale * dark_mcu_us * 1e-6)
 
 
 def _dark_intervals_mcu_us(t_mcu_us: np.ndarray, led: np.ndarray,
