@@ -20,269 +20,53 @@ displacement strengths in :class:`SceneParams` are given in pixels *at 1080p* an
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.signal import lfilter
 
 from dataset.errors import UsageError
 from rig.sim import draw
-from rig.sim.camera import CameraParams, NoiseBank, exposure_overlap, flicker_gain
+from rig.sim.camera import CameraParams, NoiseBank
+from rig.sim.scene_background import SceneBackground
+from rig.sim.scene_timeline import (
+    FSR_MM,
+    HALF_GRIP_MM,
+    LED_R_MM,
+    LED_X_MM,
+    MARKER_1080,
+    MARKER_R_MM,
+    PX_PER_MM_1080,
+    TOOL_REAR_MM,
+    TOOL_TIP_MM,
+    SceneParams,
+    SceneTimeline,
+    blanch_response,
+    build_timeline,
+    compression_response_px,
+    first_order_lag,
+)
 
-#: Image scale at 1920x1080: pixels per millimetre at the tool's distance.
-PX_PER_MM_1080 = 7.0
-#: Marker centre in the 1080p frame (pixels); the tool lies along the horizontal through it.
-MARKER_1080 = (700.0, 560.0)
-#: Half the distance between the two sensor faces (grip_width / 2 in cad/tweezers.scad), mm.
-HALF_GRIP_MM = 10.0
-#: FSR thickness on each face, mm (datasheet 0.45 mm).
-FSR_MM = 0.45
-#: Tool geometry along x relative to the marker (pad_x = 55 of a 75 mm body), mm.
-TOOL_REAR_MM = -55.0
-TOOL_TIP_MM = 20.0
-LED_X_MM = 13.0  # led_x - pad_x
-MARKER_R_MM = 5.0
-LED_R_MM = 2.5
-
-
-@dataclass(frozen=True, kw_only=True)
-class SceneParams:
-    """Every difficulty setting of the synthetic scene, with its default.
-
-    These defaults are the measuring stick for the estimators: they aim at what a real session
-    looks like, not at what is easy. Strengths in px are pixels at 1920x1080 (scaled with the
-    resolution); 0 disables an effect. See docs/scene.md for what each one does.
-    """
-
-    # --- fingertip blanching (skin colour under pressure) ---
-    # Overall scale of the blanching colour change (1 = default strength, 0 = none).
-    blanch_strength: float = 1.0
-    # Relative saturation drop of the pressed skin at full blanching.
-    blanch_saturation_drop: float = 0.30
-    # Relative value (brightness) increase at full blanching.
-    blanch_value_gain: float = 0.07
-    # Hue shift of blanched skin towards yellow (degrees of hue) at full blanching.
-    blanch_hue_shift_deg: float = 3.0
-    # Force at which the core contact zone reaches 63 % of its blanching (1 - exp(-F/F0)), N.
-    blanch_core_force_N: float = 2.5
-    # Same for the wider halo around the contact (the blanched area grows with force), N.
-    blanch_halo_force_N: float = 8.0
-    # Time constant of the first-order lag between force and colour (perfusion), s.
-    blanch_tau_s: float = 0.30
-    # --- soft-tissue compression (fingertips move towards the middle line) ---
-    # Displacement of the fingertip's dorsal side towards the middle line at saturation, px.
-    compression_px: float = 4.0
-    # Force constant of the saturating compression d = d_max * (1 - exp(-F/F0)), N.
-    compression_force_N: float = 5.0
-    # Viscoelastic lag of the tissue, s.
-    compression_tau_s: float = 0.04
-    # Fraction of the fingertip displacement followed by the middle phalanx (PIP..DIP);
-    # the proximal phalanx fades to 0 at the knuckle.
-    segment_follow: float = 0.6
-    # --- motion that carries no force ---
-    # RMS slow drift of the whole hand, px.
-    hand_drift_px: float = 5.0
-    # RMS slow rotation of the whole hand about the grip, degrees.
-    hand_rotation_deg: float = 1.5
-    # Upper frequency of the slow drift and rotation, Hz (components from 1/100 of it).
-    drift_max_hz: float = 0.3
-    # RMS physiological tremor of the hand (8-12 Hz band), px.
-    tremor_px: float = 0.35
-    # RMS camera-stand vibration of the whole image, px.
-    vibration_px: float = 0.2
-    # Centre frequency of the stand's vibration, Hz (aliased at 59.94 fps if above 30 Hz).
-    vibration_hz: float = 14.0
-    # --- lighting ---
-    # RMS slow drift of the overall light level (relative).
-    light_drift: float = 0.03
-    # RMS slow change of colour temperature (relative red/blue gain change).
-    color_temp_drift: float = 0.015
-    # Mains frequency of the room lights, Hz (50: Europe/Russia, where the paper was made).
-    mains_hz: float = 50.0
-    # Depth of the lights' flicker at twice the mains frequency (0 = DC lighting).
-    flicker_depth: float = 0.06
-    # --- variety per seed ---
-    # Vary skin tone, hand size and pose, desk, tool colour and light direction by seed.
-    vary_by_seed: bool = True
-    # Put an object whose hue is close to skin on the desk near the hand.
-    skin_like_object: bool = True
-
-    def __post_init__(self) -> None:
-        bad = [f.name for f in fields(self)
-               if not isinstance(getattr(self, f.name), bool)
-               and isinstance(getattr(self, f.name), int | float)
-               and not getattr(self, f.name) >= 0]
-        if bad:
-            raise UsageError(f"scene parameters must be >= 0: {', '.join(bad)}")
-        for name in ("blanch_core_force_N", "blanch_halo_force_N", "compression_force_N"):
-            if getattr(self, name) <= 0:
-                raise UsageError(f"{name} must be > 0 N, got {getattr(self, name)}")
-        if self.blanch_saturation_drop >= 1:
-            raise UsageError("blanch_saturation_drop must be < 1, got "
-                             f"{self.blanch_saturation_drop}")
-        if self.flicker_depth >= 1:
-            raise UsageError(f"flicker_depth must be < 1, got {self.flicker_depth}")
-
-    def to_json(self) -> str:
-        """The parameters as a JSON object (stored in truth.h5)."""
-        return json.dumps(asdict(self), sort_keys=True)
-
-    def with_overrides(self, items: list[str]) -> SceneParams:
-        """A copy with ``["name=value", ...]`` applied (the CLI's ``--scene``); UsageError
-        names an unknown setting or a bad value."""
-        known = {f.name: f for f in fields(self)}
-        changes: dict[str, object] = {}
-        for item in items:
-            name, sep, text = item.partition("=")
-            name = name.strip().replace("-", "_")
-            if not sep or name not in known:
-                raise UsageError(f"--scene wants NAME=VALUE with NAME one of "
-                                 f"{', '.join(sorted(known))}; got {item!r}")
-            cur = getattr(self, name)
-            try:
-                if isinstance(cur, bool):
-                    low = text.strip().lower()
-                    if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
-                        raise ValueError(text)
-                    changes[name] = low in ("true", "1", "yes", "on")
-                else:
-                    changes[name] = float(text)
-            except ValueError:
-                raise UsageError(f"--scene {name} needs a {type(cur).__name__}, got {text!r}"
-                                 ) from None
-        return replace(self, **changes)
-
-
-def blanch_response(force_N: np.ndarray, force0_N: float) -> np.ndarray:
-    """Static blanching response in [0, 1): ``1 - exp(-F / F0)`` (negative force -> 0)."""
-    return 1.0 - np.exp(-np.maximum(np.asarray(force_N, dtype=np.float64), 0.0) / force0_N)
-
-
-def compression_response_px(force_N: np.ndarray, params: SceneParams) -> np.ndarray:
-    """Static tissue compression (px at 1080p): ``d_max * (1 - exp(-F / F0))``."""
-    return params.compression_px * blanch_response(force_N, params.compression_force_N)
-
-
-def first_order_lag(x: np.ndarray, dt_s: float, tau_s: float) -> np.ndarray:
-    """First-order low-pass along axis 0 (exact discretisation), starting at steady state."""
-    x = np.asarray(x, dtype=np.float64)
-    if tau_s <= 0:
-        return x.copy()
-    a = 1.0 - math.exp(-dt_s / tau_s)
-    zi = (1.0 - a) * x[:1]
-    y, _ = lfilter([a], [1.0, -(1.0 - a)], x, axis=0, zi=zi)
-    return y
-
-
-# --------------------------------------------------------------------------------------------
-# per-frame state
-# --------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class SceneTimeline:
-    """Everything that changes from frame to frame, for all F frames (vectorised).
-
-    Arrays: ``t_video_s`` (F,) exposure starts; ``force_N`` (F,2) true force averaged over
-    each exposure; ``blanch`` (F,2,2) [finger (index, thumb), zone (core, halo)] in [0,1];
-    ``compression_px`` (F,2) per finger at 1080p; ``hand`` (F,3) = dx_px, dy_px, rot_deg;
-    ``camera`` (F,2) vibration dx, dy px; ``gain_bgr`` (F,3) light gains; ``led`` (F,) LED
-    brightness = fraction of the exposure with the LED on.
-    """
-
-    t_video_s: np.ndarray
-    force_N: np.ndarray
-    blanch: np.ndarray
-    compression_px: np.ndarray
-    hand: np.ndarray
-    camera: np.ndarray
-    gain_bgr: np.ndarray
-    led: np.ndarray
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.t_video_s.size)
-
-
-def _band_noise(rng: np.random.Generator, t_s: np.ndarray, rms: float, f_lo: float,
-                f_hi: float, n: int = 24, tilt: float = 1.0) -> np.ndarray:
-    """Smooth random signal: a sum of ``n`` sinusoids with log-uniform frequencies in
-    [f_lo, f_hi], amplitudes ~ f^-tilt, random phases; scaled to ``rms``. Shape of t_s."""
-    if rms == 0:
-        return np.zeros_like(t_s)
-    f = np.exp(rng.uniform(math.log(f_lo), math.log(f_hi), size=n))
-    ph = rng.uniform(0, 2 * math.pi, size=n)
-    amp = f ** (-tilt) * rng.uniform(0.5, 1.0, size=n)
-    amp *= rms * math.sqrt(2.0) / math.sqrt(np.sum(amp ** 2))
-    out = np.zeros_like(t_s, dtype=np.float64)
-    for fi, pi, ai in zip(f, ph, amp, strict=True):
-        out += ai * np.sin(2 * math.pi * fi * t_s + pi)
-    return out
-
-
-def build_timeline(params: SceneParams, camera: CameraParams, *, seed: int,
-                   t_video_s: np.ndarray, force_of_video_time, led_on_s: float | None,
-                   led_off_s: float | None, fine_dt_s: float = 1e-3,
-                   led_dark_s: np.ndarray | None = None) -> SceneTimeline:
-    """Per-frame scene state.
-
-    ``force_of_video_time(t)`` maps (N,) camera-clock times to (N,2) true force (left=index,
-    right=thumb). The LED is on in ``[led_on_s, led_off_s)`` on the camera clock (None: never
-    on / never off), except during the (K, 2) ``[start, end)`` intervals of ``led_dark_s``
-    (the coded sync's marks). Deterministic in ``seed``.
-    """
-    t = np.asarray(t_video_s, dtype=np.float64)
-    n = t.size
-    rng = np.random.default_rng([int(seed), 0x5CE7E])
-    exp_s = camera.exposure_s
-    # force averaged over each exposure window (8 sub-samples)
-    sub = (np.arange(8) + 0.5) / 8 * exp_s
-    tt = (t[:, None] + sub[None, :]).ravel()
-    f_exp = np.asarray(force_of_video_time(tt), dtype=np.float64).reshape(n, 8, 2).mean(axis=1)
-    # lagged responses on a fine grid, sampled at mid-exposure
-    t_end = (t[-1] if n else 0.0) + exp_s + fine_dt_s
-    tf = np.arange(0.0, t_end + fine_dt_s, fine_dt_s)
-    ff = np.asarray(force_of_video_time(tf), dtype=np.float64).reshape(-1, 2)
-    tmid = t + exp_s / 2
-    blanch = np.zeros((n, 2, 2))
-    s = params.blanch_strength
-    for z, f0 in enumerate((params.blanch_core_force_N, params.blanch_halo_force_N)):
-        b = first_order_lag(blanch_response(ff, f0), fine_dt_s, params.blanch_tau_s)
-        for k in range(2):
-            blanch[:, k, z] = s * np.interp(tmid, tf, b[:, k])
-    comp_f = first_order_lag(compression_response_px(ff, params), fine_dt_s,
-                             params.compression_tau_s)
-    comp = np.stack([np.interp(tmid, tf, comp_f[:, k]) for k in range(2)], axis=1)
-    # hand motion: slow drift + tremor (px at 1080p, degrees)
-    fmax = max(params.drift_max_hz, 1e-3)
-    hand = np.stack([
-        _band_noise(rng, t, params.hand_drift_px, fmax / 100, fmax)
-        + _band_noise(rng, t, params.tremor_px, 8.0, 12.0, tilt=0.0),
-        _band_noise(rng, t, params.hand_drift_px, fmax / 100, fmax)
-        + _band_noise(rng, t, params.tremor_px, 8.0, 12.0, tilt=0.0),
-        _band_noise(rng, t, params.hand_rotation_deg, fmax / 100, fmax)
-        + _band_noise(rng, t, params.tremor_px * 0.03, 8.0, 12.0, tilt=0.0),
-    ], axis=1)
-    vib_lo, vib_hi = params.vibration_hz * 0.8, params.vibration_hz * 1.25
-    cam = np.stack([_band_noise(rng, t, params.vibration_px, vib_lo, vib_hi, tilt=0.0),
-                    _band_noise(rng, t, params.vibration_px, vib_lo, vib_hi, tilt=0.0)], axis=1)
-    # lighting: slow level drift, colour temperature drift, mains flicker over the exposure
-    level = 1.0 + _band_noise(rng, t, params.light_drift, 0.003, 0.05)
-    ct = _band_noise(rng, t, params.color_temp_drift, 0.002, 0.03)
-    flick = flicker_gain(t, exp_s, params.mains_hz, params.flicker_depth,
-                         phase=float(rng.uniform(0, 2 * math.pi)))
-    g = level * flick
-    gain = np.stack([g * (1 - ct), g, g * (1 + ct)], axis=1)
-    led = np.zeros(n) if led_on_s is None else exposure_overlap(t, exp_s, led_on_s, led_off_s)
-    if led_on_s is not None and led_dark_s is not None:
-        for d0, d1 in np.asarray(led_dark_s, dtype=np.float64).reshape(-1, 2):
-            near = (t + exp_s > d0) & (t < d1)
-            led[near] -= exposure_overlap(t[near], exp_s, d0, d1)
-        led = np.clip(led, 0.0, 1.0)
-    return SceneTimeline(t_video_s=t, force_N=f_exp, blanch=blanch, compression_px=comp,
-                         hand=hand, camera=cam, gain_bgr=gain, led=led)
+__all__ = [
+    "FSR_MM",
+    "HALF_GRIP_MM",
+    "LED_R_MM",
+    "LED_X_MM",
+    "MARKER_1080",
+    "MARKER_R_MM",
+    "PX_PER_MM_1080",
+    "TOOL_REAR_MM",
+    "TOOL_TIP_MM",
+    "Scene",
+    "SceneBackground",
+    "SceneParams",
+    "SceneTimeline",
+    "blanch_response",
+    "build_timeline",
+    "compression_response_px",
+    "first_order_lag",
+]
 
 
 @dataclass
@@ -336,7 +120,7 @@ def _choose_look(seed: int, vary: bool) -> _Look:
 # the scene
 # --------------------------------------------------------------------------------------------
 
-class Scene:
+class Scene(SceneBackground):
     """Pre-rendered layers for one session and a fast per-frame renderer.
 
     ``Scene(params, camera, seed=..., size=(w, h))``; ``render(timeline, i)`` returns frame
@@ -392,289 +176,6 @@ class Scene:
         self._ramp = np.arange(256, dtype=np.float64)
         self._shift_bank = self._make_shift_bank()
 
-    def _desk(self, rng) -> np.ndarray:
-        w, h = self.size
-        kind = self.look.desk
-        s = self.s
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        if kind in ("oak", "walnut", "birch"):
-            c1, c2 = {"oak": ((0.42, 0.60, 0.76), (0.30, 0.46, 0.63)),
-                      "walnut": ((0.20, 0.28, 0.38), (0.12, 0.18, 0.26)),
-                      "birch": ((0.62, 0.76, 0.86), (0.50, 0.64, 0.76))}[kind]
-            warp = draw.fbm(rng, h, w, 260 * s, 3) * 40 * s
-            period = 26 * s * (1 + 0.3 * draw.noise(rng, h, w, 400 * s))
-            ang = rng.uniform(-0.15, 0.15)
-            v = (yy * math.cos(ang) - xx * math.sin(ang)) + warp
-            grain = 0.5 + 0.5 * np.sin(2 * math.pi * v / period)
-            grain = grain ** 1.6
-            streak = cv2.resize(rng.standard_normal((max(2, h // 2), max(2, w // 60)))
-                                .astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-            t = np.clip(0.65 * grain + 0.12 * streak + 0.1 * draw.fbm(rng, h, w, 80 * s), 0, 1)
-            img = np.dstack([c1[c] * (1 - t) + c2[c] * t for c in range(3)])
-        else:
-            base = {"grey": (0.47, 0.47, 0.45), "white": (0.80, 0.81, 0.79)}[kind]
-            t = 0.025 * draw.fbm(rng, h, w, 6 * s, 2) + 0.03 * draw.fbm(rng, h, w, 300 * s, 2)
-            img = np.dstack([np.full((h, w), base[c], np.float32) + t for c in range(3)])
-        # illumination: gradient from the light direction + vignette
-        ld = self.look.light_dir
-        cx, cy = (xx - w / 2) / w, (yy - h / 2) / w
-        illum = 1.0 - 0.35 * (cx * ld[0] + cy * ld[1]) - 0.45 * (cx ** 2 + cy ** 2)
-        img = img * illum[..., None] * self.look.light_bgr
-        return img.astype(np.float32)
-
-    def _shadow(self, img, mask_u8, offset_px, sigma, strength) -> None:
-        m = mask_u8.astype(np.float32) / 255.0
-        mat = np.float32([[1, 0, offset_px[0]], [0, 1, offset_px[1]]])
-        sh = cv2.warpAffine(m, mat, (m.shape[1], m.shape[0]))
-        sh = draw.blur(sh, sigma) * strength
-        img *= (1 - sh)[..., None]
-
-    def _shadow_offset(self, height_mm: float) -> tuple[float, float]:
-        ld = self.look.light_dir
-        k = height_mm * self.ppmm / max(ld[2], 0.3)
-        return (-ld[0] * k, -ld[1] * k)
-
-    def _paste(self, img, mask_u8, color_img, shadow_mm: float = 3.0, shadow_sigma_mm=2.0,
-               shadow_strength=0.45) -> None:
-        """Composite a coloured object with an AA mask onto img, with a soft cast shadow."""
-        if shadow_mm > 0:
-            self._shadow(img, mask_u8, self._shadow_offset(shadow_mm),
-                         shadow_sigma_mm * self.ppmm, shadow_strength)
-        a = (mask_u8.astype(np.float32) / 255.0)[..., None]
-        img *= 1 - a
-        img += color_img * a
-
-    def _shade_flat(self, mask_u8, color, bevel_mm=1.0, spec=0.15, tex=None):
-        """Colour image of a flat-topped object with bevelled edges (plastic/metal look)."""
-        h = draw.height_from_mask(mask_u8, bevel_mm * self.ppmm)
-        n = draw.normals(h)
-        lit = 0.55 + 0.5 * draw.lambert(n, self.look.light_dir)
-        sp = spec * draw.specular(n, self.look.light_dir, 20)
-        col = np.empty(mask_u8.shape + (3,), np.float32)
-        col[:] = color
-        if tex is not None:
-            col *= tex[..., None]
-        col = col * lit[..., None] * self.look.light_bgr + sp[..., None]
-        return col
-
-    def _clutter(self, img, rng) -> None:
-        """The props on the desk around the rig, each drawing from ``rng`` in turn."""
-        self._paper(img, rng)
-        if self.params.skin_like_object:
-            self._skin_like_object(img, rng)
-        self._arduino(img, rng)
-        self._wires(img, rng)
-        self._pen(img, rng)
-        self._mug(img, rng)
-
-    def _paper(self, img, rng) -> None:
-        """A sheet of paper with printed lines (lower left)."""
-        w, h = self.size
-        P = self.px
-        mm = self.ppmm
-        m = np.zeros((h, w), np.uint8)
-        cx, cy = P(-95 + rng.uniform(-8, 8), 48 + rng.uniform(-6, 6))
-        ang = math.radians(rng.uniform(-14, 4))
-        hw, hh = 75 * mm, 55 * mm
-        corners = [(cx + dx * math.cos(ang) - dy * math.sin(ang),
-                    cy + dx * math.sin(ang) + dy * math.cos(ang))
-                   for dx, dy in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))]
-        draw.poly(m, corners, 255)
-        col = np.empty((h, w, 3), np.float32)
-        col[:] = np.array([0.90, 0.91, 0.90]) * self.look.light_bgr
-        ink = np.zeros((h, w), np.uint8)
-        for k in range(14):
-            y0 = -hh + 8 * mm + k * 6.5 * mm
-            x0 = -hw + 10 * mm
-            x = x0
-            while x < hw - 12 * mm:
-                wl = rng.uniform(4, 16) * mm
-                a, b = (x, y0), (min(x + wl, hw - 12 * mm), y0)
-                pa = (cx + a[0] * math.cos(ang) - a[1] * math.sin(ang),
-                      cy + a[0] * math.sin(ang) + a[1] * math.cos(ang))
-                pb = (cx + b[0] * math.cos(ang) - b[1] * math.sin(ang),
-                      cy + b[0] * math.sin(ang) + b[1] * math.cos(ang))
-                draw.line(ink, [pa, pb], 255, max(1.0, 0.8 * mm))
-                x += wl + rng.uniform(1.5, 3) * mm
-        inkf = draw.blur(ink.astype(np.float32) / 255.0, 0.3 * mm) * 0.45
-        col *= (1 - inkf)[..., None]
-        self._paste(img, m, col, shadow_mm=0.6, shadow_sigma_mm=1.0, shadow_strength=0.25)
-
-    def _skin_like_object(self, img, rng) -> None:
-        """The object whose hue is close to skin: a cork coaster or a cardboard box corner."""
-        w, h = self.size
-        P = self.px
-        mm = self.ppmm
-        m = np.zeros((h, w), np.uint8)
-        kind = "cork" if rng.random() < 0.5 else "cardboard"
-        if kind == "cork":
-            c = P(rng.uniform(40, 70), rng.uniform(55, 62))
-            draw.circle(m, c, 24 * mm, 255)
-            tex = 1 + 0.18 * draw.fbm(rng, h, w, 1.2 * mm, 3)
-            color = np.array([0.36, 0.52, 0.70]) * self.look.skin_bgr.mean() / 0.6
-            col = self._shade_flat(m, np.clip(color, 0.15, 0.9), 0.8, 0.03, tex)
-            self._paste(img, m, col, 2.5, 1.5, 0.4)
-        else:
-            c = P(rng.uniform(-10, 30), rng.uniform(52, 62))
-            ang = math.radians(rng.uniform(-20, 20))
-            hw, hh = 45 * mm, 30 * mm
-            pts = [(c[0] + dx * math.cos(ang) - dy * math.sin(ang),
-                    c[1] + dx * math.sin(ang) + dy * math.cos(ang))
-                   for dx, dy in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))]
-            draw.poly(m, pts, 255)
-            tex = 1 + 0.05 * draw.fbm(rng, h, w, 3 * mm, 2)
-            col = self._shade_flat(m, (0.38, 0.55, 0.72), 1.5, 0.05, tex)
-            self._paste(img, m, col, 6.0, 3.0, 0.5)
-        self.look.extras["skin_like_object"] = kind
-
-    def _arduino(self, img, rng) -> None:
-        """An Arduino UNO partly in view (upper left)."""
-        w, h = self.size
-        P = self.px
-        mm = self.ppmm
-        m = np.zeros((h, w), np.uint8)
-        ux, uy = P(-118 + rng.uniform(-5, 5), -62 + rng.uniform(-4, 4))
-        bw, bh = 68.6 * mm, 53.3 * mm
-        draw.poly(m, [(ux - bw / 2, uy - bh / 2), (ux + bw / 2, uy - bh / 2),
-                  (ux + bw / 2, uy + bh / 2), (ux - bw / 2, uy + bh / 2)], 255)
-        col = self._shade_flat(m, (0.52, 0.42, 0.05), 0.5, 0.25,
-                               1 + 0.04 * draw.fbm(rng, h, w, 2 * mm, 2))
-        self._paste(img, m, col, 3.0, 2.0, 0.5)
-        parts = [((-20, -22), (30, 3), (0.08, 0.08, 0.08), 8),     # header top
-                 ((-5, 22), (24, 3), (0.08, 0.08, 0.08), 8),        # header bottom
-                 ((5, 5), (18, 6), (0.10, 0.10, 0.10), 3),          # ATmega
-                 ((-34, -12), (14, 12), (0.72, 0.72, 0.74), 11),    # USB-B
-                 ((-32, 14), (12, 9), (0.12, 0.12, 0.12), 11)]      # barrel jack
-        for (dx, dy), (pw, ph), pc, height in parts:
-            m = np.zeros((h, w), np.uint8)
-            x0, y0 = ux + dx * mm, uy + dy * mm
-            half_w, half_h = pw * mm / 2, ph * mm / 2
-            draw.poly(m, [(x0 - half_w, y0 - half_h), (x0 + half_w, y0 - half_h),
-                          (x0 + half_w, y0 + half_h), (x0 - half_w, y0 + half_h)], 255)
-            col = self._shade_flat(m, pc, 0.6, 0.35)
-            self._paste(img, m, col, height * 0.5, 1.0, 0.5)
-
-    def _wires(self, img, rng) -> None:
-        """A breadboard strip under the wires, and wires from the tool and the LED to the board."""
-        w, h = self.size
-        P = self.px
-        mm = self.ppmm
-        wires = [((0.1, 0.1, 0.75), (-40, -10.2)), ((0.12, 0.12, 0.12), (-40, 10.2)),
-                 ((0.15, 0.55, 0.15), (-52, -2)), ((0.7, 0.45, 0.1), (-52, 2))]
-        for color, (sx, sy) in wires:
-            m = np.zeros((h, w), np.uint8)
-            p0 = np.array(P(sx, sy))
-            p3 = np.array(P(-98 + rng.uniform(-10, 10), -38 + rng.uniform(-4, 4)))
-            p1 = p0 + np.array([-25, np.sign(sy + 0.01) * 10 + rng.uniform(-8, 8)]) * mm
-            p2 = p3 + np.array([rng.uniform(0, 25), rng.uniform(10, 25)]) * mm
-            tt = np.linspace(0, 1, 60)[:, None]
-            curve = ((1 - tt) ** 3 * p0 + 3 * (1 - tt) ** 2 * tt * p1
-                     + 3 * (1 - tt) * tt ** 2 * p2 + tt ** 3 * p3)
-            draw.line(m, curve, 255, 1.6 * mm)
-            col = self._shade_flat(m, color, 0.8, 0.4)
-            self._paste(img, m, col, 4.0, 1.5, 0.45)
-
-    def _pen(self, img, rng) -> None:
-        """A pen (top, right of centre)."""
-        w, h = self.size
-        P = self.px
-        mm = self.ppmm
-        m = np.zeros((h, w), np.uint8)
-        a = np.array(P(rng.uniform(10, 40), -66 + rng.uniform(-3, 3)))
-        ang = math.radians(rng.uniform(-12, 12))
-        b = a + np.array([math.cos(ang), math.sin(ang)]) * 135 * mm
-        draw.capsule_chain(m, [a, b], [4.2 * mm, 4.2 * mm])
-        pen = [(0.55, 0.18, 0.05), (0.1, 0.1, 0.1), (0.15, 0.12, 0.6)][int(rng.integers(3))]
-        col = self._shade_flat(m, pen, 4.0, 0.5)
-        self._paste(img, m, col, 4.0, 2.0, 0.5)
-
-    def _mug(self, img, rng) -> None:
-        """A mug in the upper right corner, mostly out of frame."""
-        w, h = self.size
-        P = self.px
-        mm = self.ppmm
-        m = np.zeros((h, w), np.uint8)
-        mc = P(150 + rng.uniform(-5, 10), -75 + rng.uniform(-4, 4))
-        draw.circle(m, mc, 42 * mm, 255)
-        mug = [(0.85, 0.85, 0.85), (0.25, 0.2, 0.55), (0.5, 0.35, 0.15)][int(rng.integers(3))]
-        col = self._shade_flat(m, mug, 6.0, 0.3)
-        inner = np.zeros((h, w), np.uint8)
-        draw.circle(inner, mc, 37 * mm, 255)
-        fi = (draw.blur(inner.astype(np.float32), 1.0 * mm) / 255.0)[..., None]
-        coffee = np.array([0.05, 0.09, 0.14], np.float32)
-        col = col * (1 - fi) + coffee * fi
-        self._paste(img, m, col, 18.0, 6.0, 0.55)
-
-    def _tool(self, img) -> None:
-        """The stand post, the rigid tweezers, FSRs with tails, marker, LED body."""
-        w, h = self.size
-        P = self.px
-        mm = self.ppmm
-        # stand post holding the rear end
-        m = np.zeros((h, w), np.uint8)
-        draw.poly(m, [P(-66, -17), P(-46, -17), P(-46, 17), P(-66, 17)], 255)
-        col = self._shade_flat(m, (0.30, 0.31, 0.33), 1.5, 0.4,
-                               1 + 0.03 * draw.fbm(np.random.default_rng(1), h, w, 1 * mm, 2))
-        self._paste(img, m, col, 25.0, 5.0, 0.55)
-        # tool body: 75 x 20 mm, rounded corners, with the window in the rear half
-        body = np.zeros((h, w), np.uint8)
-        r = 3.0
-        x0, x1, y0, y1 = TOOL_REAR_MM, TOOL_TIP_MM, -HALF_GRIP_MM, HALF_GRIP_MM
-        draw.poly(body, [P(x0 + r, y0), P(x1 - r, y0), P(x1, y0 + r), P(x1, y1 - r),
-                     P(x1 - r, y1), P(x0 + r, y1), P(x0, y1 - r), P(x0, y0 + r)], 255)
-        for cx, cy in ((x0 + r, y0 + r), (x1 - r, y0 + r), (x1 - r, y1 - r), (x0 + r, y1 - r)):
-            draw.circle(body, P(cx, cy), r * mm, 255)
-        win = np.zeros((h, w), np.uint8)
-        draw.poly(win, [P(-35, -6), P(-17, -6), P(-17, 6), P(-35, 6)], 255)
-        body = cv2.subtract(body, win)
-        tex = 1 + 0.025 * np.sin(np.arange(h, dtype=np.float32)[:, None] * 2 * math.pi
-                                 / max(2.5, 0.25 * mm * 4)) * np.ones((1, w), np.float32)
-        col = self._shade_flat(body, self.look.tool_bgr, 1.2, 0.25, tex)
-        self._paste(img, body, col, 12.0, 3.0, 0.5)
-        # mount screws (M3 heads) in the rear
-        for sx in (-50.0, -40.0):
-            m = np.zeros((h, w), np.uint8)
-            draw.circle(m, P(sx, 0), 2.8 * mm, 255)
-            col = self._shade_flat(m, (0.55, 0.56, 0.58), 1.0, 0.6)
-            self._paste(img, m, col, 0.5, 0.4, 0.4)
-            draw.line(img, [P(sx - 1.5, 0), P(sx + 1.5, 0)], (0.1, 0.1, 0.1), 0.5 * mm)
-        # FSR 402 edges on both faces (0.45 mm, black), and their tails to the rear
-        for sgn in (-1, 1):
-            m = np.zeros((h, w), np.uint8)
-            yf = sgn * HALF_GRIP_MM
-            yo = sgn * (HALF_GRIP_MM + FSR_MM + 0.25)
-            draw.poly(m, [P(-9.4, yf), P(9.4, yf), P(9.4, yo), P(-9.4, yo)], 255)
-            draw.poly(m, [P(-40, yf), P(-9, yf), P(-9, yf + sgn * 0.3), P(-40, yf + sgn * 0.3)],
-                      255)
-            col = np.empty((h, w, 3), np.float32)
-            col[:] = (0.07, 0.07, 0.07)
-            self._paste(img, m, col, 0.3, 0.3, 0.3)
-        # marker recess: round yellow disc
-        m = np.zeros((h, w), np.uint8)
-        draw.circle(m, P(0, 0), MARKER_R_MM * mm, 255)
-        yel = self._shade_flat(m, (0.08, 0.80, 0.93), 0.6, 0.35,
-                               1 + 0.02 * draw.fbm(np.random.default_rng(2), h, w, 1 * mm, 2))
-        ring = np.zeros((h, w), np.uint8)
-        draw.circle(ring, P(0, 0), (MARKER_R_MM + 0.35) * mm, 255)
-        dark = np.empty((h, w, 3), np.float32)
-        dark[:] = np.array(self.look.tool_bgr) * 0.5
-        self._paste(img, ring, dark, 0, 0, 0)
-        self._paste(img, m, yel, 0, 0, 0)
-        # LED body (5 mm dome, translucent green; its light is added per frame)
-        m = np.zeros((h, w), np.uint8)
-        draw.circle(m, P(LED_X_MM, 0), (LED_R_MM + 0.4) * mm, 255)
-        col = self._shade_flat(m, (0.30, 0.45, 0.30), 0.5, 0.3)
-        self._paste(img, m, col, 4.0, 1.5, 0.5)
-        m = np.zeros((h, w), np.uint8)
-        draw.circle(m, P(LED_X_MM, 0), LED_R_MM * mm, 255)
-        hgt = draw.height_from_mask(m, LED_R_MM * mm)
-        n = draw.normals(hgt)
-        dome = (np.array([0.22, 0.50, 0.25], np.float32) * (0.5 + 0.5 * draw.lambert(
-            n, self.look.light_dir))[..., None] + 0.9 * draw.specular(n, self.look.light_dir, 60)
-            [..., None])
-        self._paste(img, m, dome, 0, 0, 0)
-
-    # ---------------- the hand
     def _hand_geometry(self) -> dict:
         """Joint positions (mm, relative to the marker) and radii of the hand parts."""
         lk = self.look
