@@ -12,7 +12,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import serial
-from protocol_suite import collect, seq_steps
+from helpers.protocol_suite import collect, seq_steps
 
 from dataset.errors import UsageError
 from rig import protocol as p

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from test_fw_common import SimHarness, expected_code, open_rig, wait_for, write_profile
+from helpers.firmware_sim import SimHarness, expected_code, open_rig, wait_for, write_profile
 
 from rig.errors import DeviceError
 from rig.protocol import PROTOCOL_VERSION, ErrorCode, parse_kv

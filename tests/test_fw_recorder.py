@@ -1,4 +1,4 @@
-"""The recorder suite (tests/test_rec_suite.py) against the real firmware ELF in simavr.
+"""The recorder suite (tests/helpers/recorder_suite.py) against the real firmware ELF in simavr.
 
 Faults come from the harness: --corrupt-rate flips bits in host-bound bytes, --disconnect-at
 (simulated seconds) closes the pty like a pulled cable, --stall-at/--stall-s freeze the board.
@@ -9,8 +9,8 @@ suite checks self-consistency.
 from __future__ import annotations
 
 import pytest
-from test_fw_common import SimHarness
-from test_rec_suite import RecorderSuite, RecTarget
+from helpers.firmware_sim import SimHarness
+from helpers.recorder_suite import RecorderSuite, RecTarget
 
 pytestmark = pytest.mark.firmware
 

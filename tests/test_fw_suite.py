@@ -1,4 +1,4 @@
-"""The protocol suite (tests/protocol_suite.py) against the real firmware ELF in simavr.
+"""The protocol suite (tests/helpers/protocol_suite.py) against the real firmware ELF in simavr.
 
 One harness (firmware/sim/build/gf_sim) serves the whole module, as fast as the host reads;
 every open of its pty resets the simulated MCU, like the UNO's DTR auto-reset, so each test
@@ -10,8 +10,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 
 import pytest
-from protocol_suite import *  # noqa: F403
-from test_fw_common import SimHarness
+from helpers.firmware_sim import SimHarness
+from helpers.protocol_suite import *  # noqa: F403
 
 pytestmark = pytest.mark.firmware
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_fw_common import SimHarness
+from helpers.firmware_sim import SimHarness
 
 from dataset.recording import Recording
 from dataset.synccode import led_flags_for_ticks, mark_schedule_ticks

@@ -19,10 +19,10 @@ import sys
 import time
 from pathlib import Path
 
-import protocol_suite as suite
+import helpers.protocol_suite as suite
 import pytest
 import serial
-from test_fw_common import ensure_built
+from helpers.firmware_sim import ensure_built
 
 from rig import protocol as p
 from rig.flash import read_hex

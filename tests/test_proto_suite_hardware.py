@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import pytest
-from protocol_suite import *  # noqa: F403
+from helpers.protocol_suite import *  # noqa: F403
 
 pytestmark = pytest.mark.hardware
 

@@ -1,4 +1,5 @@
-"""The protocol suite (tests/protocol_suite.py) against the Python virtual firmware on a pty."""
+"""The protocol suite (tests/helpers/protocol_suite.py) against the Python virtual firmware on a
+pty."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-from protocol_suite import *  # noqa: F403
+from helpers.protocol_suite import *  # noqa: F403
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from protocol_suite import RawLink, answers, collect, seq_steps, t_mcu_unwrapped
+from helpers.protocol_suite import RawLink, answers, collect, seq_steps, t_mcu_unwrapped
 
 from rig import protocol as p
 from rig.device import Rig, TimedSample

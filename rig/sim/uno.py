@@ -58,6 +58,34 @@ def ensure_built(sim_dir: Path = SIM_DIR) -> None:
         raise SimulatedBoardError(f"building the simulated UNO failed ({last}); it {BUILD_HINT}")
 
 
+def read_pty_path(proc: subprocess.Popen[bytes], timeout_s: float) -> str | None:
+    """The pty path a simavr harness (gf_uno, gf_sim) prints first on its stdout as ``PTY
+    <path>``; None when it prints something else or nothing within ``timeout_s``."""
+    assert proc.stdout is not None
+    ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+    line = proc.stdout.readline().decode(errors="replace") if ready else ""
+    if not line.startswith("PTY "):
+        return None
+    return line.split(None, 1)[1].strip()
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float, error: Exception) -> int:
+    """SIGTERM a harness process and wait for its exit status; after ``timeout_s`` kill it and
+    raise ``error``. Its stdout is closed either way."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        rc = proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise error from None
+    finally:
+        if proc.stdout is not None:
+            proc.stdout.close()
+    return rc
+
+
 @dataclass
 class SimulatedUno:
     """One gf_uno process: a blank UNO with Optiboot on a pty.
@@ -99,13 +127,11 @@ class SimulatedUno:
             # its own session: a Ctrl-C meant for the caller reaches the board through stop()
             self.proc = subprocess.Popen(self.argv(), stdout=subprocess.PIPE, stderr=log,
                                          start_new_session=True)
-        assert self.proc.stdout is not None
-        ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
-        line = self.proc.stdout.readline().decode(errors="replace") if ready else ""
-        if not line.startswith("PTY "):
+        port = read_pty_path(self.proc, timeout_s)
+        if port is None:
             self.stop()
             raise SimulatedBoardError(f"the simulated UNO did not start: {self.log_tail()}")
-        self.port = line.split(None, 1)[1].strip()
+        self.port = port
         return self.port
 
     def stop(self, timeout_s: float = 10.0) -> int | None:
@@ -113,18 +139,8 @@ class SimulatedUno:
         if self.proc is None:
             return None
         proc, self.proc = self.proc, None
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            rc = proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            raise RigError("the simulated UNO did not stop within 10 s of SIGTERM") from None
-        finally:
-            if proc.stdout is not None:
-                proc.stdout.close()
-        return rc
+        return stop_process(proc, timeout_s,
+                            RigError("the simulated UNO did not stop within 10 s of SIGTERM"))
 
     @property
     def running(self) -> bool:

@@ -3,7 +3,7 @@
 Not collected by itself. A test module imports it and provides a ``rig_url`` fixture, a
 factory returning the URL of the device under test (it may return the same URL every call)::
 
-    from protocol_suite import *  # noqa: F403
+    from helpers.protocol_suite import *  # noqa: F403
 
     @pytest.fixture
     def rig_url(...): return lambda: "/dev/pts/5"

@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import select
 import signal
 import subprocess
 import time
@@ -16,7 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from rig.sim.uno import read_pty_path, stop_process
+
+REPO = Path(__file__).resolve().parents[2]
 FIRMWARE_DIR = REPO / "firmware"
 ELF = FIRMWARE_DIR / "build" / "gripforce.elf"
 SIM = FIRMWARE_DIR / "sim" / "build" / "gf_sim"
@@ -97,13 +98,11 @@ class SimHarness:
         self.workdir.mkdir(parents=True, exist_ok=True)
         with open(self.stderr_path, "wb") as err:
             self.proc = subprocess.Popen(self.argv(), stdout=subprocess.PIPE, stderr=err)
-        assert self.proc.stdout is not None
-        ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
-        line = self.proc.stdout.readline().decode() if ready else ""
-        if not line.startswith("PTY "):
+        port = read_pty_path(self.proc, timeout_s)
+        if port is None:
             self.stop()
-            pytest.fail(f"gf_sim did not print its pty: {line!r}; stderr: {self.stderr()}")
-        self.port = line.split(None, 1)[1].strip()
+            pytest.fail(f"gf_sim did not print its pty; stderr: {self.stderr()}")
+        self.port = port
         return self.port
 
     def stop(self, timeout_s: float = 10.0) -> int | None:
@@ -111,17 +110,8 @@ class SimHarness:
         if self.proc is None:
             return None
         proc, self.proc = self.proc, None
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            rc = proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            raise AssertionError("gf_sim did not stop within 10 s of SIGTERM") from None
-        if proc.stdout is not None:
-            proc.stdout.close()
-        return rc
+        return stop_process(proc, timeout_s,
+                            AssertionError("gf_sim did not stop within 10 s of SIGTERM"))
 
     def unplug(self) -> None:
         """Pull the cable: the harness closes its pty at once and exits."""
