@@ -317,15 +317,22 @@ def _cell(v: Any) -> str:
     return "" if not np.isfinite(v) else f"{float(v):.6g}"
 
 
+def _new_output(path: str | os.PathLike[str], flag: str) -> Path:
+    """``path`` as a Path, refused when it exists or its folder does not (``flag`` names the
+    option that gave it)."""
+    p = Path(path)
+    if p.exists():
+        raise UsageError(f"{str(p)!r} exists; choose another {flag} or remove it")
+    if not p.parent.is_dir():
+        raise UsageError(f"cannot write {p}: directory {p.parent} does not exist")
+    return p
+
+
 class CsvSink:
     """Rows as shown, flushed about once a second (never overwrites a file)."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
-        p = Path(path)
-        if p.exists():
-            raise UsageError(f"{str(p)!r} exists; choose another -o or remove it")
-        if not p.parent.is_dir():
-            raise UsageError(f"cannot write {p}: directory {p.parent} does not exist")
+        p = _new_output(path, "-o")
         self.path = p
         self._fh = open(p, "x", newline="")  # noqa: SIM115 - closed in close()
         self._w = csv.writer(self._fh)
@@ -351,11 +358,7 @@ class OverlaySink:
                  full_scale_N: float) -> None:
         import cv2
 
-        p = Path(path)
-        if p.exists():
-            raise UsageError(f"{str(p)!r} exists; choose another --overlay or remove it")
-        if not p.parent.is_dir():
-            raise UsageError(f"cannot write {p}: directory {p.parent} does not exist")
+        p = _new_output(path, "--overlay")
         self.path = p
         self.size = tuple(int(v) for v in size)
         self.full = float(full_scale_N) if full_scale_N > 0 else 10.0

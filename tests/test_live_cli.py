@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers.benchmarks import load_benchmark
+from helpers.processes import kill_running
 
 from rig.cli import run
 
@@ -218,10 +219,7 @@ def test_live_lsl_and_a_camera_stream_that_dies(trained, tmp_path) -> None:
         ff.wait(timeout=10)
         _, err = live.communicate(timeout=60)
     finally:
-        for p in (ff, live):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.communicate()
+        kill_running(ff, live)
     assert live.returncode == 1, err
     assert "stopped delivering frames" in err or "no frame from the camera" in err
     assert "Traceback" not in err

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers.benchmarks import load_benchmark
+from helpers.processes import kill_running
 
 from rig.lsl import LOOPBACK_CONFIG, ClockMap
 
@@ -140,10 +141,7 @@ def test_record_lsl_against_virtual_rig(tmp_path: Path, virtual_firmware) -> Non
                 break
         _, stderr = rec.communicate(timeout=30)
     finally:
-        for p in (rec, victim):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.communicate()
+        kill_running(rec, victim)
     assert rec.returncode == 0, stderr
     assert "0 chunks dropped" in stderr
     from dataset.recording import Recording
