@@ -28,11 +28,11 @@ OB_LDFLAGS   := -Wl,--section-start=.text=0x7e00 -Wl,--section-start=.version=0x
 
 all: $(BUILD)/gf_sim $(BUILD)/gf_uno $(OPTIBOOT_HEX)
 
-$(BUILD)/gf_sim: gf_sim.c Makefile
+$(BUILD)/gf_sim: gf_sim.c gf_bridge.h Makefile
 	@mkdir -p $(BUILD)
 	$(CC) $(CFLAGS) -o $@ $< $(LDLIBS)
 
-$(BUILD)/gf_uno: gf_uno.c Makefile
+$(BUILD)/gf_uno: gf_uno.c gf_bridge.h Makefile
 	@mkdir -p $(BUILD)
 	$(CC) $(CFLAGS) '-DGF_OPTIBOOT_HEX="$(abspath $(OPTIBOOT_HEX))"' -o $@ $< $(LDLIBS)
 

@@ -234,28 +234,10 @@ static void on_uart_out(struct avr_irq_t *irq, uint32_t value, void *param) {
   g_out_head = next;
 }
 
-static void on_xon(struct avr_irq_t *irq, uint32_t value, void *param) {
-  (void)irq;
-  (void)value;
-  (void)param;
-  g_xoff = 0;
-}
-
-static void on_xoff(struct avr_irq_t *irq, uint32_t value, void *param) {
-  (void)irq;
-  (void)param;
-  g_xoff = value ? 1 : 0;
-}
-
-static void sim_sleep_hook(avr_t *avr, avr_cycle_count_t how_long) {
-  (void)avr;
-  (void)how_long;  // pacing is done in the main loop
-}
+// the UART hooks, the queue lengths, the pty-open watch and feed_input (shared with gf_uno.c)
+#include "gf_bridge.h"
 
 // ------------------------------------------------------------------ UART bridge
-static size_t outq_len(void) { return (g_out_head - g_out_tail) & (OUTQ_SIZE - 1); }
-static size_t inq_len(void) { return (g_in_head - g_in_tail) & (INQ_SIZE - 1); }
-
 static void queues_clear(void) {
   g_out_head = g_out_tail = 0;
   g_in_head = g_in_tail = 0;
@@ -272,21 +254,6 @@ static void sim_reset(void) {
 
 // True if a host opened the slave since the last call (inotify IN_OPEN events). Needed because
 // a close followed by a quick reopen can fall between two polls and leave no POLLHUP to see.
-static int opened_since_last_call(void) {
-  if (g_inotify < 0) return 0;
-  char buf[4096] __attribute__((aligned(__alignof__(struct inotify_event))));
-  int opened = 0;
-  ssize_t n;
-  while ((n = read(g_inotify, buf, sizeof buf)) > 0) {
-    for (char *p = buf; p < buf + n;) {
-      struct inotify_event *e = (struct inotify_event *)p;
-      if (e->mask & IN_OPEN) opened = 1;
-      p += sizeof *e + e->len;
-    }
-  }
-  return opened;
-}
-
 // Services the pty: connection state, host -> queue, queue -> host. wait_ms > 0 blocks up to that
 // long for the pty to become writable (back-pressure).
 static void bridge_service(int reset_on_open, int wait_ms) {
@@ -332,16 +299,6 @@ static void bridge_service(int reset_on_open, int wait_ms) {
     g_boot_discard = 0;
     g_bytes_out += (uint64_t)n;
     g_out_tail = (g_out_tail + (size_t)n) & (OUTQ_SIZE - 1);
-  }
-}
-
-static void feed_input(avr_irq_t *uart_in) {
-  if (!(g_avr->data[UCSR0B_ADDR] & (1 << RXEN0_BIT))) return;  // receiver off: keep queued
-  while (inq_len() && !g_xoff) {
-    uint8_t b = g_inq[g_in_tail];
-    g_in_tail = (g_in_tail + 1) & (INQ_SIZE - 1);
-    g_bytes_in++;
-    avr_raise_irq(uart_in, b);
   }
 }
 
