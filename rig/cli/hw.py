@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -161,19 +161,16 @@ def simulate(
         _check_uno_options(profile, seed, ppm, corrupt_rate, rate_hz)
         _serve_uno(speed, duration_s)
         return
-    problems = _virtual_option_problems(
-        profile=profile, ppm=ppm, speed=speed, corrupt_rate=corrupt_rate, drop_rate=drop_rate,
-        stall_at=stall_at, stall_s=stall_s, disconnect_at=disconnect_at, rate_hz=rate_hz,
-        duration_s=duration_s, protocol=protocol, protocol_seconds=protocol_seconds,
+    opts = _VirtualOptions(
+        profile=profile, seed=seed, ppm=ppm, speed=speed, corrupt_rate=corrupt_rate,
+        drop_rate=drop_rate, stall_at=stall_at, stall_s=stall_s, disconnect_at=disconnect_at,
+        rate_hz=rate_hz, duration_s=duration_s, protocol=protocol,
+        protocol_seconds=protocol_seconds,
     )
+    problems = _virtual_option_problems(opts)
     if problems:
         raise UsageError("; ".join(problems))
-    prof = _virtual_profile(profile, seed, protocol, protocol_seconds)
-    _serve_virtual(
-        prof, seed=seed, ppm=ppm, speed=speed, corrupt_rate=corrupt_rate, drop_rate=drop_rate,
-        stall_at=stall_at, stall_s=stall_s, disconnect_at=disconnect_at, rate_hz=rate_hz,
-        duration_s=duration_s,
-    )
+    _serve_virtual(_virtual_profile(profile, seed, protocol, protocol_seconds), opts)
 
 
 def _check_uno_options(
@@ -188,43 +185,48 @@ def _check_uno_options(
                          "uno-bootloader (its firmware is whatever you flash)")
 
 
-def _virtual_option_problems(
-    *,
-    profile: Path | None,
-    ppm: float,
-    speed: float,
-    corrupt_rate: float,
-    drop_rate: float,
-    stall_at: float | None,
-    stall_s: float,
-    disconnect_at: float | None,
-    rate_hz: int,
-    duration_s: float | None,
-    protocol: str | None,
-    protocol_seconds: float,
-) -> list[str]:
+@dataclass(frozen=True)
+class _VirtualOptions:
+    """The options of `rig simulate` for the virtual rig (see its help)."""
+
+    profile: Path | None
+    seed: int
+    ppm: float
+    speed: float
+    corrupt_rate: float
+    drop_rate: float
+    stall_at: float | None
+    stall_s: float
+    disconnect_at: float | None
+    rate_hz: int
+    duration_s: float | None
+    protocol: str | None
+    protocol_seconds: float
+
+
+def _virtual_option_problems(o: _VirtualOptions) -> list[str]:
     """Every bad value among the virtual rig's options, one message each."""
     problems = []
-    if not (speed >= 0 and math.isfinite(speed)):
-        problems.append(f"--speed must be >= 0, got {speed}")
-    for flag, rate in (("--corrupt-rate", corrupt_rate), ("--drop-rate", drop_rate)):
+    if not (o.speed >= 0 and math.isfinite(o.speed)):
+        problems.append(f"--speed must be >= 0, got {o.speed}")
+    for flag, rate in (("--corrupt-rate", o.corrupt_rate), ("--drop-rate", o.drop_rate)):
         if not 0.0 <= rate <= 1.0:
             problems.append(f"{flag} must be 0..1, got {rate}")
-    for flag, v in (("--stall-at", stall_at), ("--disconnect-at", disconnect_at)):
+    for flag, v in (("--stall-at", o.stall_at), ("--disconnect-at", o.disconnect_at)):
         if v is not None and not (v >= 0 and math.isfinite(v)):
             problems.append(f"{flag} must be >= 0 s, got {v}")
-    if not (stall_s >= 0 and math.isfinite(stall_s)):
-        problems.append(f"--stall-s must be >= 0 s, got {stall_s}")
-    if not 10 <= rate_hz <= 1000:
-        problems.append(f"--rate must be 10..1000 Hz, got {rate_hz}")
-    if not abs(ppm) < 1e5:
-        problems.append(f"--ppm must be within +/-100000, got {ppm}")
-    if duration_s is not None and not duration_s > 0:
-        problems.append(f"--duration must be > 0 s, got {duration_s}")
-    if protocol is not None and profile is not None:
+    if not (o.stall_s >= 0 and math.isfinite(o.stall_s)):
+        problems.append(f"--stall-s must be >= 0 s, got {o.stall_s}")
+    if not 10 <= o.rate_hz <= 1000:
+        problems.append(f"--rate must be 10..1000 Hz, got {o.rate_hz}")
+    if not abs(o.ppm) < 1e5:
+        problems.append(f"--ppm must be within +/-100000, got {o.ppm}")
+    if o.duration_s is not None and not o.duration_s > 0:
+        problems.append(f"--duration must be > 0 s, got {o.duration_s}")
+    if o.protocol is not None and o.profile is not None:
         problems.append("give --profile or --protocol, not both")
-    if not protocol_seconds > 0:
-        problems.append(f"--protocol-seconds must be > 0, got {protocol_seconds}")
+    if not o.protocol_seconds > 0:
+        problems.append(f"--protocol-seconds must be > 0, got {o.protocol_seconds}")
     return problems
 
 
@@ -245,42 +247,30 @@ def _virtual_profile(
             else builtin_profile(seed))
 
 
-def _serve_virtual(
-    prof: Any,
-    *,
-    seed: int,
-    ppm: float,
-    speed: float,
-    corrupt_rate: float,
-    drop_rate: float,
-    stall_at: float | None,
-    stall_s: float,
-    disconnect_at: float | None,
-    rate_hz: int,
-    duration_s: float | None,
-) -> None:
+def _serve_virtual(prof: Any, o: _VirtualOptions) -> None:
     """Serve the virtual firmware on a pseudo-terminal until Ctrl-C, the duration or a
     disconnect, then print what it served and injected."""
     from rig.sim.firmware import FaultConfig, VirtualFirmware
 
-    faults = FaultConfig(corrupt_rate=corrupt_rate, drop_rate=drop_rate, stall_at_s=stall_at,
-                         stall_s=stall_s if stall_at is not None else 0.0,
-                         disconnect_at_s=disconnect_at)
-    fw = VirtualFirmware(prof, seed=seed, clock_ppm=ppm, speed=speed, rate_hz=rate_hz,
+    faults = FaultConfig(corrupt_rate=o.corrupt_rate, drop_rate=o.drop_rate,
+                         stall_at_s=o.stall_at,
+                         stall_s=o.stall_s if o.stall_at is not None else 0.0,
+                         disconnect_at_s=o.disconnect_at)
+    fw = VirtualFirmware(prof, seed=o.seed, clock_ppm=o.ppm, speed=o.speed, rate_hz=o.rate_hz,
                          faults=faults, keep_truth=False)
     port = fw.start()
-    injecting = [name for name, on in (("corrupting bytes", corrupt_rate),
-                                       ("dropping bytes", drop_rate),
-                                       (f"a stall at {stall_at} s", stall_at is not None),
-                                       (f"a disconnect at {disconnect_at} s",
-                                        disconnect_at is not None)) if on]
+    injecting = [name for name, on in (("corrupting bytes", o.corrupt_rate),
+                                       ("dropping bytes", o.drop_rate),
+                                       (f"a stall at {o.stall_at} s", o.stall_at is not None),
+                                       (f"a disconnect at {o.disconnect_at} s",
+                                        o.disconnect_at is not None)) if on]
     try:
         try:  # Ctrl-C at any moment from here on (even while the banner prints) ends cleanly
             typer.echo(port)
-            say(f"virtual rig on [bold]{port}[/] (speed {speed:g}, clock {ppm:+g} ppm, seed "
-                f"{seed}{''.join(', ' + x for x in injecting)}); "
-                + ("Ctrl-C to stop" if duration_s is None else f"for {duration_s:g} s"))
-            _wait_served(fw, duration_s)
+            say(f"virtual rig on [bold]{port}[/] (speed {o.speed:g}, clock {o.ppm:+g} ppm, seed "
+                f"{o.seed}{''.join(', ' + x for x in injecting)}); "
+                + ("Ctrl-C to stop" if o.duration_s is None else f"for {o.duration_s:g} s"))
+            _wait_served(fw, o.duration_s)
         except KeyboardInterrupt:
             pass
     finally:

@@ -86,8 +86,25 @@ def stop_process(proc: subprocess.Popen[bytes], timeout_s: float, error: Excepti
     return rc
 
 
+class HarnessProcess:
+    """A simavr harness process (gf_uno, gf_sim) in ``self.proc``, and how it stops."""
+
+    proc: subprocess.Popen[bytes] | None
+
+    def stop_error(self) -> Exception:
+        """What :meth:`stop` raises when the harness outlives its SIGTERM."""
+        raise NotImplementedError
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        """SIGTERM the harness and wait; its exit status (None if it was not running)."""
+        if self.proc is None:
+            return None
+        proc, self.proc = self.proc, None
+        return stop_process(proc, timeout_s, self.stop_error())
+
+
 @dataclass
-class SimulatedUno:
+class SimulatedUno(HarnessProcess):
     """One gf_uno process: a blank UNO with Optiboot on a pty.
 
     ``speed`` 1 = real time (uploads take as long as on a board), 0 = as fast as possible;
@@ -134,13 +151,8 @@ class SimulatedUno:
         self.port = port
         return self.port
 
-    def stop(self, timeout_s: float = 10.0) -> int | None:
-        """SIGTERM the board and wait; its exit status (None if it was not running)."""
-        if self.proc is None:
-            return None
-        proc, self.proc = self.proc, None
-        return stop_process(proc, timeout_s,
-                            RigError("the simulated UNO did not stop within 10 s of SIGTERM"))
+    def stop_error(self) -> Exception:
+        return RigError("the simulated UNO did not stop within 10 s of SIGTERM")
 
     @property
     def running(self) -> bool:

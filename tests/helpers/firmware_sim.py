@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.sim.uno import read_pty_path, stop_process
+from rig.sim.uno import HarnessProcess, read_pty_path
 
 REPO = Path(__file__).resolve().parents[2]
 FIRMWARE_DIR = REPO / "firmware"
@@ -54,7 +54,7 @@ def expected_code(mv: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class SimHarness:
+class SimHarness(HarnessProcess):
     """One gf_sim process. ``speed`` 0 = as fast as possible, 1 = real time."""
 
     workdir: Path
@@ -105,13 +105,8 @@ class SimHarness:
         self.port = port
         return self.port
 
-    def stop(self, timeout_s: float = 10.0) -> int | None:
-        """SIGTERM gf_sim and wait; returns its exit status (None if it was not running)."""
-        if self.proc is None:
-            return None
-        proc, self.proc = self.proc, None
-        return stop_process(proc, timeout_s,
-                            AssertionError("gf_sim did not stop within 10 s of SIGTERM"))
+    def stop_error(self) -> Exception:
+        return AssertionError("gf_sim did not stop within 10 s of SIGTERM")
 
     def unplug(self) -> None:
         """Pull the cable: the harness closes its pty at once and exits."""
