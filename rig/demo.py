@@ -18,6 +18,8 @@ them; the command lines are printed before each stage.
 from __future__ import annotations
 
 import datetime as _dt
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -86,6 +88,29 @@ def _cli(args: list[str], say: Callable[[str], None]) -> None:
     code = run(args)
     if code != 0:
         raise GripforceError(f"demo stage failed: `rig {' '.join(args)}` exited {code}")
+
+
+def _start_cli(args: list[str], log: Path) -> tuple[subprocess.Popen, Path]:
+    """Start one `rig` command line in a child process, its output into ``log``."""
+    code = "import sys; from rig.cli import run; sys.exit(run(sys.argv[1:]))"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=fh,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    return proc, log
+
+
+def _finish_cli(args: list[str], run: tuple[subprocess.Popen, Path],
+                say: Callable[[str], None]) -> None:
+    """Wait for a command of :func:`_start_cli`, then print it and its output."""
+    proc, log = run
+    code = proc.wait()
+    say(f"[dim]$ rig {' '.join(args)}[/]")
+    text = log.read_text(errors="replace").rstrip("\n")
+    if text:
+        print(text, file=sys.stderr, flush=True)
+    if code != 0:
+        raise GripforceError(f"demo stage failed: `rig {' '.join(args)}` exited {code} "
+                             f"(its output: {log})")
 
 
 def calibrate_virtual_rig(
@@ -174,10 +199,20 @@ def run_demo(config: DemoConfig, say: Callable[[str], None]) -> Path:
     say("[bold]5/6 train[/]: spatial + temporal streams, Kalman fusion (train frames only)"
         + ("; then the paper's method as published (--preset paper)" if config.paper else ""))
     model = out / "model"
-    _cli(["train", str(split), "-o", str(model)], say)
     paper_model = out / "model-paper"
-    if config.paper:
-        _cli(["train", str(split), "-o", str(paper_model), "--preset", "paper"], say)
+    paper_args = ["train", str(split), "-o", str(paper_model), "--preset", "paper"]
+    # the paper's training runs beside the project's (its feature extraction fills the cores
+    # the project's model fitting leaves idle); its output is printed after the project's
+    paper_run = _start_cli(paper_args, out / "train-paper.log") if config.paper else None
+    try:
+        _cli(["train", str(split), "-o", str(model)], say)
+        if paper_run is not None:
+            _finish_cli(paper_args, paper_run, say)
+            paper_run = None
+    finally:
+        if paper_run is not None:
+            paper_run[0].kill()
+            paper_run[0].wait()
 
     say("[bold]6/6 evaluate[/]: test blocks only")
     report = out / "report"

@@ -46,6 +46,12 @@ def test_demo_runs_every_stage(tmp_path, capsys) -> None:
     assert all(row[0] in stdout for row in table)
     for stage in ("1/6", "2/6", "3/6", "4/6", "5/6", "6/6", "demo done"):
         assert stage in stderr
+    # the paper's training runs beside the project's; its output follows the project's
+    assert (out / "model-paper" / "manifest.json").is_file()
+    assert "the paper's method as published" in stdout
+    project_done = stderr.index(f"model written to {out / 'model'}")
+    paper_cmd = stderr.index(f"-o {out / 'model-paper'} --preset paper")
+    assert project_done < paper_cmd < stderr.index(f"model written to {out / 'model-paper'}")
 
 
 def test_demo_refuses_a_used_folder(tmp_path) -> None:
