@@ -76,7 +76,7 @@ class _RunFilter:
 
 
 class _RunDeltas:
-    """``x[k] - x[max(k - n, run start)]`` (the causal ``_deltas`` of estimators.train)."""
+    """``x[k] - x[max(k - n, run start)]`` (the causal ``_deltas`` of estimators.rows)."""
 
     def __init__(self, n: int) -> None:
         self.hist: deque[np.ndarray] = deque(maxlen=n + 1)

@@ -1,0 +1,376 @@
+"""The trained model: ``ForceModel`` (prediction, summaries, manifest, save and load).
+
+``ForceModel.save(dir)`` writes ``manifest.json`` (schema "gripforce.model" v1: feature
+parameters, filter, limits, the chosen models and CV scores, Kalman Q/R, versions, training
+data hash) and ``estimators.joblib`` (the fitted scikit-learn estimators); ``load`` checks
+the files against the manifest's checksums.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dataset.errors import FormatError, UsageError
+from dataset.jsonutil import json_default, read_json_file
+from estimators.config import TrainConfig
+from estimators.fusion import KalmanFusion
+from estimators.models import StreamModel
+from estimators.rows import EpisodeData, Limits, leaky_integrals, stream_rows
+
+MODEL_SCHEMA = "gripforce.model"
+MODEL_SCHEMA_VERSION = 1
+
+
+class ForceModel:
+    """A trained two-stream estimator: limits, two StreamModels, the Kalman fusion."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        limits: Limits,
+        spatial: StreamModel,
+        temporal: StreamModel,
+        fusion: KalmanFusion,
+        info: dict[str, Any],
+        colour: StreamModel | None = None,
+        spatial_alone: StreamModel | None = None,
+    ) -> None:
+        self.config = config
+        self.limits = limits
+        # the spatial model the Kalman filter observes: with the temporal integrals stacked in
+        # (when spatial_integral_tau_s is set), so it already fuses the two streams
+        self.spatial = spatial
+        self.temporal = temporal
+        self.fusion = fusion
+        self.info = info
+        self.colour = colour
+        # the paper's spatial stream: the same inputs without the temporal integrals (None
+        # when there are none to leave out, or for models saved before it)
+        self.spatial_alone = spatial_alone
+
+    # -- prediction ------------------------------------------------------------------------
+    def predict_episode(
+        self, ep: EpisodeData, ranges: list[tuple[int, int]]
+    ) -> dict[str, np.ndarray]:
+        """Per-frame predictions (F,) over ``ranges`` (NaN elsewhere).
+
+        Keys: ``spatial_N`` (the spatial stream alone, from the picture only),
+        ``stacked_N`` (the spatial model with the temporal stream's integrals stacked in: what
+        the Kalman filter observes; equal to ``spatial_N`` without integrals or for models
+        saved before the split), ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman
+        filter), ``fused_smooth_N`` (RTS), ``fused_dN``, ``colour_N`` (the colour-map model
+        alone, NaN without one), ``spatial_colour_only`` (bool: the frame's spatial estimates
+        are the colour model's, because the fingertip ROI had no skin); each range is
+        filtered independently. No force is below 0 N when no training label was; the causal
+        ``fused_N`` is NaN before a range's first force estimate.
+        """
+        if self.colour is not None and ep.raw.colour_map is None:
+            raise UsageError(
+                f"{ep.name}: this model uses the fingertip colour map but the features have "
+                "none; extract them with the model's feature parameters"
+            )
+        rows = stream_rows(ep, ranges, self.limits, self.config, labels=False)
+        n = len(ep.raw)
+        out = {
+            k: np.full(n, np.nan)
+            for k in (
+                "spatial_N", "stacked_N", "temporal_dN", "fused_N", "fused_smooth_N", "fused_dN",
+                "colour_N",
+            )
+        }
+        out["temporal_dN"] = self.temporal.predict(rows.X_t)
+        X_s = X_alone = rows.X_s
+        taus = self.config.spatial_integral_tau_s
+        if taus:
+            li = leaky_integrals(
+                out["temporal_dN"], ranges, ep.fps, taus, backward=self.config.integral_backward
+            )
+            X_s = np.concatenate([X_s, li], axis=1)
+        if self.colour is not None:
+            out["colour_N"] = self.colour.predict(rows.X_c)
+            X_s = np.concatenate([X_s, out["colour_N"][:, None]], axis=1)
+            X_alone = np.concatenate([X_alone, out["colour_N"][:, None]], axis=1)
+        out["stacked_N"] = self.spatial.predict(X_s)
+        alone = self.spatial_alone
+        out["spatial_N"] = alone.predict(X_alone) if alone is not None else out["stacked_N"].copy()
+        out["spatial_colour_only"] = np.zeros(n, bool)
+        if self.colour is not None and self.config.spatial_colour_fallback:
+            # no skin in the fingertip ROI, but a colour-map row: the colour model's estimate
+            fb = np.isnan(out["stacked_N"]) & np.isfinite(out["colour_N"]) & ~np.isfinite(
+                rows.X_s
+            ).all(axis=1)
+            for key in ("stacked_N", "spatial_N"):
+                out[key][fb] = np.clip(out["colour_N"][fb], *self.spatial.y_range_)
+            out["spatial_colour_only"] = fb
+        f_in = out["spatial_N"] if self.config.kalman_input == "spatial" else out["stacked_N"]
+        for a, b in ranges:
+            x = self.fusion.fuse(f_in[a:b], out["temporal_dN"][a:b])
+            xs = self.fusion.fuse(f_in[a:b], out["temporal_dN"][a:b], smooth=True)
+            out["fused_N"][a:b] = x[:, 0]
+            out["fused_dN"][a:b] = x[:, 1]
+            out["fused_smooth_N"][a:b] = xs[:, 0]
+        if self.spatial.y_range_[0] >= 0:  # no training force was negative (models.py)
+            for key in ("fused_N", "fused_smooth_N"):
+                np.maximum(out[key], 0.0, out=out[key])
+        return out
+
+    def summaries(self) -> dict[str, dict[str, Any]]:
+        """The fitted models' summaries by role: ``spatial`` (what the Kalman filter
+        observes), ``spatial_alone``, ``temporal`` and ``colour`` (the last two only when
+        present)."""
+        models = {"spatial": self.spatial, "spatial_alone": self.spatial_alone,
+                  "temporal": self.temporal, "colour": self.colour}
+        return {k: m.summary() for k, m in models.items() if m is not None}
+
+    # -- persistence -----------------------------------------------------------------------
+    def manifest(self) -> dict[str, Any]:
+        import cv2
+        import scipy
+        import sklearn
+
+        return {
+            "schema": MODEL_SCHEMA,
+            "schema_version": MODEL_SCHEMA_VERSION,
+            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+            "feature_params": self.config.features.to_dict(),
+            "feature_key": self.config.features.key(),
+            "filter": {
+                "mode": self.config.filter_mode,
+                "cutoff_hz": self.config.cutoff_hz,
+                "order": self.config.filter_order,
+                "per_run": True,
+            },
+            "train_config": {
+                "candidates": list(self.config.candidates),
+                "n_folds": self.config.n_folds,
+                "cv_guard_frames": self.config.cv_guard_frames,
+                "kalman_em_iter": self.config.kalman_em_iter,
+                "spatial_delta_frames": self.config.spatial_delta_frames,
+                "kalman_fit": self.config.kalman_fit,
+                "kalman_input": self.config.kalman_input,
+                "spatial_lead_frames": self.config.spatial_lead_frames,
+                "spatial_integral_tau_s": list(self.config.spatial_integral_tau_s),
+                "spatial_integral_backward": self.config.spatial_integral_backward,
+                "colour_map": self.colour is not None,
+                "colour_candidates": list(self.config.colour_candidates),
+                "colour_cutoff_hz": self.config.colour_cutoff_hz,
+                "colour_deltas": self.config.colour_deltas,
+                "colour_lead_candidates": list(self.config.colour_lead_candidates),
+                "colour_lead_frames": self.config.colour_lead_frames,
+                "temporal_lead_candidates": list(self.config.temporal_lead_candidates),
+                "temporal_lead_frames": self.config.temporal_lead_frames,
+                "spatial_colour_estimate": self.config.spatial_colour_estimate,
+                "spatial_colour_fallback": self.config.spatial_colour_fallback,
+                "label_range_N": self.config.label_range_N,
+                "seed": self.config.seed,
+            },
+            "limits": self.limits.to_dict(),
+            "models": self.summaries(),
+            "kalman": self.fusion.to_dict(),
+            "versions": {
+                "python": platform.python_version(),
+                "numpy": np.__version__,
+                "scipy": scipy.__version__,
+                "scikit-learn": sklearn.__version__,
+                "opencv": cv2.__version__,
+            },
+            **self.info,
+        }
+
+    def save(self, directory: str | os.PathLike[str]) -> Path:
+        """Write the model directory (refuses a non-empty existing one)."""
+        import joblib
+
+        d = Path(directory)
+        check_model_output(d)
+        d.mkdir(parents=True, exist_ok=True)
+        joblib.dump(
+            {
+                "spatial": self.spatial,
+                "temporal": self.temporal,
+                "colour": self.colour,
+                "spatial_alone": self.spatial_alone,
+            },
+            d / "estimators.joblib",
+        )
+        man = self.manifest()
+        # every other file of the directory, so that load can tell a damaged copy
+        man["files"] = {
+            f.name: {"sha256": _file_sha256(f), "bytes": f.stat().st_size}
+            for f in sorted(d.iterdir())
+            if f.is_file() and f.name != "manifest.json"
+        }
+        (d / "manifest.json").write_text(
+            json.dumps(man, indent=2, sort_keys=True, default=json_default) + "\n"
+        )
+        return d
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike[str]) -> ForceModel:
+        """Read a model directory; FormatError (exit 2) naming the damaged file when a file is
+        missing, truncated or changed since ``save`` (the manifest's ``files`` checksums)."""
+        import joblib
+
+        d = Path(directory)
+        mpath = d / "manifest.json"
+        if not d.is_dir():
+            raise UsageError(
+                f"{str(d)!r} is not a model directory"
+                + (" (a file)" if d.exists() else " (it does not exist)")
+                + "; give the folder rig train wrote"
+            )
+        if not mpath.is_file():
+            raise UsageError(
+                f"{str(d)!r} is not a model directory (no manifest.json); train one with rig train"
+            )
+        man = read_json_file(mpath, "model manifest", DAMAGED_MODEL_HINT)
+        if not isinstance(man, dict) or man.get("schema") != MODEL_SCHEMA:
+            got = man.get("schema") if isinstance(man, dict) else None
+            raise FormatError(
+                f"{mpath}: schema {got!r}, expected {MODEL_SCHEMA!r}; give the folder rig train "
+                "wrote"
+            )
+        version = man.get("schema_version")
+        if not isinstance(version, int):
+            raise FormatError(f"{mpath}: no integer schema_version; {DAMAGED_MODEL_HINT}")
+        if version > MODEL_SCHEMA_VERSION:
+            raise FormatError(
+                f"{mpath}: model schema_version {version} is newer "
+                "than this gripforce reads; update gripforce"
+            )
+        _check_model_files(d, man)
+        try:
+            est = joblib.load(d / "estimators.joblib")
+            return cls._from_manifest(man, est)
+        except FormatError:
+            raise
+        except Exception as exc:  # a pickle or manifest damaged in ways no checksum covers
+            raise FormatError(
+                f"{d}: damaged model ({type(exc).__name__}: {exc}); {DAMAGED_MODEL_HINT}"
+            ) from exc
+
+    @classmethod
+    def _from_manifest(cls, man: dict[str, Any], est: dict[str, Any]) -> ForceModel:
+        """The model from its parsed manifest and unpickled estimators (KeyError, TypeError
+        or ValueError when the manifest lacks a field)."""
+        from estimators.features import FeatureParams
+
+        tc = man["train_config"]
+        cfg = TrainConfig(
+            features=FeatureParams.from_dict(man["feature_params"]),
+            filter_mode=man["filter"]["mode"],
+            cutoff_hz=man["filter"]["cutoff_hz"],
+            filter_order=man["filter"]["order"],
+            candidates=tuple(tc["candidates"]),
+            n_folds=tc["n_folds"],
+            cv_guard_frames=tc["cv_guard_frames"],
+            kalman_em_iter=tc["kalman_em_iter"],
+            spatial_delta_frames=tc.get("spatial_delta_frames", 0),
+            kalman_fit=tc.get("kalman_fit", "auto"),
+            # models from before this option observed the stacked spatial model
+            kalman_input=tc.get("kalman_input", "stacked"),
+            spatial_lead_frames=tc.get("spatial_lead_frames", 0),
+            spatial_integral_tau_s=tuple(tc.get("spatial_integral_tau_s", ())),
+            spatial_integral_backward=tc.get("spatial_integral_backward", False),
+            colour_map=bool(tc.get("colour_map", False)),
+            colour_candidates=tuple(tc.get("colour_candidates", ("pls8", "pls16"))),
+            # models from before this option filtered the colour map like everything else
+            colour_cutoff_hz=tc.get("colour_cutoff_hz"),
+            # models from before this option always had the deltas
+            colour_deltas=bool(tc.get("colour_deltas", True)),
+            colour_lead_candidates=tuple(tc.get("colour_lead_candidates", (0,))),
+            colour_lead_frames=int(tc.get("colour_lead_frames", 0)),
+            # models from before this option used the flow of the frame itself
+            temporal_lead_candidates=tuple(tc.get("temporal_lead_candidates", (0,))),
+            temporal_lead_frames=int(tc.get("temporal_lead_frames", 0)),
+            spatial_colour_estimate=bool(tc.get("spatial_colour_estimate", False)),
+            spatial_colour_fallback=bool(tc.get("spatial_colour_fallback", False)),
+            label_range_N=tc["label_range_N"],
+            seed=tc["seed"],
+        )
+        k = man["kalman"]
+        fusion = KalmanFusion(
+            scale=k["scale"],
+            n_iter=k["n_iter"],
+            use_em=k["use_em"],
+            method=k.get("method", "auto"),
+            select_smooth=bool(k.get("select_smooth", False)),
+        )
+        fusion.Q_, fusion.R_ = np.array(k["Q"]), np.array(k["R"])
+        fusion.method_, fusion.train_mse_ = k.get("method_used", "em"), k.get("train_mse", {})
+        fusion.train_mse_smooth_ = k.get("train_mse_smooth", {})
+        fusion.Q_init_, fusion.R_init_ = np.array(k["Q_init"]), np.array(k["R_init"])
+        fusion.loglik_ = k["loglik"]
+        lim = Limits(
+            np.array(man["limits"]["spatial"], np.int64), np.array(man["limits"]["temporal"], float)
+        )
+        info = {
+            key: man[key]
+            for key in ("training_data_sha256", "training", "label_units", "split")
+            if key in man
+        }
+        return cls(
+            cfg, lim, est["spatial"], est["temporal"], fusion, info, est.get("colour"),
+            est.get("spatial_alone"),
+        )
+
+
+def check_model_output(out: Path) -> None:
+    """UsageError unless ``out`` can become a new model directory: it must not exist, or be
+    an empty folder (checked before any work)."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(
+            f"{str(out)!r} exists and is a file, not a model directory; choose another -o"
+        )
+    if out.is_dir() and any(out.iterdir()):
+        raise UsageError(
+            f"model directory {str(out)!r} exists and is not empty; choose another -o or remove it"
+        )
+
+
+#: What to do about a model directory that fails its checks.
+DAMAGED_MODEL_HINT = "copy the model directory again or retrain it with rig train"
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _check_model_files(d: Path, man: dict[str, Any]) -> None:
+    """FormatError naming the first file of ``man["files"]`` that is missing or whose size or
+    sha256 differs (models saved before the checksums: only estimators.joblib must exist)."""
+    files = man.get("files")
+    if files is None:
+        files = {"estimators.joblib": {}}
+    if not isinstance(files, dict):
+        raise FormatError(f"{d / 'manifest.json'}: 'files' is not an object; {DAMAGED_MODEL_HINT}")
+    for name, want in sorted(files.items()):
+        f = d / name
+        if not f.is_file():
+            raise FormatError(f"{f}: model file missing; {DAMAGED_MODEL_HINT}")
+        if not isinstance(want, dict) or not want:
+            continue
+        size = f.stat().st_size
+        if "bytes" in want and size != want["bytes"]:
+            raise FormatError(
+                f"{f}: damaged model file ({size} bytes, the manifest says {want['bytes']}); "
+                f"{DAMAGED_MODEL_HINT}"
+            )
+        if "sha256" in want and _file_sha256(f) != want["sha256"]:
+            raise FormatError(
+                f"{f}: damaged model file (sha256 differs from the manifest's); "
+                f"{DAMAGED_MODEL_HINT}"
+            )
+
