@@ -1,4 +1,9 @@
-"""Fitting: the stages of ``fit_force_model`` on the training ranges of in-memory episodes.
+"""Fitting: the stages of ``ForceModel.fit`` on the training ranges of in-memory episodes.
+
+In order: the temporal stream (``fit_temporal_stream``), the fingertip colour map
+(``fit_colour_map``), the spatial streams with the temporal integrals and the colour
+estimate stacked in (``temporal_integrals``, ``fit_spatial_streams``) and the Kalman fusion
+(``fit_fusion``). Each stage takes and returns explicit per-episode arrays.
 
 Model selection is time-blocked cross-validation inside the training rows only
 (estimators.models); the Kalman filter's Q and R are learned on the *out-of-fold* training
@@ -9,7 +14,8 @@ predictions; test rows are never read: poisoning them leaves the fitted model bi
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -17,17 +23,9 @@ from dataset.errors import UsageError
 from estimators.config import TrainConfig
 from estimators.features import reason_code
 from estimators.fusion import ADC_FULL_SCALE, KalmanFusion, selection_note
-from estimators.model import ForceModel
 from estimators.models import StreamModel
 from estimators.preprocess import HAND_IMPLAUSIBLE
-from estimators.rows import (
-    EpisodeData,
-    _lead,
-    leaky_integrals,
-    learn_limits,
-    stream_rows,
-    training_hash,
-)
+from estimators.rows import EpisodeData, StreamRows, _lead, leaky_integrals, training_hash
 
 
 def _on_frames(
@@ -106,134 +104,197 @@ def _spatial_coverage(ep: EpisodeData) -> tuple[int, int]:
     return n_roi, n_marked
 
 
-def fit_force_model(
-    episodes: list[EpisodeData],
-    cfg: TrainConfig,
-    *,
-    on_progress: Callable[[str], None] | None = None,
-) -> ForceModel:
-    """Fit the whole estimator on the training ranges of ``episodes`` (never their tests)."""
-    say = on_progress or (lambda _m: None)
-    # the colour and temporal leads are chosen below among their candidates; rows are built
-    # without them (a config passed back in from a fitted model must not add a lead twice)
-    cfg = replace(cfg, colour_lead_frames=0, temporal_lead_frames=0)
-    limits = learn_limits(episodes, cfg)
-    per_ep_rows = [stream_rows(ep, ep.train, limits, cfg) for ep in episodes]
-    common = {
-        "candidates": cfg.candidates,
-        "n_folds": cfg.n_folds,
-        "guard": cfg.cv_guard_frames,
-        "random_state": cfg.seed,
-        "n_jobs": cfg.n_jobs,
-    }
+def kalman_choice(fusion: KalmanFusion, units: str = "N") -> str:
+    """One line on the Kalman fit: the method used and, when ``auto`` compared two, the
+    training-block MSE (in ``units`` squared) that decided."""
+    note = selection_note(fusion.to_dict(), units)
+    return f"Kalman fusion: Q and R by {fusion.method_}" + (f" ({note})" if note else "")
 
-    def gather(key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
-        Xl, yl, bl, where = [], [], [], []
-        for ei, ep in enumerate(episodes):
-            rows = per_ep_rows[ei]
-            X = getattr(rows, "X_" + key)
-            if X is None:
-                continue
-            y = getattr(rows, "y_" + key)
-            for a, b in ep.train:
-                m = np.isfinite(y[a:b]) & np.isfinite(X[a:b]).all(axis=1)
-                Xl.append(X[a:b][m])
-                yl.append(y[a:b][m])
-                bl.append(np.full(m.sum(), len(bl)))
-                where.append((ei, np.arange(a, b)[m]))
-        return np.concatenate(Xl), np.concatenate(yl), np.concatenate(bl), where
 
-    def choose_lead(
-        key: str, leads: tuple[int, ...], title: str, tag: str, candidates: tuple[str, ...],
-        digits: int, min_rows: int = 0,
-    ) -> tuple[StreamModel, int, list, dict[str, float]]:
-        """Fit the stream ``key`` ("t", "c") with its rows led by each of ``leads`` (shifted
-        within runs, so the same rows for every lead), keep the lead with the lowest ensemble
-        CV MSE and leave the rows led by it. Returns (model, lead, where, CV MSE by lead)."""
-        unled = [getattr(r, "X_" + key) for r in per_ep_rows]
+Say = Callable[[str], None]
 
-        def apply(lead: int) -> None:
-            for ei, ep in enumerate(episodes):
-                X = unled[ei]
-                led = _lead(X, np.isfinite(X).all(axis=1), ep.train, lead) if lead else X
-                setattr(per_ep_rows[ei], "X_" + key, led)
 
-        cv: dict[str, float] = {}
-        best: tuple[StreamModel, int, list] | None = None
-        for lead in leads:
-            apply(lead)
-            X_, y_, b_, where = gather(key)
-            if y_.size < min_rows:
-                raise UsageError(
-                    f"too few usable training frames ({y_.size} {tag}); record longer "
-                    "sessions or check the episode's valid mask"
-                )
-            if best is None:
-                say(f"{title}: {y_.size} frames x {X_.shape[1]} features")
-            pre = f"{tag} (lead {lead}) " if len(leads) > 1 else f"{tag} "
-            m = StreamModel(**{**common, "candidates": candidates}).fit(
-                X_, y_, b_, on_progress=lambda msg, pre=pre: say(pre + msg)
-            )
-            del X_, y_, b_  # one copy of the rows at a time (the colour map's are wide)
-            cv[str(lead)] = m.cv_mse_["ensemble"]
-            if best is None or cv[str(lead)] < best[0].cv_mse_["ensemble"]:
-                best = (m, lead, where)
-        assert best is not None  # leads is never empty
-        model, lead, where = best
-        apply(lead)
-        if len(cv) > 1:
-            say(
-                f"{title}: lead {lead} frames (CV MSE by lead: "
-                + ", ".join(f"{k}: {v:.{digits}f}" for k, v in cv.items())
-                + ")"
-            )
-        return model, lead, where, cv
+@dataclass
+class Gathered:
+    """A stream's usable training rows pooled over the episodes: inputs ``X``, labels ``y``,
+    the CV block of each row and ``where`` (episode index, frame indices per block, in
+    gathering order)."""
 
-    tm, best_t, where_t, t_lead_cv = choose_lead(
-        "t", cfg.temporal_leads, "temporal stream", "temporal", cfg.candidates, 4, min_rows=100
+    X: np.ndarray
+    y: np.ndarray
+    blocks: np.ndarray
+    where: list[tuple[int, np.ndarray]]
+
+
+def gather(
+    episodes: list[EpisodeData], X: list[np.ndarray | None], y: list[np.ndarray]
+) -> Gathered:
+    """The rows of every training range where the label and all inputs are finite (``X``,
+    ``y``: per episode, on its frame axis; an episode whose ``X`` is None has none); one CV
+    block per training range."""
+    Xl, yl, bl, where = [], [], [], []
+    for ei, ep in enumerate(episodes):
+        Xe, ye = X[ei], y[ei]
+        if Xe is None:
+            continue
+        for a, b in ep.train:
+            m = np.isfinite(ye[a:b]) & np.isfinite(Xe[a:b]).all(axis=1)
+            Xl.append(Xe[a:b][m])
+            yl.append(ye[a:b][m])
+            bl.append(np.full(m.sum(), len(bl)))
+            where.append((ei, np.arange(a, b)[m]))
+    return Gathered(np.concatenate(Xl), np.concatenate(yl), np.concatenate(bl), where)
+
+
+def stream_model(cfg: TrainConfig, candidates: tuple[str, ...]) -> StreamModel:
+    """An unfitted StreamModel searching ``candidates`` with the configuration's CV."""
+    return StreamModel(
+        candidates=candidates,
+        n_folds=cfg.n_folds,
+        guard=cfg.cv_guard_frames,
+        random_state=cfg.seed,
+        n_jobs=cfg.n_jobs,
     )
-    cfg = replace(cfg, temporal_lead_frames=best_t)
-    n_rows_t = sum(len(idx) for _, idx in where_t)
-    oof_t = _on_frames(tm.oof_, where_t, episodes)
-    n_base = per_ep_rows[0].X_s.shape[1]  # the spatial inputs before the temporal integrals
-    if cfg.spatial_integral_tau_s:
-        # stacking on the temporal stream's out-of-fold predictions (honest noise level)
-        for ei, ep in enumerate(episodes):
-            rows = per_ep_rows[ei]
-            li = leaky_integrals(
-                oof_t[ei], ep.train, ep.fps, cfg.spatial_integral_tau_s,
-                backward=cfg.integral_backward,
-            )
-            rows.X_s = np.concatenate([rows.X_s, li], axis=1)
-    cm = None
-    if cfg.colour_map and all(r.X_c is not None for r in per_ep_rows):
-        missing, marked = _colour_gaps(episodes)
-        if missing:
-            say(
-                f"colour map: {missing} of {marked} preprocessed training frames have no "
-                "colour row (the back of the hand was not tracked)"
-                + (
-                    "; keep the back of the hand in view behind the fingertips"
-                    if missing > 0.2 * marked
-                    else ""
-                )
-            )
-        capped = sorted({ep.fps for ep in episodes if cfg.colour_filter(ep.fps).cutoff_hz
-                         < (cfg.colour_cutoff_hz or cfg.cutoff_hz)})
-        if capped:
-            say(
-                f"colour map: the cut-off of {cfg.colour_cutoff_hz:g} Hz is above 0.4 of the "
-                f"frame rate at {', '.join(f'{f:.4g}' for f in capped)} fps; those cells are "
-                f"low-passed at {', '.join(f'{0.4 * f:.3g}' for f in capped)} Hz"
-            )
-        cm, best_lead, where_c, lead_cv = choose_lead(
-            "c", cfg.colour_leads, "colour map", "colour map", cfg.colour_candidates, 3
+
+
+def _too_few(n: int, tag: str) -> UsageError:
+    return UsageError(
+        f"too few usable training frames ({n} {tag}); record longer "
+        "sessions or check the episode's valid mask"
+    )
+
+
+@dataclass
+class LedStream:
+    """A stream fitted with its inputs led by the lead its CV chose."""
+
+    model: StreamModel
+    lead: int
+    #: the model's out-of-fold training predictions on each episode's frame axis
+    oof: list[np.ndarray]
+    n_rows: int
+    #: ensemble CV MSE by lead (str)
+    cv_by_lead: dict[str, float]
+
+
+def fit_led_stream(
+    episodes: list[EpisodeData],
+    X: list[np.ndarray],
+    y: list[np.ndarray],
+    leads: tuple[int, ...],
+    cfg: TrainConfig,
+    say: Say,
+    *,
+    title: str,
+    tag: str,
+    candidates: tuple[str, ...],
+    digits: int,
+    min_rows: int = 0,
+) -> LedStream:
+    """Fit a stream with its rows ``X`` led by each of ``leads`` (shifted within runs, so the
+    same rows for every lead) and keep the lead with the lowest ensemble CV MSE."""
+    cv: dict[str, float] = {}
+    best: tuple[StreamModel, int, list] | None = None
+    for lead in leads:
+        led = [
+            _lead(Xe, np.isfinite(Xe).all(axis=1), ep.train, lead) if lead else Xe
+            for Xe, ep in zip(X, episodes, strict=True)
+        ]
+        rows = gather(episodes, led, y)
+        del led
+        if rows.y.size < min_rows:
+            raise _too_few(rows.y.size, tag)
+        if best is None:
+            say(f"{title}: {rows.y.size} frames x {rows.X.shape[1]} features")
+        pre = f"{tag} (lead {lead}) " if len(leads) > 1 else f"{tag} "
+        m = stream_model(cfg, candidates).fit(
+            rows.X, rows.y, rows.blocks, on_progress=lambda msg, pre=pre: say(pre + msg)
         )
-        cfg = replace(cfg, colour_lead_frames=best_lead)
-        # stacking on the colour model's out-of-fold predictions (honest noise level)
-        oof_c = _on_frames(cm.oof_, where_c, episodes)
-        for ei, rows in enumerate(per_ep_rows):
-            rows.X_s = np.concatenate([rows.X_s, oof_c[ei][:, None]], axis=1)
+        where = rows.where
+        del rows  # one copy of the rows at a time (the colour map's are wide)
+        cv[str(lead)] = m.cv_mse_["ensemble"]
+        if best is None or cv[str(lead)] < best[0].cv_mse_["ensemble"]:
+            best = (m, lead, where)
+    assert best is not None  # leads is never empty
+    model, lead, where = best
+    if len(cv) > 1:
+        say(
+            f"{title}: lead {lead} frames (CV MSE by lead: "
+            + ", ".join(f"{k}: {v:.{digits}f}" for k, v in cv.items())
+            + ")"
+        )
+    n_rows = sum(len(idx) for _, idx in where)
+    return LedStream(model, lead, _on_frames(model.oof_, where, episodes), n_rows, cv)
+
+
+def fit_temporal_stream(
+    episodes: list[EpisodeData], rows: list[StreamRows], cfg: TrainConfig, say: Say
+) -> LedStream:
+    """The temporal stream (flow histograms -> force difference), its lead chosen by CV."""
+    return fit_led_stream(
+        episodes, [r.X_t for r in rows], [r.y_t for r in rows], cfg.temporal_leads, cfg, say,
+        title="temporal stream", tag="temporal", candidates=cfg.candidates, digits=4,
+        min_rows=100,
+    )
+
+
+def temporal_integrals(
+    episodes: list[EpisodeData], oof_t: list[np.ndarray], cfg: TrainConfig
+) -> list[np.ndarray] | None:
+    """Per episode, the leaky integrals of the temporal stream's out-of-fold predictions
+    (honest noise level) that the stacked spatial model takes; None without integrals."""
+    if not cfg.spatial_integral_tau_s:
+        return None
+    return [
+        leaky_integrals(
+            oof, ep.train, ep.fps, cfg.spatial_integral_tau_s, backward=cfg.integral_backward
+        )
+        for oof, ep in zip(oof_t, episodes, strict=True)
+    ]
+
+
+def _warn_colour_rows(episodes: list[EpisodeData], cfg: TrainConfig, say: Say) -> None:
+    """Name the training frames without a colour row and the frame rates too slow for the
+    colour map's cut-off."""
+    missing, marked = _colour_gaps(episodes)
+    if missing:
+        say(
+            f"colour map: {missing} of {marked} preprocessed training frames have no "
+            "colour row (the back of the hand was not tracked)"
+            + (
+                "; keep the back of the hand in view behind the fingertips"
+                if missing > 0.2 * marked
+                else ""
+            )
+        )
+    capped = sorted({ep.fps for ep in episodes if cfg.colour_filter(ep.fps).cutoff_hz
+                     < (cfg.colour_cutoff_hz or cfg.cutoff_hz)})
+    if capped:
+        say(
+            f"colour map: the cut-off of {cfg.colour_cutoff_hz:g} Hz is above 0.4 of the "
+            f"frame rate at {', '.join(f'{f:.4g}' for f in capped)} fps; those cells are "
+            f"low-passed at {', '.join(f'{0.4 * f:.3g}' for f in capped)} Hz"
+        )
+
+
+def fit_colour_map(
+    episodes: list[EpisodeData], rows: list[StreamRows], cfg: TrainConfig, say: Say
+) -> LedStream | None:
+    """The fingertip colour-map model (cells -> force), its lead chosen by CV; None when the
+    configuration or an episode's features have no colour map."""
+    X_c = [r.X_c for r in rows]
+    if not cfg.colour_map or any(x is None for x in X_c):
+        return None
+    _warn_colour_rows(episodes, cfg, say)
+    return fit_led_stream(
+        episodes, X_c, [r.y_c for r in rows], cfg.colour_leads, cfg, say,  # type: ignore[arg-type]
+        title="colour map", tag="colour map", candidates=cfg.colour_candidates, digits=3,
+    )
+
+
+def warn_about_training_rows(episodes: list[EpisodeData], say: Say) -> None:
+    """Name the episodes whose training frames the hand check marked or whose fingertip ROI
+    rarely had skin."""
     for ep in episodes:
         n_bad, n_train = _implausible_hands(ep)
         if n_bad > 0.01 * n_train:
@@ -251,7 +312,11 @@ def fit_force_model(
                 "(the skin model may have taken the desk or another skin-coloured surface for "
                 "skin); keep skin-coloured surfaces away from the hand or cover them"
             )
-    # sustained strong grips in the training rows (the colour of one needs time to settle)
+
+
+def sustained_grips(episodes: list[EpisodeData], say: Say) -> tuple[float, float]:
+    """(the largest force the training rows hold for HOLD_S, their largest label); says so
+    when no strong grip is sustained (the colour of one needs time to settle)."""
     units = episodes[0].label_units
     labels = [np.where(ep.usable, ep.force_mean_N, np.nan) for ep in episodes]
     sustained = max(
@@ -273,52 +338,83 @@ def fit_force_model(
             "sustained strong grip will read low. Record a few holds of a few seconds near the "
             "top of the force range"
         )
-    Xs_, ys_, bs_, where_s = gather("s")
-    if ys_.size < 100:
-        raise UsageError(
-            f"too few usable training frames ({ys_.size} spatial); record longer "
-            "sessions or check the episode's valid mask"
-        )
-    say(f"spatial stream: {ys_.size} frames x {Xs_.shape[1]} features")
-    spatial_common = common
-    if cm is not None and cfg.spatial_colour_estimate:
+    return sustained, peak
+
+
+@dataclass
+class SpatialStreams:
+    """The spatial models: ``stacked`` (with the temporal integrals, when there are any) and
+    ``alone`` (the paper's spatial stream, without them; None when there are none)."""
+
+    stacked: StreamModel
+    alone: StreamModel | None
+    #: out-of-fold training predictions of the one the Kalman filter observes, per episode
+    oof: list[np.ndarray]
+    n_rows: int
+    #: the range (max - min) of the stacked model's training labels
+    label_ptp: float
+
+
+def fit_spatial_streams(
+    episodes: list[EpisodeData],
+    X_s: list[np.ndarray],
+    y_s: list[np.ndarray],
+    integrals: slice,
+    colour: bool,
+    cfg: TrainConfig,
+    say: Say,
+) -> SpatialStreams:
+    """Fit the spatial model on ``X_s`` (per episode: the spatial features, the temporal
+    integrals in the columns ``integrals``, then the colour estimate when ``colour``) and,
+    when there are integrals, the same model without them."""
+    rows = gather(episodes, list(X_s), y_s)
+    if rows.y.size < 100:
+        raise _too_few(rows.y.size, "spatial")
+    say(f"spatial stream: {rows.y.size} frames x {rows.X.shape[1]} features")
+    candidates = cfg.candidates
+    if colour and cfg.spatial_colour_estimate:
         # the colour estimate (the last spatial input) is one more ensemble candidate
-        spatial_common = {**common, "candidates": (*cfg.candidates, "colour_estimate")}
-    sp = StreamModel(**spatial_common).fit(
-        Xs_, ys_, bs_, on_progress=lambda m: say(f"spatial {m}")
+        candidates = (*cfg.candidates, "colour_estimate")
+    stacked = stream_model(cfg, candidates).fit(
+        rows.X, rows.y, rows.blocks, on_progress=lambda m: say(f"spatial {m}")
     )
-    sp_alone = None
-    n_int = per_ep_rows[0].X_s.shape[1] - n_base - (cm is not None)
-    if n_int > 0:
+    oof = _on_frames(stacked.oof_, rows.where, episodes)
+    alone = None
+    if integrals.stop > integrals.start:
         # the paper's spatial stream, for the report: the same inputs without the temporal
         # integrals (fitted on its own rows: those where the picture gave features)
-        keep = np.r_[0:n_base, n_base + n_int : per_ep_rows[0].X_s.shape[1]]
-        for rows in per_ep_rows:
-            rows.X_a = rows.X_s[:, keep]
-        Xa_, ya_, ba_, where_a = gather("a")
-        say(f"spatial stream alone (no temporal integrals): {ya_.size} frames")
-        sp_alone = StreamModel(**spatial_common).fit(
-            Xa_, ya_, ba_, on_progress=lambda m: say(f"spatial alone {m}")
+        keep = np.r_[0 : integrals.start, integrals.stop : X_s[0].shape[1]]
+        rows_a = gather(episodes, [x[:, keep] for x in X_s], y_s)
+        say(f"spatial stream alone (no temporal integrals): {rows_a.y.size} frames")
+        alone = stream_model(cfg, candidates).fit(
+            rows_a.X, rows_a.y, rows_a.blocks, on_progress=lambda m: say(f"spatial alone {m}")
         )
-        del Xa_
-    # out-of-fold spatial predictions back on the frame axis, per training range
-    oof_s = _on_frames(sp.oof_, where_s, episodes)
-    if cfg.kalman_input == "spatial" and sp_alone is not None:
-        oof_s = _on_frames(sp_alone.oof_, where_a, episodes)
-    label_range = cfg.label_range_N
-    if label_range is None:
-        label_range = float(np.ptp(ys_)) or 1.0
-    scale = (label_range / ADC_FULL_SCALE) ** 2
+        if cfg.kalman_input == "spatial":
+            oof = _on_frames(alone.oof_, rows_a.where, episodes)
+    return SpatialStreams(stacked, alone, oof, int(rows.y.size), float(np.ptp(rows.y)))
+
+
+def fit_fusion(
+    episodes: list[EpisodeData],
+    oof_s: list[np.ndarray],
+    oof_t: list[np.ndarray],
+    rows: list[StreamRows],
+    label_range: float,
+    cfg: TrainConfig,
+    say: Say,
+) -> tuple[KalmanFusion, list[int]]:
+    """The Kalman fusion's Q and R from the out-of-fold force (``oof_s``) and force-difference
+    (``oof_t``) estimates, on the training range with the most frames where both exist (the
+    filter must not integrate across range gaps). Returns it and that range [episode, a, b]."""
     fusion = KalmanFusion(
-        scale=scale,
+        scale=(label_range / ADC_FULL_SCALE) ** 2,
         n_iter=cfg.kalman_em_iter,
         use_em=cfg.kalman_em_iter > 0,
         method=cfg.kalman_fit,
         # offline, the fused estimate of a recorded video is the RTS smoother's
         select_smooth=cfg.filter_mode == "zero_phase",
     )
-    # EM on the training range with the most frames where both streams have an out-of-fold
-    # estimate (the filter must not integrate across range gaps)
+
     def both(r: tuple[int, int, int]) -> int:
         ei, a, b = r
         return int((np.isfinite(oof_s[ei][a:b]) & np.isfinite(oof_t[ei][a:b])).sum())
@@ -331,10 +427,25 @@ def fit_force_model(
             "Kalman fusion cannot be fitted; check the messages above about the fingertip ROI"
         )
     ei, a, b = best
-    rows = per_ep_rows[ei]
-    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], rows.y_s[a:b], rows.y_t[a:b])
-    say(kalman_choice(fusion, units))
-    info = {
+    r = rows[ei]
+    fusion.fit(oof_s[ei][a:b], oof_t[ei][a:b], r.y_s[a:b], r.y_t[a:b])
+    say(kalman_choice(fusion, episodes[0].label_units))
+    return fusion, [ei, a, b]
+
+
+def training_info(
+    episodes: list[EpisodeData],
+    *,
+    spatial: SpatialStreams,
+    temporal: LedStream,
+    colour: LedStream | None,
+    label_range: float,
+    em_range: list[int],
+    grips: tuple[float, float],
+) -> dict[str, Any]:
+    """What the manifest records about the training data and the choices made on it."""
+    sustained, peak = grips
+    info: dict[str, Any] = {
         "training_data_sha256": training_hash(episodes),
         "training": {
             "episodes": [
@@ -349,10 +460,10 @@ def fit_force_model(
                 }
                 for ep in episodes
             ],
-            "rows_spatial": int(ys_.size),
-            "rows_temporal": n_rows_t,
+            "rows_spatial": spatial.n_rows,
+            "rows_temporal": temporal.n_rows,
             "label_range_N": label_range,
-            "kalman_em_range": [ei, a, b],
+            "kalman_em_range": em_range,
             # the largest force the training rows hold for HOLD_S, and their largest label
             "sustained_force_N": sustained,
             "hold_s": HOLD_S,
@@ -360,15 +471,7 @@ def fit_force_model(
         },
         "label_units": episodes[0].label_units,
     }
-    if cm is not None:
-        info["colour_lead_cv_mse"] = lead_cv
-    info["temporal_lead_cv_mse"] = t_lead_cv
-    return ForceModel(cfg, limits, sp, tm, fusion, info, cm, sp_alone)
-
-
-def kalman_choice(fusion: KalmanFusion, units: str = "N") -> str:
-    """One line on the Kalman fit: the method used and, when ``auto`` compared two, the
-    training-block MSE (in ``units`` squared) that decided."""
-    note = selection_note(fusion.to_dict(), units)
-    return f"Kalman fusion: Q and R by {fusion.method_}" + (f" ({note})" if note else "")
-
+    if colour is not None:
+        info["colour_lead_cv_mse"] = colour.cv_by_lead
+    info["temporal_lead_cv_mse"] = temporal.cv_by_lead
+    return info

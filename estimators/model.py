@@ -1,4 +1,4 @@
-"""The trained model: ``ForceModel`` (prediction, summaries, manifest, save and load).
+"""The model: ``ForceModel`` (fit, prediction, summaries, manifest, save and load).
 
 ``ForceModel.save(dir)`` writes ``manifest.json`` (schema "gripforce.model" v1: feature
 parameters, filter, limits, the chosen models and CV scores, Kalman Q/R, versions, training
@@ -12,6 +12,8 @@ import hashlib
 import json
 import os
 import platform
+from collections.abc import Callable
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -21,9 +23,19 @@ import numpy as np
 from dataset.errors import FormatError, UsageError
 from dataset.jsonutil import json_default, read_json_file
 from estimators.config import TrainConfig
+from estimators.fit import (
+    fit_colour_map,
+    fit_fusion,
+    fit_spatial_streams,
+    fit_temporal_stream,
+    sustained_grips,
+    temporal_integrals,
+    training_info,
+    warn_about_training_rows,
+)
 from estimators.fusion import KalmanFusion
 from estimators.models import StreamModel
-from estimators.rows import EpisodeData, Limits, leaky_integrals, stream_rows
+from estimators.rows import EpisodeData, Limits, leaky_integrals, learn_limits, stream_rows
 
 MODEL_SCHEMA = "gripforce.model"
 MODEL_SCHEMA_VERSION = 1
@@ -35,14 +47,15 @@ class ForceModel:
     def __init__(
         self,
         config: TrainConfig,
-        limits: Limits,
-        spatial: StreamModel,
-        temporal: StreamModel,
-        fusion: KalmanFusion,
-        info: dict[str, Any],
+        limits: Limits | None = None,
+        spatial: StreamModel | None = None,
+        temporal: StreamModel | None = None,
+        fusion: KalmanFusion | None = None,
+        info: dict[str, Any] | None = None,
         colour: StreamModel | None = None,
         spatial_alone: StreamModel | None = None,
     ) -> None:
+        """A fitted model from its parts, or ``ForceModel(config)`` to ``fit``."""
         self.config = config
         self.limits = limits
         # the spatial model the Kalman filter observes: with the temporal integrals stacked in
@@ -50,11 +63,60 @@ class ForceModel:
         self.spatial = spatial
         self.temporal = temporal
         self.fusion = fusion
-        self.info = info
+        self.info = info if info is not None else {}
         self.colour = colour
         # the paper's spatial stream: the same inputs without the temporal integrals (None
         # when there are none to leave out, or for models saved before it)
         self.spatial_alone = spatial_alone
+
+    # -- fitting ---------------------------------------------------------------------------
+    def fit(
+        self, episodes: list[EpisodeData], *, on_message: Callable[[str], None] | None = None
+    ) -> ForceModel:
+        """Fit every part on the training ranges of ``episodes`` (never their tests), stage by
+        stage (estimators.fit); the colour and temporal leads are chosen among their
+        candidates and set in ``config``. ``on_message`` gets the progress and the warnings
+        about the training rows. Returns self."""
+        say = on_message or (lambda _m: None)
+        # rows are built without the leads (a config passed back in from a fitted model must
+        # not add a lead twice)
+        cfg = replace(self.config, colour_lead_frames=0, temporal_lead_frames=0)
+        limits = learn_limits(episodes, cfg)
+        rows = [stream_rows(ep, ep.train, limits, cfg) for ep in episodes]
+        temporal = fit_temporal_stream(episodes, rows, cfg, say)
+        cfg = replace(cfg, temporal_lead_frames=temporal.lead)
+        X_s = [r.X_s for r in rows]
+        n_base = X_s[0].shape[1]  # the spatial inputs before the temporal integrals
+        integrals = temporal_integrals(episodes, temporal.oof, cfg)
+        if integrals is not None:
+            X_s = [np.concatenate([x, li], axis=1) for x, li in zip(X_s, integrals, strict=True)]
+        columns = slice(n_base, X_s[0].shape[1])
+        colour = fit_colour_map(episodes, rows, cfg, say)
+        if colour is not None:
+            cfg = replace(cfg, colour_lead_frames=colour.lead)
+            # stacking on the colour model's out-of-fold predictions (honest noise level)
+            X_s = [np.concatenate([x, c[:, None]], axis=1)
+                   for x, c in zip(X_s, colour.oof, strict=True)]
+        warn_about_training_rows(episodes, say)
+        grips = sustained_grips(episodes, say)
+        spatial = fit_spatial_streams(
+            episodes, X_s, [r.y_s for r in rows], columns, colour is not None, cfg, say
+        )
+        label_range = cfg.label_range_N
+        if label_range is None:
+            label_range = spatial.label_ptp or 1.0
+        fusion, em_range = fit_fusion(
+            episodes, spatial.oof, temporal.oof, rows, label_range, cfg, say
+        )
+        self.info = training_info(
+            episodes, spatial=spatial, temporal=temporal, colour=colour,
+            label_range=label_range, em_range=em_range, grips=grips,
+        )
+        self.config, self.limits, self.fusion = cfg, limits, fusion
+        self.spatial, self.spatial_alone = spatial.stacked, spatial.alone
+        self.temporal = temporal.model
+        self.colour = colour.model if colour is not None else None
+        return self
 
     # -- prediction ------------------------------------------------------------------------
     def predict_episode(
@@ -321,6 +383,17 @@ class ForceModel:
             cfg, lim, est["spatial"], est["temporal"], fusion, info, est.get("colour"),
             est.get("spatial_alone"),
         )
+
+
+def fit_force_model(
+    episodes: list[EpisodeData],
+    cfg: TrainConfig,
+    *,
+    on_progress: Callable[[str], None] | None = None,
+) -> ForceModel:
+    """Fit the whole estimator on the training ranges of ``episodes`` (never their tests):
+    ``ForceModel(cfg).fit(episodes, on_message=on_progress)``."""
+    return ForceModel(cfg).fit(episodes, on_message=on_progress)
 
 
 def check_model_output(out: Path) -> None:

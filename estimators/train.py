@@ -37,13 +37,14 @@ import numpy as np
 from dataset.errors import FormatError
 from estimators.config import KALMAN_INPUTS, PRESETS, TrainConfig, paper_preset
 from estimators.features import FeatureParams, RawFeatures
-from estimators.fit import HOLD_S, fit_force_model, kalman_choice, sustained_force_N
+from estimators.fit import HOLD_S, kalman_choice, sustained_force_N
 from estimators.model import (
     DAMAGED_MODEL_HINT,
     MODEL_SCHEMA,
     MODEL_SCHEMA_VERSION,
     ForceModel,
     check_model_output,
+    fit_force_model,
 )
 from estimators.rows import (
     EpisodeData,
@@ -164,6 +165,6 @@ def train_from_split(
         split_path, cfg.features, progress=progress, cache=cache, workers=workers,
         cluster=cluster,
     )
-    model = fit_force_model(eps, cfg, on_progress=on_message)
+    model = ForceModel(cfg).fit(eps, on_message=on_message)
     model.info["split"] = str(Path(split_path).resolve())
     return model, model.save(out)
