@@ -321,17 +321,34 @@ def _fmt(v: float, nd: int = 3) -> str:
 
 def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
     lines = ["# Force estimation report", ""]
-    names = [r.name for r in results]
     lines += ["Test frames only (one contiguous block per episode, never seen in training).", ""]
-    lines += ["## The paper's table (MSE in N^2, r2)", ""]
+    lines += _paper_table(results, model)
+    lines += _colour_only_notes(results)
+    lines += _band_section(results, model)
+    lines += _units_section(results)
+    lines += _models_section(model)
+    return "\n".join(lines)
+
+
+def _table_streams(model: ForceModel) -> list[str]:
+    """The streams of the report's tables: no integrals (or a model from before the split):
+    the stacked row is the spatial one, left out."""
+    return [k for k in STREAMS if k != "stacked" or model.spatial_alone is not None]
+
+
+def _observes_stacked(model: ForceModel) -> bool:
+    return model.spatial_alone is not None and model.config.kalman_input == "stacked"
+
+
+def _paper_table(results: list[EpisodeResult], model: ForceModel) -> list[str]:
+    """The paper's table on all test frames and on the covered ones, and what the Kalman
+    filter observes."""
+    names = [r.name for r in results]
+    lines = ["## The paper's table (MSE in N^2, r2)", ""]
     head = "| |" + "|".join(f" {n} MSE | {n} r2 " for n in names) + "|"
     lines += [head, "|---|" + "---|---|" * len(names)]
-    # no integrals (or a model from before the split): the stacked row is the spatial one
-    has_stacked = model.spatial_alone is not None
-    observes_stacked = has_stacked and model.config.kalman_input == "stacked"
-    for k in STREAMS:
-        if k == "stacked" and not has_stacked:
-            continue
+    observes_stacked = _observes_stacked(model)
+    for k in _table_streams(model):
         cells = "|".join(
             f" {_fmt(r.metrics[k]['mse_N2'], 4)} | {_fmt(r.metrics[k]['r2'])} " for r in results
         )
@@ -349,21 +366,23 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
         head,
         "|---|" + "---|---|" * len(names),
     ]
-    for k in STREAMS:
-        if k == "stacked" and not has_stacked:
-            continue
+    for k in _table_streams(model):
         cells = "|".join(
             f" {_fmt(r.metrics[k]['mse_N2_covered'], 4)} | {_fmt(r.metrics[k]['r2_covered'])} "
             for r in results
         )
         lines.append(f"| {STREAM_TITLES[k]} |{cells}|")
+    return lines + ["", _kalman_note(model)]
+
+
+def _kalman_note(model: ForceModel) -> str:
+    """What the Kalman filter observes, and which of its estimates is the fused one."""
     observed = (
         "the stacked model (spatial + temporal integrals)"
-        if observes_stacked
+        if _observes_stacked(model)
         else "the spatial stream"
     )
-    lines += [
-        "",
+    return (
         f"The Kalman filter observes {observed} and the temporal stream's force difference. "
         + (
             "This model's features were filtered offline (zero phase), so the RTS smoother is "
@@ -372,8 +391,13 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
             if model.config.filter_mode == "zero_phase"
             else "This model's features were filtered causally: the causal filter's fused "
             "estimate is what an online run gets."
-        ),
-    ]
+        )
+    )
+
+
+def _colour_only_notes(results: list[EpisodeResult]) -> list[str]:
+    """One paragraph per episode whose spatial estimates were partly the colour model's."""
+    lines: list[str] = []
     for r in results:
         if r.spatial_colour_only:
             lines += [
@@ -382,35 +406,46 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
                 f"{r.metrics['spatial']['n_frames']} scored frames is the colour model's alone "
                 "(no skin was found in the fingertip ROI there).",
             ]
-    if any(r.bands for r in results):
-        lines += [
-            "",
-            "## Error by force band",
-            "",
-            "Mean error (estimate - truth) and RMSE, N, in equal bands of the true force, with "
-            "the episode's training frames in the same band. A negative mean error at the top: "
-            "the estimate reads low where the training rows had few such forces.",
-            "",
-        ]
-        notes = [n for n in (beyond_training(r, model) for r in results) if n]
-        lines += [f"- {n}" for n in notes] + ([""] if notes else [])
-        lines += [
-            "| episode | band (N) | test frames | training frames | "
-            + " | ".join(f"{k} mean error | {k} RMSE" for k in BAND_STREAMS)
-            + " |",
-            "|---|---|---|---|" + "---|---|" * len(BAND_STREAMS),
-        ]
-        for r in results:
-            for i, b in enumerate((r.bands or {}).get(BAND_STREAMS[0], [])):
-                cells = " | ".join(
-                    f"{_fmt(r.bands[k][i]['mean_error_N'], 2)} | {_fmt(r.bands[k][i]['rmse_N'], 2)}"
-                    for k in BAND_STREAMS
-                )
-                lines.append(
-                    f"| {r.name} | {b['lo_N']:.1f}-{b['hi_N']:.1f} | {b['n_frames']} | "
-                    f"{b.get('train_frames', 'n/a')} | {cells} |"
-                )
-    lines += ["", "## RMSE and the paper's units", ""]
+    return lines
+
+
+def _band_section(results: list[EpisodeResult], model: ForceModel) -> list[str]:
+    """The error by force band (nothing when no episode has bands)."""
+    if not any(r.bands for r in results):
+        return []
+    lines = [
+        "",
+        "## Error by force band",
+        "",
+        "Mean error (estimate - truth) and RMSE, N, in equal bands of the true force, with "
+        "the episode's training frames in the same band. A negative mean error at the top: "
+        "the estimate reads low where the training rows had few such forces.",
+        "",
+    ]
+    notes = [n for n in (beyond_training(r, model) for r in results) if n]
+    lines += [f"- {n}" for n in notes] + ([""] if notes else [])
+    lines += [
+        "| episode | band (N) | test frames | training frames | "
+        + " | ".join(f"{k} mean error | {k} RMSE" for k in BAND_STREAMS)
+        + " |",
+        "|---|---|---|---|" + "---|---|" * len(BAND_STREAMS),
+    ]
+    for r in results:
+        for i, b in enumerate((r.bands or {}).get(BAND_STREAMS[0], [])):
+            cells = " | ".join(
+                f"{_fmt(r.bands[k][i]['mean_error_N'], 2)} | {_fmt(r.bands[k][i]['rmse_N'], 2)}"
+                for k in BAND_STREAMS
+            )
+            lines.append(
+                f"| {r.name} | {b['lo_N']:.1f}-{b['hi_N']:.1f} | {b['n_frames']} | "
+                f"{b.get('train_frames', 'n/a')} | {cells} |"
+            )
+    return lines
+
+
+def _units_section(results: list[EpisodeResult]) -> list[str]:
+    """RMSE per episode and stream in N, % of range and the paper's ADC counts."""
+    lines = ["", "## RMSE and the paper's units", ""]
     lines += [
         "| episode | stream | frames | RMSE (N) | RMSE (% of range) | MSE (ADC counts^2) |",
         "|---|---|---|---|---|---|",
@@ -422,13 +457,17 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
                 f"| {r.name} | {k} | {m['n_frames']} | {_fmt(m['rmse_N'])} | "
                 f"{_fmt(m['rmse_pct_range'], 1)} | {_fmt(m['mse_adc'], 1)} |"
             )
-    lines += [
+    return lines + [
         "",
         "Paper (raw ADC units): spatial 7350 / 17598, temporal 8332 / 567814, fused "
         "5795 / 15885 (MSE, videos 1 / 2); r2 0.905 / 0.878, 0.892 / -2.931, 0.925 / 0.890.",
         "",
     ]
-    lines += ["## Models", ""]
+
+
+def _models_section(model: ForceModel) -> list[str]:
+    """The fitted models' ensembles and CV scores, the Kalman covariances, the plots."""
+    lines = ["## Models", ""]
     streams = [("spatial", model.spatial), ("temporal", model.temporal)]
     if model.spatial_alone is not None:
         streams = [
@@ -445,7 +484,7 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
         lines.append(f"- {s}: ensemble weights {wt}; time-blocked CV MSE: {cv}")
     k = model.fusion.to_dict()
     units = model.info.get("label_units", "N")
-    lines += [
+    return lines + [
         f"- Kalman: Q = {np.round(np.array(k['Q']), 6).tolist()}, "
         f"R = {np.round(np.array(k['R']), 6).tolist()} ("
         + (
@@ -460,7 +499,6 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
         "Plots: `time_<episode>.png` (truth vs each stream vs fused), `scatter_<episode>.png`.",
         "",
     ]
-    return "\n".join(lines)
 
 
 def _plots(results: list[EpisodeResult], out: Path) -> None:
