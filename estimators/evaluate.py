@@ -331,8 +331,8 @@ def _markdown(results: list[EpisodeResult], model: ForceModel) -> str:
 
 
 def _table_streams(model: ForceModel) -> list[str]:
-    """The streams of the report's tables: no integrals (or a model from before the split):
-    the stacked row is the spatial one, left out."""
+    """The streams of the report's tables: without integrals the stacked row is the spatial
+    one, left out."""
     return [k for k in STREAMS if k != "stacked" or model.spatial_alone is not None]
 
 

@@ -95,18 +95,10 @@ class FeatureParams:
             return klass(**kw)
 
         return cls(
-            # a model from before the hand check and its table preprocesses as it did
-            preprocess=conv(
-                PreprocessParams,
-                {"hand_check": False, "hand_table": False, **d.get("preprocess", {})},
-            ),
-            spatial=conv(SpatialParams, d.get("spatial", {})),
-            temporal=conv(TemporalParams, d.get("temporal", {})),
-            # a model from before the colour map had none, and one from before the hand
-            # stabilisation a tool-frame grid
-            colour=conv(
-                ColourMapParams, {"stabilise": False, **d.get("colour", {"enabled": False})}
-            ),
+            preprocess=conv(PreprocessParams, d["preprocess"]),
+            spatial=conv(SpatialParams, d["spatial"]),
+            temporal=conv(TemporalParams, d["temporal"]),
+            colour=conv(ColourMapParams, d["colour"]),
         )
 
     @property

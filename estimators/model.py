@@ -1,9 +1,9 @@
 """The model: ``ForceModel`` (fit, prediction, summaries, manifest, save and load).
 
-``ForceModel.save(dir)`` writes ``manifest.json`` (schema "gripforce.model" v1: feature
+``ForceModel.save(dir)`` writes ``manifest.json`` (schema "gripforce.model" v2: feature
 parameters, filter, limits, the chosen models and CV scores, Kalman Q/R, versions, training
-data hash) and ``estimators.joblib`` (the fitted scikit-learn estimators); ``load`` checks
-the files against the manifest's checksums.
+data hash) and ``estimators.joblib`` (the fitted scikit-learn estimators); ``load`` refuses
+any other schema version and checks the files against the manifest's checksums.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from estimators.models import StreamModel
 from estimators.rows import EpisodeData, Limits, leaky_integrals, learn_limits, stream_rows
 
 MODEL_SCHEMA = "gripforce.model"
-MODEL_SCHEMA_VERSION = 1
+MODEL_SCHEMA_VERSION = 2
 
 
 class ForceModel:
@@ -66,7 +66,7 @@ class ForceModel:
         self.info = info if info is not None else {}
         self.colour = colour
         # the paper's spatial stream: the same inputs without the temporal integrals (None
-        # when there are none to leave out, or for models saved before it)
+        # when there are none to leave out)
         self.spatial_alone = spatial_alone
 
     # -- fitting ---------------------------------------------------------------------------
@@ -126,8 +126,8 @@ class ForceModel:
 
         Keys: ``spatial_N`` (the spatial stream alone, from the picture only),
         ``stacked_N`` (the spatial model with the temporal stream's integrals stacked in: what
-        the Kalman filter observes; equal to ``spatial_N`` without integrals or for models
-        saved before the split), ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman
+        the Kalman filter observes; equal to ``spatial_N`` without integrals),
+        ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman
         filter), ``fused_smooth_N`` (RTS), ``fused_dN``, ``colour_N`` (the colour-map model
         alone, NaN without one), ``spatial_colour_only`` (bool: the frame's spatial estimates
         are the colour model's, because the fingertip ROI had no skin); each range is
@@ -277,8 +277,9 @@ class ForceModel:
 
     @classmethod
     def load(cls, directory: str | os.PathLike[str]) -> ForceModel:
-        """Read a model directory; FormatError (exit 2) naming the damaged file when a file is
-        missing, truncated or changed since ``save`` (the manifest's ``files`` checksums)."""
+        """Read a model directory; FormatError (exit 2) for a manifest of another schema or
+        version, and naming the damaged file when a file is missing, truncated or changed
+        since ``save`` (the manifest's ``files`` checksums)."""
         import joblib
 
         d = Path(directory)
@@ -294,19 +295,13 @@ class ForceModel:
                 f"{str(d)!r} is not a model directory (no manifest.json); train one with rig train"
             )
         man = read_json_file(mpath, "model manifest", DAMAGED_MODEL_HINT)
-        if not isinstance(man, dict) or man.get("schema") != MODEL_SCHEMA:
-            got = man.get("schema") if isinstance(man, dict) else None
+        if not isinstance(man, dict):
+            man = {}
+        name, version = man.get("schema"), man.get("schema_version")
+        if name != MODEL_SCHEMA or type(version) is not int or version != MODEL_SCHEMA_VERSION:
             raise FormatError(
-                f"{mpath}: schema {got!r}, expected {MODEL_SCHEMA!r}; give the folder rig train "
-                "wrote"
-            )
-        version = man.get("schema_version")
-        if not isinstance(version, int):
-            raise FormatError(f"{mpath}: no integer schema_version; {DAMAGED_MODEL_HINT}")
-        if version > MODEL_SCHEMA_VERSION:
-            raise FormatError(
-                f"{mpath}: model schema_version {version} is newer "
-                "than this gripforce reads; update gripforce"
+                f"{mpath}: schema {name!r} version {version!r}, this gripforce reads "
+                f"{MODEL_SCHEMA!r} version {MODEL_SCHEMA_VERSION}; retrain the model with rig train"
             )
         _check_model_files(d, man)
         try:
@@ -335,26 +330,22 @@ class ForceModel:
             n_folds=tc["n_folds"],
             cv_guard_frames=tc["cv_guard_frames"],
             kalman_em_iter=tc["kalman_em_iter"],
-            spatial_delta_frames=tc.get("spatial_delta_frames", 0),
-            kalman_fit=tc.get("kalman_fit", "auto"),
-            # models from before this option observed the stacked spatial model
-            kalman_input=tc.get("kalman_input", "stacked"),
-            spatial_lead_frames=tc.get("spatial_lead_frames", 0),
-            spatial_integral_tau_s=tuple(tc.get("spatial_integral_tau_s", ())),
-            spatial_integral_backward=tc.get("spatial_integral_backward", False),
-            colour_map=bool(tc.get("colour_map", False)),
-            colour_candidates=tuple(tc.get("colour_candidates", ("pls8", "pls16"))),
-            # models from before this option filtered the colour map like everything else
-            colour_cutoff_hz=tc.get("colour_cutoff_hz"),
-            # models from before this option always had the deltas
-            colour_deltas=bool(tc.get("colour_deltas", True)),
-            colour_lead_candidates=tuple(tc.get("colour_lead_candidates", (0,))),
-            colour_lead_frames=int(tc.get("colour_lead_frames", 0)),
-            # models from before this option used the flow of the frame itself
-            temporal_lead_candidates=tuple(tc.get("temporal_lead_candidates", (0,))),
-            temporal_lead_frames=int(tc.get("temporal_lead_frames", 0)),
-            spatial_colour_estimate=bool(tc.get("spatial_colour_estimate", False)),
-            spatial_colour_fallback=bool(tc.get("spatial_colour_fallback", False)),
+            spatial_delta_frames=tc["spatial_delta_frames"],
+            kalman_fit=tc["kalman_fit"],
+            kalman_input=tc["kalman_input"],
+            spatial_lead_frames=tc["spatial_lead_frames"],
+            spatial_integral_tau_s=tuple(tc["spatial_integral_tau_s"]),
+            spatial_integral_backward=tc["spatial_integral_backward"],
+            colour_map=bool(tc["colour_map"]),
+            colour_candidates=tuple(tc["colour_candidates"]),
+            colour_cutoff_hz=tc["colour_cutoff_hz"],
+            colour_deltas=bool(tc["colour_deltas"]),
+            colour_lead_candidates=tuple(tc["colour_lead_candidates"]),
+            colour_lead_frames=int(tc["colour_lead_frames"]),
+            temporal_lead_candidates=tuple(tc["temporal_lead_candidates"]),
+            temporal_lead_frames=int(tc["temporal_lead_frames"]),
+            spatial_colour_estimate=bool(tc["spatial_colour_estimate"]),
+            spatial_colour_fallback=bool(tc["spatial_colour_fallback"]),
             label_range_N=tc["label_range_N"],
             seed=tc["seed"],
         )
@@ -363,12 +354,12 @@ class ForceModel:
             scale=k["scale"],
             n_iter=k["n_iter"],
             use_em=k["use_em"],
-            method=k.get("method", "auto"),
-            select_smooth=bool(k.get("select_smooth", False)),
+            method=k["method"],
+            select_smooth=bool(k["select_smooth"]),
         )
         fusion.Q_, fusion.R_ = np.array(k["Q"]), np.array(k["R"])
-        fusion.method_, fusion.train_mse_ = k.get("method_used", "em"), k.get("train_mse", {})
-        fusion.train_mse_smooth_ = k.get("train_mse_smooth", {})
+        fusion.method_, fusion.train_mse_ = k["method_used"], k["train_mse"]
+        fusion.train_mse_smooth_ = k["train_mse_smooth"]
         fusion.Q_init_, fusion.R_init_ = np.array(k["Q_init"]), np.array(k["R_init"])
         fusion.loglik_ = k["loglik"]
         lim = Limits(
@@ -380,8 +371,8 @@ class ForceModel:
             if key in man
         }
         return cls(
-            cfg, lim, est["spatial"], est["temporal"], fusion, info, est.get("colour"),
-            est.get("spatial_alone"),
+            cfg, lim, est["spatial"], est["temporal"], fusion, info, est["colour"],
+            est["spatial_alone"],
         )
 
 
@@ -423,10 +414,8 @@ def _file_sha256(path: Path) -> str:
 
 def _check_model_files(d: Path, man: dict[str, Any]) -> None:
     """FormatError naming the first file of ``man["files"]`` that is missing or whose size or
-    sha256 differs (models saved before the checksums: only estimators.joblib must exist)."""
+    sha256 differs."""
     files = man.get("files")
-    if files is None:
-        files = {"estimators.joblib": {}}
     if not isinstance(files, dict):
         raise FormatError(f"{d / 'manifest.json'}: 'files' is not an object; {DAMAGED_MODEL_HINT}")
     for name, want in sorted(files.items()):

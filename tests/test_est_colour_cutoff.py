@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from helpers.estimators import synthetic_episode
+from helpers.estimators import assert_refused_as_old, synthetic_episode
 
 from dataset.errors import UsageError
 from estimators.features import RawFeatures
@@ -100,7 +100,7 @@ def _eps() -> list[EpisodeData]:
     return out
 
 
-def test_the_cutoff_is_saved_and_old_models_keep_the_shared_one(tmp_path) -> None:
+def test_the_cutoff_is_saved_and_old_models_are_refused(tmp_path) -> None:
     model = fit_force_model(_eps(), replace(CFG, colour_cutoff_hz=8.0))
     d = model.save(tmp_path / "m")
     back = ForceModel.load(d)
@@ -110,12 +110,6 @@ def test_the_cutoff_is_saved_and_old_models_keep_the_shared_one(tmp_path) -> Non
     assert np.array_equal(p["colour_N"], q["colour_N"], equal_nan=True)
     man = json.loads((d / "manifest.json").read_text())
     assert man["train_config"]["colour_cutoff_hz"] == 8.0
-    del man["train_config"]["colour_cutoff_hz"]
-    (d / "manifest.json").write_text(json.dumps(man))
-    old = ForceModel.load(d)
-    assert old.config.colour_cutoff_hz is None
-    assert old.config.colour_filter(ep.fps).cutoff_hz == old.config.cutoff_hz == 3.0
-    # the colour rows of the old model are filtered at 3 Hz: its predictions differ
-    r = old.predict_episode(ep, ep.test)
-    assert not np.allclose(r["colour_N"][540:660], p["colour_N"][540:660])
+    # a model saved before the option (its colour rows filtered at 3 Hz) is refused
+    assert_refused_as_old(d, lambda man: man["train_config"].pop("colour_cutoff_hz"))
 

@@ -3,12 +3,11 @@ time-blocked CV among TrainConfig.colour_lead_candidates, saved, and used for pr
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
-from helpers.estimators import synthetic_episode
+from helpers.estimators import assert_refused_as_old, synthetic_episode
 
 from dataset.errors import UsageError
 from estimators.colourmap import ColourMapParams
@@ -70,14 +69,15 @@ def test_causal_filter_uses_no_colour_lead_and_leads_are_validated() -> None:
         TrainConfig(filter_mode="causal", spatial_lead_frames=0, colour_lead_frames=2)
 
 
-def test_models_saved_before_the_colour_lead_use_none(tmp_path) -> None:
+def test_models_saved_before_the_colour_lead_are_refused(tmp_path) -> None:
     d = fit_force_model(_eps(2), CFG).save(tmp_path / "m")
-    man = json.loads((d / "manifest.json").read_text())
-    for k in ("colour_lead_candidates", "colour_lead_frames"):
-        del man["train_config"][k]
-    (d / "manifest.json").write_text(json.dumps(man))
-    cfg = ForceModel.load(d).config
-    assert cfg.colour_lead_frames == 0 and cfg.colour_leads == (0,)
+    assert ForceModel.load(d).config.colour_lead_frames == 2
+
+    def before(man: dict) -> None:
+        for k in ("colour_lead_candidates", "colour_lead_frames"):
+            del man["train_config"][k]
+
+    assert_refused_as_old(d, before)
 
 
 def test_a_fitted_models_config_passed_back_in_does_not_lead_twice() -> None:

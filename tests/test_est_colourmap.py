@@ -6,6 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from helpers.estimators import assert_refused_as_old
 
 from dataset.errors import UsageError
 from estimators.colourmap import ColourMapExtractor, ColourMapParams, colour_features
@@ -174,12 +175,12 @@ def test_frames_before_the_reference_are_nan() -> None:
         ColourMapParams(track_box_mm=(50.0, 0.0, 40.0, 10.0))
 
 
-def test_models_from_before_the_stabilisation_keep_their_grid() -> None:
+def test_models_from_before_the_stabilisation_are_refused(tmp_path) -> None:
     new = FeatureParams()
     assert new.colour.stabilise
     d = new.to_dict()
-    assert FeatureParams.from_dict(d).colour.stabilise  # round trip
+    assert FeatureParams.from_dict(d) == new  # round trip
     del d["colour"]["stabilise"]  # a manifest written before the option existed
-    old = FeatureParams.from_dict(d)
-    assert not old.colour.stabilise and old.colour.enabled
-    assert old.key() != new.key()  # and its cache is a different one
+    assert_refused_as_old(
+        tmp_path / "m", manifest={"schema": "gripforce.model", "feature_params": d}
+    )

@@ -6,6 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from helpers.estimators import assert_refused_as_old
 
 from dataset.errors import UsageError
 from estimators.features import REASONS, FeatureParams
@@ -157,16 +158,18 @@ def test_leak_and_area_of_a_mask() -> None:
     assert not pre._plausible((tip, np.array([50.0, 50.0])), rim, 4.0)
 
 
-def test_params_are_checked_and_old_models_keep_their_preprocessing() -> None:
+def test_params_are_checked_and_old_models_are_refused(tmp_path) -> None:
     with pytest.raises(UsageError, match="hand_max_leak"):
         PreprocessParams(hand_max_leak=0.0)
     with pytest.raises(UsageError, match="skin_maha_fallbacks"):
         PreprocessParams(skin_maha_fallbacks=(2.0, -1.0))
     d = FeatureParams().to_dict()
     assert d["preprocess"]["hand_check"] is True
+    assert FeatureParams.from_dict(d) == FeatureParams()  # round trip
     del d["preprocess"]["hand_check"], d["preprocess"]["hand_table"]  # a manifest from before
-    pre = FeatureParams.from_dict(d).preprocess
-    assert pre.hand_check is False and pre.hand_table is False
+    assert_refused_as_old(
+        tmp_path / "m", manifest={"schema": "gripforce.model", "feature_params": d}
+    )
 
 
 def test_the_table_state_starts_another_preprocessor_where_this_one_is() -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers.estimators import synthetic_episode
+from helpers.estimators import assert_refused_as_old, synthetic_episode
 
 from dataset.errors import UsageError
 from estimators.features import RawFeatures
@@ -101,17 +101,13 @@ def test_spatial_estimate_falls_back_to_the_colour_model_without_roi_skin(
         assert np.isfinite(p["spatial_N"][rest]).all() and not p["spatial_colour_only"][rest].any()
 
 
-def test_models_saved_before_the_fallback_keep_nan(tmp_path) -> None:
-    import json
-
+def test_models_saved_before_the_fallback_are_refused(tmp_path) -> None:
     eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
     d = fit_force_model(eps, CFG).save(tmp_path / "m")
-    man = json.loads((d / "manifest.json").read_text())
-    del man["train_config"]["spatial_colour_fallback"]
-    (d / "manifest.json").write_text(json.dumps(man))
-    assert ForceModel.load(d).config.spatial_colour_fallback is False
+    assert ForceModel.load(d).config.spatial_colour_fallback is True
+    assert_refused_as_old(d, lambda man: man["train_config"].pop("spatial_colour_fallback"))
 
 
 def test_the_report_says_how_many_scored_frames_used_the_fallback(tmp_path) -> None:

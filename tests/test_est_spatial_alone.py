@@ -5,11 +5,10 @@ stream, the paper's fusion; "stacked" observes the stacked model)."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 
 import numpy as np
-from helpers.estimators import CFG, two_episodes
+from helpers.estimators import CFG, assert_refused_as_old, two_episodes
 
 from estimators.features import RawFeatures
 from estimators.train import EpisodeData, ForceModel, fit_force_model
@@ -55,25 +54,12 @@ def test_without_integrals_the_two_are_one(tmp_path) -> None:
     ep = two_episodes()[0]
     p = model.predict_episode(ep, ep.test)
     assert np.array_equal(p["spatial_N"], p["stacked_N"], equal_nan=True)
-    # a model saved before the split loads without the alone model and reports the stacked one
-    d = fit_force_model(two_episodes(), CFG).save(tmp_path / "m")
-    import joblib
-
-    est = joblib.load(d / "estimators.joblib")
-    del est["spatial_alone"]
-    joblib.dump(est, d / "estimators.joblib")
-    # such a model also predates the manifest's file checksums
-    man = json.loads((d / "manifest.json").read_text())
-    del man["files"]
-    (d / "manifest.json").write_text(json.dumps(man))
-    old = ForceModel.load(d)
-    assert old.spatial_alone is None
-    q = old.predict_episode(ep, ep.test)
-    assert np.array_equal(q["spatial_N"], q["stacked_N"], equal_nan=True)
+    # a model saved before the split (and the manifest's file checksums) is refused
+    d = model.save(tmp_path / "m")
+    assert_refused_as_old(d, lambda man: man.pop("files"))
 
 
 def test_the_kalman_filter_observes_the_stream_it_is_told_to(tmp_path) -> None:
-    import json
 
     import pytest
 
@@ -105,11 +91,7 @@ def test_the_kalman_filter_observes_the_stream_it_is_told_to(tmp_path) -> None:
         assert back.config.kalman_input == which
         assert np.array_equal(back.predict_episode(ep, ep.test)["fused_N"], p["fused_N"],
                               equal_nan=True)
-    # a manifest from before the option: the filter observed the stacked model
-    man_path = tmp_path / "stacked" / "manifest.json"
-    man = json.loads(man_path.read_text())
-    del man["train_config"]["kalman_input"]
-    man_path.write_text(json.dumps(man))
-    assert ForceModel.load(tmp_path / "stacked").config.kalman_input == "stacked"
+    # a manifest from before the option is refused
+    assert_refused_as_old(tmp_path / "stacked", lambda man: man["train_config"].pop("kalman_input"))
     with pytest.raises(UsageError, match="kalman_input"):
         replace(CFG, kalman_input="colour")

@@ -3,12 +3,11 @@ chosen by the temporal model's time-blocked CV (the tissue follows force with a 
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
-from helpers.estimators import CFG, two_episodes
+from helpers.estimators import CFG, assert_refused_as_old, two_episodes
 
 from dataset.errors import UsageError
 from estimators.features import RawFeatures
@@ -42,14 +41,13 @@ def test_the_cv_finds_the_flows_lag(tmp_path) -> None:
     assert back.config.temporal_lead_frames == 2
     assert np.array_equal(back.predict_episode(ep, ep.test)["temporal_dN"], p["temporal_dN"],
                           equal_nan=True)
-    # a manifest from before the option: no lead
-    man_path = tmp_path / "m" / "manifest.json"
-    man = json.loads(man_path.read_text())
-    for k in ("temporal_lead_candidates", "temporal_lead_frames"):
-        del man["train_config"][k]
-    man_path.write_text(json.dumps(man))
-    old = ForceModel.load(tmp_path / "m")
-    assert old.config.temporal_lead_frames == 0 and old.config.temporal_lead_candidates == (0,)
+    # a manifest from before the option is refused
+
+    def before(man: dict) -> None:
+        for k in ("temporal_lead_candidates", "temporal_lead_frames"):
+            del man["train_config"][k]
+
+    assert_refused_as_old(tmp_path / "m", before)
 
 
 def test_the_causal_filter_takes_no_lead() -> None:

@@ -5,6 +5,8 @@
   a few colour-map cells redden), with train and test ranges.
 - :func:`two_episodes` and :data:`CFG`: two such episodes with a test block each, and a small,
   quick training configuration.
+- :func:`assert_refused_as_old`: a model directory whose manifest was written before the
+  current schema version is refused, with the hint to retrain.
 - :func:`draw_scene`: a tiny hand-drawn scene (no dependency on rig.sim): a grey desk with
   noise and a skin-hued box far from the hand, a yellow anti-aliased marker at a sub-pixel
   position, a palm towards +X and two fingertips above and below the marker; with force the
@@ -13,14 +15,20 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable
+from pathlib import Path
+
 import cv2
 import numpy as np
+import pytest
 
+from dataset.errors import FormatError
 from estimators.colourmap import ColourMapParams
 from estimators.features import RawFeatures
 from estimators.spatial import N_FINE_TOTAL
 from estimators.temporal import TemporalParams
-from estimators.train import EpisodeData, TrainConfig
+from estimators.train import EpisodeData, ForceModel, TrainConfig
 
 
 def synthetic_episode(seed: int, n: int = 1400) -> EpisodeData:
@@ -72,6 +80,26 @@ def two_episodes() -> list[EpisodeData]:
         ep.train, ep.test = [(0, 500), (700, 900)], [(540, 660)]
         out.append(ep)
     return out
+
+
+def assert_refused_as_old(
+    model_dir: Path, edit: Callable[[dict], object] | None = None, *, manifest: dict | None = None
+) -> None:
+    """Rewrite ``model_dir``'s manifest (or write ``manifest``) as one from before the current
+    schema (schema_version 1, then ``edit``) and check ``ForceModel.load`` refuses it in one
+    line naming the manifest, the version found and how to get a model it reads."""
+    path = model_dir / "manifest.json"
+    man = manifest if manifest is not None else json.loads(path.read_text())
+    man["schema_version"] = 1
+    if edit is not None:
+        edit(man)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(man))
+    with pytest.raises(FormatError) as exc:
+        ForceModel.load(model_dir)
+    msg = str(exc.value)
+    assert "\n" not in msg and str(path) in msg and "version 1," in msg
+    assert msg.endswith("retrain the model with rig train")
 
 
 SHIFT = 8
