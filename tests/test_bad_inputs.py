@@ -346,6 +346,7 @@ def test_predict_on_a_video_without_a_hand_writes_empty_cells(
     _summary_matches_csv(rows, err)
 
 
+@pytest.mark.slow
 def test_predict_summary_counts_what_the_csv_holds(
         fx: Fx, tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
     rows, err = _predict(fx, fx.video, tmp_path / "f.csv", capfd)

@@ -36,6 +36,7 @@ def split_file(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_train_evaluate_predict(split_file: Path, tmp_path: Path, capsys) -> None:
     model = tmp_path / "model"
     rc = run(
@@ -154,6 +155,7 @@ def test_a_bad_train_option_is_refused_by_its_flag_before_any_work(
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Path,
                                                  monkeypatch) -> None:
     import h5py
@@ -199,6 +201,7 @@ def test_parallel_extraction_matches_one_process(split_file: Path, tmp_path: Pat
     assert np.abs(sa - sb).sum() <= 0.05 * sa.sum()  # (150 warm-up frames here, 300 by default)
 
 
+@pytest.mark.slow
 def test_a_failing_worker_is_reported_and_leaves_no_files(split_file: Path, tmp_path: Path,
                                                          monkeypatch) -> None:
     from dataset.episode import Episode
@@ -276,6 +279,7 @@ def test_ceiling_benchmark_refuses_a_broken_split_in_one_line(tmp_path: Path, ca
     assert err.startswith("error: ") and err.count("\n") == 1, err
 
 
+@pytest.mark.slow
 def test_train_preset_paper(split_file: Path, tmp_path: Path, capsys) -> None:
     """`rig train --preset paper`: the paper's pipeline, none of the project's additions, and
     `rig evaluate` scores it, also on the covered test frames."""

@@ -67,6 +67,7 @@ def test_the_colour_cutoff_filters_the_colour_cells_only() -> None:
     ).cutoff_hz == 3.0
 
 
+@pytest.mark.slow
 def test_a_slow_camera_keeps_the_default_usable() -> None:
     ep = _wobbling_cells(synthetic_episode(2, N), 1.0, fps=15.0)
     cfg = CFG.colour_filter(15.0)
@@ -100,6 +101,7 @@ def _eps() -> list[EpisodeData]:
     return out
 
 
+@pytest.mark.slow
 def test_the_cutoff_is_saved_and_old_models_are_refused(tmp_path) -> None:
     model = fit_force_model(_eps(), replace(CFG, colour_cutoff_hz=8.0))
     d = model.save(tmp_path / "m")

@@ -42,6 +42,7 @@ def _eps(lag: int) -> list[EpisodeData]:
 
 
 @pytest.mark.parametrize("lag", [0, 2])
+@pytest.mark.slow
 def test_the_cv_picks_the_lead_that_undoes_the_colour_lag(lag: int, tmp_path) -> None:
     said: list[str] = []
     model = fit_force_model(_eps(lag), CFG, on_progress=said.append)
@@ -58,6 +59,7 @@ def test_the_cv_picks_the_lead_that_undoes_the_colour_lag(lag: int, tmp_path) ->
     assert np.sqrt(np.nanmean(err**2)) < 0.3
 
 
+@pytest.mark.slow
 def test_causal_filter_uses_no_colour_lead_and_leads_are_validated() -> None:
     cfg = replace(CFG, filter_mode="causal", spatial_lead_frames=0)
     assert cfg.colour_leads == (0,)
@@ -69,6 +71,7 @@ def test_causal_filter_uses_no_colour_lead_and_leads_are_validated() -> None:
         TrainConfig(filter_mode="causal", spatial_lead_frames=0, colour_lead_frames=2)
 
 
+@pytest.mark.slow
 def test_models_saved_before_the_colour_lead_are_refused(tmp_path) -> None:
     d = fit_force_model(_eps(2), CFG).save(tmp_path / "m")
     assert ForceModel.load(d).config.colour_lead_frames == 2
@@ -80,6 +83,7 @@ def test_models_saved_before_the_colour_lead_are_refused(tmp_path) -> None:
     assert_refused_as_old(d, before)
 
 
+@pytest.mark.slow
 def test_a_fitted_models_config_passed_back_in_does_not_lead_twice() -> None:
     first = fit_force_model(_eps(2), CFG)
     assert first.config.colour_lead_frames == 2

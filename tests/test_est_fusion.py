@@ -106,6 +106,7 @@ def test_em_matches_pykalman() -> None:
 
 
 @pytest.mark.parametrize("method", ["em", "supervised", "auto"])
+@pytest.mark.slow
 def test_fusion_beats_spatial_alone(method: str) -> None:
     f, z = _simulate(2000, 5)
     df = np.diff(f, prepend=f[0])
@@ -169,6 +170,7 @@ def test_supervised_covariances_recover_the_noise() -> None:
     assert Q[0, 0] < 5e-3  # second difference of a smooth force
 
 
+@pytest.mark.slow
 def test_auto_selects_by_the_smoother_for_offline_models() -> None:
     # a spatial estimate that lags the force by 15 frames (as blanching does) and a good force
     # difference: the causal filter does better with EM, the smoother with the supervised

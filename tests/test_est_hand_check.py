@@ -65,6 +65,7 @@ def _precision_recall(g, sc: Scene, tl: object, i: int) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize("seed", [3, 11])
+@pytest.mark.slow
 def test_an_oak_desk_that_passes_the_skin_model_is_kept_out(seed: int) -> None:
     # the oak desk's chroma is a few units from the skin's: the default model takes it in
     old, _, sc, tl = _run(seed, OLD)
@@ -81,6 +82,7 @@ def test_an_oak_desk_that_passes_the_skin_model_is_kept_out(seed: int) -> None:
     assert d_new > 1.5 * d_old
 
 
+@pytest.mark.slow
 def test_a_model_of_the_fingertip_alone_is_widened_to_the_hand() -> None:
     # seed 12: the seed ring's two clusters are the redder fingertip and the finger; keeping
     # one left a hand mask of the fingertip, and marker 2 on top of marker 1
@@ -93,6 +95,7 @@ def test_a_model_of_the_fingertip_alone_is_widened_to_the_hand() -> None:
     assert precision > 0.95 and recall > 0.8
 
 
+@pytest.mark.slow
 def test_where_the_default_model_works_the_table_costs_little() -> None:
     old, _, sc, tl = _run(1, OLD)
     p_old, r_old = _precision_recall(old[-1], sc, tl, N_FRAMES - 1)
@@ -104,6 +107,7 @@ def test_where_the_default_model_works_the_table_costs_little() -> None:
         assert a.ok and b.ok and np.hypot(*(a.m2_px - b.m2_px)) < 3.0
 
 
+@pytest.mark.slow
 def test_a_desk_that_turns_skin_coloured_in_warmer_light_is_kept_out() -> None:
     # seed 1's birch desk: the light warms by 6 % (red up, blue down) over one second; the
     # running skin model follows the hand, and without the table the desk above the index

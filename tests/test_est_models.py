@@ -123,6 +123,7 @@ def test_a_force_is_never_predicted_below_zero() -> None:
     assert lifted.y_range_[0] == pytest.approx((x + 20).min() - 0.1 * np.ptp(x))
 
 
+@pytest.mark.slow
 def test_a_forest_gives_the_same_bits_every_training() -> None:
     # a forest predicting in parallel added its trees up in the threads' finishing order, so
     # the out-of-fold estimates (and with them the ensemble's near-ties) moved between runs

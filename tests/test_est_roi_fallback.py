@@ -29,6 +29,7 @@ def _no_roi_skin(ep: EpisodeData, a: int = 0, b: int | None = None) -> EpisodeDa
                        test=ep.test, content_sha256=ep.content_sha256)
 
 
+@pytest.mark.slow
 def test_an_episode_without_roi_skin_is_named_and_the_kalman_fit_avoids_it() -> None:
     big = synthetic_episode(1, 1400)
     big.train, big.test = [(0, 1000), (1200, 1400)], [(1060, 1140)]
@@ -54,6 +55,7 @@ def test_no_roi_skin_anywhere_is_a_usage_error() -> None:
         fit_force_model([_no_roi_skin(ep) for ep in eps], CFG)
 
 
+@pytest.mark.slow
 def test_no_range_with_both_streams_is_a_usage_error() -> None:
     from dataclasses import replace
 
@@ -69,6 +71,7 @@ def test_no_range_with_both_streams_is_a_usage_error() -> None:
 
 
 @pytest.mark.parametrize("fallback", [True, False])
+@pytest.mark.slow
 def test_spatial_estimate_falls_back_to_the_colour_model_without_roi_skin(
     fallback: bool, tmp_path
 ) -> None:
@@ -101,6 +104,7 @@ def test_spatial_estimate_falls_back_to_the_colour_model_without_roi_skin(
         assert np.isfinite(p["spatial_N"][rest]).all() and not p["spatial_colour_only"][rest].any()
 
 
+@pytest.mark.slow
 def test_models_saved_before_the_fallback_are_refused(tmp_path) -> None:
     eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:
@@ -110,6 +114,7 @@ def test_models_saved_before_the_fallback_are_refused(tmp_path) -> None:
     assert_refused_as_old(d, lambda man: man["train_config"].pop("spatial_colour_fallback"))
 
 
+@pytest.mark.slow
 def test_the_report_says_how_many_scored_frames_used_the_fallback(tmp_path) -> None:
     from estimators.evaluate import evaluate_episode, write_report
 
@@ -125,6 +130,7 @@ def test_the_report_says_how_many_scored_frames_used_the_fallback(tmp_path) -> N
     assert "ep2: the spatial estimate" not in md
 
 
+@pytest.mark.slow
 def test_frames_the_hand_check_marked_are_counted_in_training() -> None:
     from estimators.features import reason_code
     from estimators.preprocess import HAND_IMPLAUSIBLE

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from helpers.estimators import CFG, assert_refused_as_old, two_episodes
 
 from estimators.features import RawFeatures
@@ -27,6 +28,7 @@ def _scrambled_flow(ep: EpisodeData) -> EpisodeData:
                        test=ep.test, content_sha256=ep.content_sha256)
 
 
+@pytest.mark.slow
 def test_the_spatial_stream_alone_never_sees_the_temporal_stream(tmp_path) -> None:
     model = fit_force_model(two_episodes(), CFG)
     assert model.spatial_alone is not None
@@ -48,6 +50,7 @@ def test_the_spatial_stream_alone_never_sees_the_temporal_stream(tmp_path) -> No
         assert np.array_equal(p[k], r[k], equal_nan=True)
 
 
+@pytest.mark.slow
 def test_without_integrals_the_two_are_one(tmp_path) -> None:
     model = fit_force_model(two_episodes(), replace(CFG, spatial_integral_tau_s=()))
     assert model.spatial_alone is None
@@ -59,6 +62,7 @@ def test_without_integrals_the_two_are_one(tmp_path) -> None:
     assert_refused_as_old(d, lambda man: man.pop("files"))
 
 
+@pytest.mark.slow
 def test_the_kalman_filter_observes_the_stream_it_is_told_to(tmp_path) -> None:
 
     import pytest

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from helpers.estimators import synthetic_episode
 
 from estimators.colourmap import ColourMapParams
@@ -29,6 +30,7 @@ def _poison(ep: EpisodeData, rng: np.random.Generator) -> EpisodeData:
                        content_sha256=ep.content_sha256)
 
 
+@pytest.mark.slow
 def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
     cfg = TrainConfig(features=FeatureParams(), candidates=("ridge", "knn"), n_folds=3,
                       kalman_em_iter=3)
@@ -66,6 +68,7 @@ def test_poisoned_test_frames_leave_the_model_bit_identical() -> None:
     assert not np.array_equal(moved.colour.oof_, clean.colour.oof_)
 
 
+@pytest.mark.slow
 def test_colour_deltas_option_widens_the_colour_inputs_and_is_saved(tmp_path) -> None:
     from estimators.train import ForceModel
 
@@ -89,6 +92,7 @@ def test_colour_deltas_option_widens_the_colour_inputs_and_is_saved(tmp_path) ->
         assert np.array_equal(p["colour_N"], q["colour_N"], equal_nan=True)
 
 
+@pytest.mark.slow
 def test_training_says_how_many_frames_lack_a_colour_row() -> None:
     eps = [synthetic_episode(1, 900), synthetic_episode(2, 900)]
     for ep in eps:

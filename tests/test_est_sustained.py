@@ -7,6 +7,7 @@ from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 from helpers.estimators import CFG, two_episodes
 
 from estimators.evaluate import EpisodeResult, beyond_training
@@ -38,6 +39,7 @@ def _spiky(ep: EpisodeData) -> EpisodeData:
     return replace(ep, force_mean_N=f, dforce_raw_N=np.diff(f, prepend=np.nan))
 
 
+@pytest.mark.slow
 def test_training_without_a_strong_hold_is_named() -> None:
     msgs: list[str] = []
     eps = [_spiky(ep) for ep in two_episodes()]

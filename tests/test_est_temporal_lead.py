@@ -25,6 +25,7 @@ def _lagged_flow(ep: EpisodeData, lag: int) -> EpisodeData:
     return replace(ep, raw=raw)
 
 
+@pytest.mark.slow
 def test_the_cv_finds_the_flows_lag(tmp_path) -> None:
     cfg = replace(CFG, temporal_lead_candidates=(0, 1, 2, 3))
     model = fit_force_model([_lagged_flow(ep, 2) for ep in two_episodes()], cfg)

@@ -255,6 +255,7 @@ def test_flash_to_a_missing_port_is_exit_2(tmp_path):
 
 
 @needs_avrdude
+@pytest.mark.slow
 def test_flash_to_a_port_with_nothing_behind_it(tmp_path):
     """A pty nobody answers on (a serial adapter with no board): the real avrdude gives up and
     rig says what to check, in one line, exit 1."""

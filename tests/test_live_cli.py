@@ -61,6 +61,7 @@ def _col(rows: list[dict[str, str]], key: str) -> np.ndarray:
     return np.array([float(r[key]) if r[key] != "" else np.nan for r in rows])
 
 
+@pytest.mark.slow
 def test_live_file_equals_predict_causal_column(trained, tmp_path, capsys) -> None:
     """Every frame of the video through `rig live --camera FILE` (no --realtime: nothing
     dropped) gives the CSV of `rig predict`'s causal fused column, frame for frame."""
@@ -239,6 +240,7 @@ def test_live_lsl_and_a_camera_stream_that_dies(trained, tmp_path) -> None:
         assert np.min(np.abs(csv_fused[np.isfinite(csv_fused)] - v)) <= 1e-4 * max(1.0, abs(v))
 
 
+@pytest.mark.slow
 def test_live_ctrl_c_ends_cleanly(trained, tmp_path) -> None:
     """SIGINT (Ctrl-C) mid-run: exit 0, the summary printed, the CSV closed with its rows."""
     out = tmp_path / "live.csv"

@@ -42,6 +42,7 @@ def _read_all(path: Path) -> tuple[list[np.ndarray], list[float]]:
     return frames, pos
 
 
+@pytest.mark.slow
 def test_video_decodes_at_stated_rate_and_count(session) -> None:
     out, res = session
     fps, n, w, h = probe_video(out / "video.mov")

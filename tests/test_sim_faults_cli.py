@@ -12,11 +12,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from rig.cli import run
 
 RIG = [sys.executable, "-c", "import sys; from rig.cli import main; sys.argv[0] = 'rig'; main()"]
 
 
+@pytest.mark.slow
 def test_injected_faults_match_what_the_recording_reports(tmp_path: Path, capsys) -> None:
     sim = subprocess.Popen(
         [*RIG, "simulate", "--speed", "0", "--seed", "2", "--drop-rate", "0.002",
