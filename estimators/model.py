@@ -59,8 +59,8 @@ class ForceModel:
         """A fitted model from its parts, or ``ForceModel(config)`` to ``fit``."""
         self.config = config
         self.limits = limits
-        # the spatial model the Kalman filter observes: with the temporal integrals stacked in
-        # (when spatial_integral_tau_s is set), so it already fuses the two streams
+        # the spatial model with the temporal integrals stacked in (when spatial_integral_tau_s
+        # is set), so it already combines the two streams
         self.spatial = spatial
         self.temporal = temporal
         self.fusion = fusion
@@ -126,8 +126,9 @@ class ForceModel:
         """Per-frame predictions (F,) over ``ranges`` (NaN elsewhere).
 
         Keys: ``spatial_N`` (the spatial stream alone, from the picture only),
-        ``stacked_N`` (the spatial model with the temporal stream's integrals stacked in: what
-        the Kalman filter observes; equal to ``spatial_N`` without integrals),
+        ``stacked_N`` (the spatial model with the temporal stream's integrals stacked in; equal
+        to ``spatial_N`` without integrals; the Kalman filter observes the one
+        ``config.kalman_input`` names),
         ``temporal_dN`` (N/frame), ``fused_N`` (causal Kalman
         filter), ``fused_smooth_N`` (RTS), ``fused_dN``, ``colour_N`` (the colour-map model
         alone, NaN without one), ``spatial_colour_only`` (bool: the frame's spatial estimates
@@ -135,6 +136,8 @@ class ForceModel:
         filtered independently. No force is below 0 N when no training label was; the causal
         ``fused_N`` is NaN before a range's first force estimate.
         """
+        if self.spatial is None or self.temporal is None or self.fusion is None:
+            raise UsageError("this ForceModel is not fitted; call fit() or ForceModel.load()")
         if self.colour is not None and ep.raw.colour_map is None:
             raise UsageError(
                 f"{ep.name}: this model uses the fingertip colour map but the features have "

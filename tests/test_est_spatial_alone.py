@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from helpers.estimators import CFG, assert_refused_as_old, two_episodes
 
+from dataset.errors import UsageError
 from estimators.features import RawFeatures
 from estimators.train import EpisodeData, ForceModel, fit_force_model
 
@@ -99,3 +100,11 @@ def test_the_kalman_filter_observes_the_stream_it_is_told_to(tmp_path) -> None:
     assert_refused_as_old(tmp_path / "stacked", lambda man: man["train_config"].pop("kalman_input"))
     with pytest.raises(UsageError, match="kalman_input"):
         replace(CFG, kalman_input="colour")
+
+
+def test_an_unfitted_model_says_so() -> None:
+    from estimators.train import TrainConfig
+
+    ep = two_episodes()[0]
+    with pytest.raises(UsageError, match="not fitted"):
+        ForceModel(TrainConfig()).predict_episode(ep, ep.test)
