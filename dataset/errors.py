@@ -20,6 +20,25 @@ class UsageError(GripforceError, ValueError):
     exit_code = 2
 
 
+class ChoiceError(UsageError):
+    """A setting outside its choices. ``field`` names the setting (a config field such as
+    ``kalman_input``), ``allowed`` its choices and ``got`` the values refused, so that a
+    command line can name its own flag for it."""
+
+    def __init__(self, field: str, allowed: tuple[str, ...], got: list[str]) -> None:
+        self.field, self.allowed, self.got = field, tuple(allowed), list(got)
+        super().__init__(
+            f"{field} takes {', '.join(self.allowed)}, got {', '.join(map(repr, self.got))}"
+        )
+
+
+def check_choice(field: str, values: tuple[str, ...], allowed: tuple[str, ...]) -> None:
+    """Raise :class:`ChoiceError` for the ``values`` of ``field`` that are not ``allowed``."""
+    bad = [v for v in values if v not in allowed]
+    if bad:
+        raise ChoiceError(field, tuple(allowed), bad)
+
+
 class FormatError(GripforceError, ValueError):
     """A file is not the gripforce format it should be (wrong schema, version, missing fields)."""
 

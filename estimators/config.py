@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from dataset.errors import UsageError
+from dataset.errors import UsageError, check_choice
 from estimators.features import FeatureParams
 from estimators.filtering import FILTER_MODES
 from estimators.fusion import KALMAN_FITS
@@ -17,6 +17,14 @@ from estimators.fusion import KALMAN_FITS
 #: What the Kalman filter may observe as the force: the spatial stream alone (the paper's), or
 #: the spatial model with the temporal stream's integrals stacked in.
 KALMAN_INPUTS: tuple[str, ...] = ("spatial", "stacked")
+
+
+def model_families() -> tuple[str, ...]:
+    """The model families a stream's ensemble may search (``candidates``); the colour model's
+    estimate is offered to the spatial ensemble by itself, not searched."""
+    from estimators.models import candidate_models
+
+    return tuple(k for k in candidate_models() if k != "colour_estimate")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -134,23 +142,17 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.spatial_lead_frames and self.filter_mode == "causal":
             raise UsageError("spatial_lead_frames looks into the future; it needs zero_phase")
-        if self.filter_mode not in FILTER_MODES:
-            raise UsageError(f"filter_mode must be one of {FILTER_MODES}, got {self.filter_mode!r}")
+        check_choice("filter_mode", (self.filter_mode,), FILTER_MODES)
         if self.n_folds < 2:
             raise UsageError(f"n_folds must be >= 2, got {self.n_folds}")
-        if self.kalman_fit not in KALMAN_FITS:
-            raise UsageError(
-                f"kalman_fit must be one of {', '.join(KALMAN_FITS)}, got {self.kalman_fit!r}"
-            )
-        if self.kalman_input not in KALMAN_INPUTS:
-            raise UsageError(
-                f"kalman_input must be one of {', '.join(KALMAN_INPUTS)}, got {self.kalman_input!r}"
-            )
+        check_choice("kalman_fit", (self.kalman_fit,), KALMAN_FITS)
+        check_choice("kalman_input", (self.kalman_input,), KALMAN_INPUTS)
+        check_choice("candidates", self.candidates or ("",), model_families())
         if self.spatial_delta_frames < 0 or self.spatial_lead_frames < 0:
             raise UsageError("spatial_delta_frames and spatial_lead_frames must be >= 0")
         if any(not (t > 0) for t in self.spatial_integral_tau_s):
             raise UsageError("spatial_integral_tau_s must all be > 0 s")
-        if "colour_estimate" in (*self.candidates, *self.colour_candidates):
+        if "colour_estimate" in self.colour_candidates:
             raise UsageError(
                 "colour_estimate is not a model family to search (the spatial stream adds "
                 "it when it has a colour map); leave it out of the model lists"

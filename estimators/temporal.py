@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dataset.errors import UsageError
+from dataset.errors import UsageError, check_choice
 from dataset.jsonutil import dataclass_dict
 from estimators.preprocess import FrameGeometry
 from estimators.resample import Pyramid, warp_to_norm
@@ -66,9 +66,8 @@ class TemporalParams:
     fine_half_bins: int = 96
 
     def __post_init__(self) -> None:
+        check_choice("features.temporal.method", (self.method,), FLOW_METHODS)
         problems = []
-        if self.method not in FLOW_METHODS:
-            problems.append(f"method must be one of {FLOW_METHODS}, got {self.method!r}")
         if self.dis_preset not in DIS_PRESETS:
             problems.append(
                 f"dis_preset must be one of {tuple(DIS_PRESETS)}, got {self.dis_preset!r}"

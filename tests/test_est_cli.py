@@ -308,3 +308,21 @@ def test_train_preset_paper(split_file: Path, tmp_path: Path, capsys) -> None:
         assert m["stacked"]["mse_N2"] == pytest.approx(m["spatial"]["mse_N2"])
     assert run(["train", str(split_file), "-o", str(tmp_path / "x"), "--preset", "best"]) == 2
     assert "--preset" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"kalman_input": "colour"}, "kalman_input"),
+        ({"filter_mode": "online"}, "filter_mode"),
+        ({"candidates": ("ridge", "svm")}, "candidates"),
+    ],
+)
+def test_the_choice_rules_live_in_the_train_config(kwargs: dict, field: str) -> None:
+    """`rig train` names its flag, but the rule is TrainConfig's (one place to change it)."""
+    from dataset.errors import ChoiceError
+    from estimators.train import TrainConfig
+
+    with pytest.raises(ChoiceError) as exc:
+        TrainConfig(**kwargs)
+    assert exc.value.field == field and exc.value.got and exc.value.allowed

@@ -122,34 +122,14 @@ def train_cmd(
     _report_training(model.manifest(), path, json_out)
 
 
-def _check_choices(
-    filter_mode: str, flow: str, kalman_fit: str, kalman_input: str,
-    families: tuple[str, ...], preset: str,
-) -> None:
-    """Refuse an option of `rig train` outside its choices."""
-    from dataset.errors import UsageError
-    from estimators.filtering import FILTER_MODES
-    from estimators.fusion import KALMAN_FITS
-    from estimators.models import candidate_models
-    from estimators.temporal import FLOW_METHODS
-    from estimators.train import KALMAN_INPUTS, PRESETS
-
-    # the colour model's estimate is offered to the spatial ensemble by itself
-    known = tuple(k for k in candidate_models() if k != "colour_estimate")
-    for flag, values, allowed in (
-        ("--filter", (filter_mode,), FILTER_MODES),
-        ("--flow", (flow,), FLOW_METHODS),
-        ("--kalman-fit", (kalman_fit,), KALMAN_FITS),
-        ("--kalman-input", (kalman_input,), KALMAN_INPUTS),
-        ("--models", families or ("",), known),
-        ("--preset", (preset,), PRESETS),
-    ):
-        bad = [v for v in values if v not in allowed]
-        if bad:
-            raise UsageError(
-                f"bad option: {flag} takes {', '.join(allowed)}, got "
-                + ", ".join(map(repr, bad))
-            )
+#: The flag of `rig train` for each setting TrainConfig checks against its choices.
+_TRAIN_FLAGS = {
+    "filter_mode": "--filter",
+    "features.temporal.method": "--flow",
+    "kalman_fit": "--kalman-fit",
+    "kalman_input": "--kalman-input",
+    "candidates": "--models",
+}
 
 
 def _parse_leads(temporal_leads: str) -> tuple[int, ...]:
@@ -187,19 +167,19 @@ def _train_config(
 ) -> Any:
     """Check the output folder, the split file and the options of `rig train`, and build its
     ``TrainConfig``."""
-    from dataset.errors import UsageError
+    from dataset.errors import ChoiceError, UsageError, check_choice
     from dataset.split import Split
     from estimators.features import FeatureParams
     from estimators.temporal import TemporalParams
-    from estimators.train import TrainConfig, check_model_output, paper_preset
+    from estimators.train import PRESETS, TrainConfig, check_model_output, paper_preset
 
     check_model_output(output)
     Split.load(split, verify=False)  # a bad split file is refused before the progress bar
 
     families = tuple(m.strip() for m in models.split(",") if m.strip())
-    _check_choices(filter_mode, flow, kalman_fit, kalman_input, families, preset)
     leads = _parse_leads(temporal_leads)
     try:
+        check_choice("--preset", (preset,), PRESETS)
         cfg = TrainConfig(
             features=FeatureParams(temporal=TemporalParams(method=flow)),
             filter_mode=filter_mode,
@@ -213,6 +193,13 @@ def _train_config(
             colour_cutoff_hz=colour_cutoff or None,
             temporal_lead_candidates=leads or (0,),
         )
+    except ChoiceError as exc:
+        # the rule lives in TrainConfig; the message names the flag the user typed
+        flag = _TRAIN_FLAGS.get(exc.field, exc.field)
+        raise UsageError(
+            f"bad option: {flag} takes {', '.join(exc.allowed)}, got "
+            + ", ".join(map(repr, exc.got))
+        ) from exc
     except UsageError as exc:
         raise UsageError(f"bad option: {exc}") from exc
     if preset == "paper":
