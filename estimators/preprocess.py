@@ -40,7 +40,7 @@ import numpy as np
 
 from dataset.errors import UsageError
 from dataset.jsonutil import dataclass_dict
-from estimators.skin import SkinModel, gaussian_mask, robust_skin_gaussian
+from estimators.skin import SkinModel, chroma_index, gaussian_mask, robust_skin_gaussian
 
 #: failure reason of a frame whose hand mask leaked into the background or is only a fingertip,
 #: and for which no skin model passing the check was found
@@ -309,7 +309,8 @@ def find_marker(
     if roi.size == 0:
         return None
     yl = _yellowness(roi)
-    yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+    yy = np.arange(y0, y1, dtype=np.float32)[:, None]
+    xx = np.arange(x0, x1, dtype=np.float32)[None, :]
     for _ in range(2):
         d = np.hypot(xx - cx, yy - cy)
         inner = d < max(r - 1.5, 0.75)
@@ -389,12 +390,13 @@ class Preprocessor:
         part that starts while the plain model leaks does not learn the leak as skin)."""
         if self._hist is None:
             return None
-        return {"fg": self._hist[0], "bg": self._hist[1], "ratio": self._ratio,
+        # copies: the running histograms are blended in place
+        return {"fg": self._hist[0].copy(), "bg": self._hist[1].copy(), "ratio": self._ratio,
                 "split_sigma": self.skin_model.split_sigma}
 
     def set_table_state(self, state: dict) -> None:
         """Start from a ``table_state()`` of another Preprocessor."""
-        self._hist = [np.asarray(state["fg"], np.float32), np.asarray(state["bg"], np.float32)]
+        self._hist = [np.array(state["fg"], np.float32), np.array(state["bg"], np.float32)]
         self._ratio = float(state["ratio"])
         self.skin_model.split_sigma = float(state["split_sigma"])
         self._veto_from_hist()
@@ -410,20 +412,27 @@ class Preprocessor:
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """Union of skin components reaching the fingertip zone, within the hand disc."""
         p = self.params
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        n, lab, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
             return None
         h, w = mask.shape
-        yy, xx = np.ogrid[0:h, 0:w]
-        d2 = (xx - m1_w[0]) ** 2 + (yy - m1_w[1]) ** 2
-        zone = d2 <= (p.seed_ring_markers[1] * r_w) ** 2
-        touching = np.unique(lab[zone & (lab > 0)])
+        # the fingertip zone, looked at in its bounding box only
+        rz = p.seed_ring_markers[1] * r_w
+        x0, x1 = max(int(m1_w[0] - rz), 0), min(int(m1_w[0] + rz) + 2, w)
+        y0, y1 = max(int(m1_w[1] - rz), 0), min(int(m1_w[1] + rz) + 2, h)
+        sub = lab[y0:y1, x0:x1]
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        zone = (xx - m1_w[0]) ** 2 + (yy - m1_w[1]) ** 2 <= rz**2
+        touching = np.unique(sub[zone & (sub > 0)])
         keep = [i for i in touching if stats[i, cv2.CC_STAT_AREA] >= p.hand_min_area_px]
         if not keep:
             return None
-        hand = np.isin(lab, keep).astype(np.uint8)
-        ys, xs = np.nonzero(hand)
-        return hand, np.array([xs.mean(), ys.mean()])
+        lut = np.zeros(n, np.uint8)
+        lut[keep] = 1
+        hand = lut[lab]
+        # the hand's centroid: its components' centroids weighted by their areas
+        area = stats[keep, cv2.CC_STAT_AREA].astype(np.float64)
+        return hand, (cent[keep] * area[:, None]).sum(axis=0) / area.sum()
 
     def _clean(self, m: np.ndarray) -> np.ndarray:
         p = self.params
@@ -503,7 +512,10 @@ class Preprocessor:
             self._hist = hists
         else:
             a = 1.0 / p.skin_adapt_frames
-            self._hist = [(1 - a) * o + a * n for o, n in zip(self._hist, hists, strict=True)]
+            for o, n in zip(self._hist, hists, strict=True):  # o = (1 - a) * o + a * n
+                o *= 1 - a
+                n *= a
+                o += n
         self._veto_from_hist()
 
     def process(self, frame_bgr: np.ndarray) -> FrameGeometry:
@@ -546,9 +558,10 @@ class Preprocessor:
             self.skin_model.update(seed)
         adaptive = p.adaptive_skin and self.skin_model.mean is not None
         if adaptive:
-            m = self.skin_model.mask(ycrcb, p.skin_maha) & disc
+            idx = chroma_index(ycrcb)
+            m = self.skin_model.mask(ycrcb, p.skin_maha, idx) & disc
             if self._table is not None:
-                m &= self._table[ycrcb[..., 1].astype(np.intp) * 256 + ycrcb[..., 2]]
+                m &= self._table[idx]
             m = self._clean(m)
         else:
             m = base

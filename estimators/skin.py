@@ -84,23 +84,31 @@ class SkinModel:
         self.mean = self.mean + a * d
         self.cov = (1 - a) * self.cov + a * cov + a * (1 - a) * np.outer(d, d)
 
-    def mask(self, ycrcb: np.ndarray, maha: float) -> np.ndarray:
+    def mask(self, ycrcb: np.ndarray, maha: float, idx: np.ndarray | None = None) -> np.ndarray:
         """uint8 0/1 mask of pixels within ``maha`` Mahalanobis distance of the model.
 
         Evaluated once per call on the 256 x 256 (Cr, Cb) plane and looked up per pixel
-        (8-bit chroma: the same answer as per pixel, several times faster)."""
+        (8-bit chroma: the same answer as per pixel, several times faster). ``idx``: the
+        pixels' ``chroma_index`` when the caller has it already."""
         assert self.mean is not None and self.cov is not None
-        return gaussian_mask(ycrcb, self.mean, self.cov, maha)
+        return gaussian_mask(ycrcb, self.mean, self.cov, maha, idx)
 
 
-def gaussian_mask(ycrcb: np.ndarray, mean: np.ndarray, cov: np.ndarray, maha: float) -> np.ndarray:
+def chroma_index(ycrcb: np.ndarray) -> np.ndarray:
+    """Every pixel's place in a 256 x 256 (Cr, Cb) table: ``Cr * 256 + Cb`` (native ints:
+    numpy looks them up faster than narrower ones)."""
+    return ycrcb[..., 1].astype(np.intp) * 256 + ycrcb[..., 2]
+
+
+def gaussian_mask(ycrcb: np.ndarray, mean: np.ndarray, cov: np.ndarray, maha: float,
+                  idx: np.ndarray | None = None) -> np.ndarray:
     """uint8 0/1 mask of the pixels within ``maha`` Mahalanobis distance of a (Cr, Cb)
-    Gaussian (mean (2,), covariance (2, 2)); see ``SkinModel.mask``."""
+    Gaussian (mean (2,), covariance (2, 2)); see ``SkinModel.mask``. ``idx``: the pixels'
+    ``chroma_index`` (computed here when not given)."""
     v = np.arange(256, dtype=np.float32)
     dcr = v[:, None] - np.float32(mean[0])
     dcb = v[None, :] - np.float32(mean[1])
     inv = np.linalg.inv(cov).astype(np.float32)
     d2 = inv[0, 0] * dcr * dcr + (inv[0, 1] + inv[1, 0]) * dcr * dcb + inv[1, 1] * dcb * dcb
     table = (d2 < maha**2).astype(np.uint8).ravel()
-    idx = ycrcb[..., 1].astype(np.intp) * 256 + ycrcb[..., 2]
-    return table[idx]
+    return table[chroma_index(ycrcb) if idx is None else idx]

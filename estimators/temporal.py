@@ -24,6 +24,7 @@ Frame k's features describe the motion from k-1 to k, so its label is f_k - f_{k
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -121,17 +122,32 @@ def flow_histogram_fine(
     ``flow`` (H, W, 2) in normalised units per frame, ``y`` (H, W) the normalised y of every
     pixel, ``mask`` (H, W) bool. Rectifies (subtracts the masked mean), applies the sign rule.
     """
-    vec = flow[mask].astype(np.float64)
+    idx = np.flatnonzero(mask)  # np.take on flat indices: several times faster than flow[mask]
     n_m = 2 * params.fine_half_bins + 1
-    if vec.shape[0] == 0:
+    if idx.size == 0:
         return np.zeros(params.dir_bins * n_m, np.int64)
-    vec -= vec.mean(axis=0)  # rectified flow
-    ang = np.arctan2(vec[:, 1], vec[:, 0])
-    mag = sign_rule(y[mask], ang, np.hypot(vec[:, 0], vec[:, 1]))
-    d = np.clip(((ang + np.pi) / (2 * np.pi) * params.dir_bins).astype(int), 0, params.dir_bins - 1)
-    m = np.searchsorted(params.fine_edges(), mag, side="right") - 1
-    m = np.clip(m, 0, n_m - 1)
-    return np.bincount(d * n_m + m, minlength=params.dir_bins * n_m).astype(np.int64)
+    vec = np.take(flow.reshape(-1, 2), idx, axis=0)
+    # one contiguous array per component: numpy reduces an (N, 2) array along axis 0 many
+    # times slower than a column alone
+    vx, vy = vec[:, 0].astype(np.float64), vec[:, 1].astype(np.float64)
+    vx -= vx.mean()  # rectified flow
+    vy -= vy.mean()
+    ang = np.arctan2(vy, vx)
+    mag = np.hypot(vx, vy)
+    mag[np.take(np.ravel(y), idx) * ang > 0] *= -1  # the sign rule (c_y = 0), as sign_rule
+    d = ((ang + np.pi) / (2 * np.pi) * params.dir_bins).astype(np.intp)
+    np.clip(d, 0, params.dir_bins - 1, out=d)
+    m = np.searchsorted(_fine_edges(params), mag, side="right") - 1
+    np.clip(m, 0, n_m - 1, out=m)
+    d *= n_m
+    d += m
+    return np.bincount(d, minlength=params.dir_bins * n_m).astype(np.int64)
+
+
+@functools.lru_cache(maxsize=8)
+def _fine_edges(params: TemporalParams) -> np.ndarray:
+    """``params.fine_edges()``, computed once per parameter set."""
+    return params.fine_edges()
 
 
 class FlowComputer:

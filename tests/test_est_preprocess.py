@@ -74,6 +74,10 @@ def test_hand_markers_and_transform(adaptive: bool) -> None:
         assert np.allclose(q, [[0, 0], [2, 0], [1, 0]], atol=1e-9)
         assert g.skin is not None and g.skin.shape == (240, 320)
         assert g.skin[5:30, 280:312].sum() == 0  # skin-hued box is not the hand
+        # marker 2 is the centroid of the hand mask's pixels (at the work resolution)
+        ys, xs = np.nonzero(g.skin)
+        c2 = (np.array([xs.mean(), ys.mean()]) + 0.5) / g.work_scale - 0.5
+        assert np.allclose(g.m2_px, c2, rtol=0, atol=1e-9)
 
 
 def test_similarity_transform_properties() -> None:

@@ -82,6 +82,37 @@ def test_sign_rule_on_synthetic_field(clench: bool) -> None:
     assert (pos > 0.99 * fine.sum()) if clench else (neg > 0.99 * fine.sum())
 
 
+def _plain_flow_histogram(flow, y, mask, tp):
+    """The fine flow histogram written out plainly (the paper's steps one by one)."""
+    vec = flow[mask].astype(np.float64)
+    vec -= vec.mean(axis=0)
+    ang = np.arctan2(vec[:, 1], vec[:, 0])
+    mag = temporal.sign_rule(y[mask], ang, np.hypot(vec[:, 0], vec[:, 1]))
+    n_m = 2 * tp.fine_half_bins + 1
+    d = np.clip(((ang + np.pi) / (2 * np.pi) * tp.dir_bins).astype(int), 0, tp.dir_bins - 1)
+    m = np.clip(np.searchsorted(tp.fine_edges(), mag, side="right") - 1, 0, n_m - 1)
+    return np.bincount(d * n_m + m, minlength=tp.dir_bins * n_m)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_flow_histogram_equals_the_plain_formula(seed: int) -> None:
+    # the fast histogram (flat indices, one array per component) counts every vector in the
+    # same bin as the plain formula, on a random field of the flow grid's size
+    rng = np.random.default_rng(seed)
+    tp = temporal.TemporalParams()
+    h, w = 176, 208
+    flow = (rng.normal(size=(h, w, 2)) * 10.0 ** rng.uniform(-4, -0.5, (h, w, 1))).astype(
+        np.float32
+    )
+    yy = np.repeat(tp.v_range[0] + (np.arange(h)[:, None] + 0.5) / tp.px_per_unit, w, 1)
+    mask = rng.random((h, w)) < 0.45
+    fine = temporal.flow_histogram_fine(flow, yy, mask, tp)
+    assert fine.sum() == mask.sum()
+    np.testing.assert_array_equal(fine, _plain_flow_histogram(flow, yy, mask, tp))
+    empty = temporal.flow_histogram_fine(flow, yy, np.zeros_like(mask), tp)
+    assert empty.shape == (tp.n_fine,) and not empty.any()
+
+
 def test_sign_rule_formula() -> None:
     # the paper's equation, case by case
     y = np.array([1.0, 1.0, -1.0, -1.0, 0.0])
