@@ -17,6 +17,11 @@ range (what ``rig predict`` runs on a whole video) written as a recursion, step 
   that ``KalmanFusion.fuse`` uses; the frames before the first force estimate are held until
   it comes, since the prior's level is that estimate).
 
+A frame the source dropped (``push(frame, index)`` with a gap in the indices, or ``skip``)
+counts as a frame in which no stream found anything: the Kalman filter predicts across it
+and the runs of good frames (the temporal stream's flow pair among them) start again after
+it; ``CausalPredictor.skip`` says why.
+
 So on a recorded video, ``fused_N`` here and ``rig predict``'s ``fused_N`` agree frame for
 frame (tests/test_live_cli.py), provided the model was trained with the causal filter
 (``rig train --filter causal``). A model trained with the offline filter looks ahead (leads,
@@ -57,6 +62,8 @@ class FrameEstimate:
     # "" when the fused force exists, else why not (the preprocessing's failure reason, or
     # "waiting for the first force estimate")
     reason: str
+    # frames the source dropped just before this one (see ``CausalPredictor.skip``)
+    dropped_before: int = 0
 
 
 class _RunFilter:
@@ -66,10 +73,14 @@ class _RunFilter:
         self.lp = StreamingLowpass(fps, cutoff_hz=cutoff_hz, order=order)
         self.in_run = False
 
+    def reset(self) -> None:
+        """End the run (a failed or a dropped frame)."""
+        self.lp.reset()
+        self.in_run = False
+
     def step(self, x: np.ndarray, ok: bool) -> np.ndarray:
         if not ok:
-            self.lp.reset()
-            self.in_run = False
+            self.reset()
             return np.full(x.shape, np.nan)
         self.in_run = True
         return self.lp.step(x)
@@ -99,9 +110,13 @@ class _Kalman:
         self.held: list[np.ndarray] = []  # rows before the first force estimate
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
+        # the state's covariance predicted for the latest frame, before its update (None
+        # before the first force estimate)
+        self.P_pred: np.ndarray | None = None
 
     def step(self, z: np.ndarray) -> tuple[float, float]:
-        """(force, force difference) of this frame; force NaN before the first estimate."""
+        """(force, force difference) of this frame; force NaN before the first estimate.
+        A row of NaN (no stream, or a dropped frame) is one step of the process model."""
         if self.x is None:
             self.held.append(z)
             if not np.isfinite(z[0]):
@@ -109,13 +124,13 @@ class _Kalman:
             zs = np.array(self.held)
             x0, P0 = _initial_state(zs, self.R, self.diffuse)
             res = kalman_filter(zs, self.Q, self.R, x0, P0)
-            self.x, self.P = res.x_filt[-1], res.P_filt[-1]
+            self.x, self.P, self.P_pred = res.x_filt[-1], res.P_filt[-1], res.P_pred[-1]
             self.held = []
         else:
             xp = F @ self.x  # x = F x
             Pp = F @ self.P @ F.T + self.Q  # P = F P F' + Q
             res = kalman_filter(z[None, :], self.Q, self.R, xp, Pp)
-            self.x, self.P = res.x_filt[0], res.P_filt[0]
+            self.x, self.P, self.P_pred = res.x_filt[0], res.P_filt[0], Pp
         return float(self.x[0]), float(self.x[1])
 
 
@@ -156,9 +171,76 @@ class CausalPredictor:
         with sklearn.config_context(assume_finite=True, skip_parameter_validation=True):
             return float(est.predict(x[None, :])[0])
 
-    def push(self, frame_bgr: np.ndarray) -> FrameEstimate:
-        """Estimates of the next frame (BGR uint8)."""
+    def skip(self, n: int) -> None:
+        """``n`` frames the source dropped (the pipeline was behind, or a file's frame came
+        too late): each is a frame whose every stream failed, as ``rig predict`` treats a
+        frame in which nothing was found.
+
+        - The Kalman filter takes ``n`` steps of its process model with no observation, so
+          its state moves on by ``n`` force differences and its variance grows by ``n``
+          steps of Q (``P = F P F' + Q`` each), as if those frames had been seen and failed.
+        - The temporal stream starts a new flow pair: the frame after the gap has no
+          temporal observation, and the one after it the flow of two consecutive frames
+          again. The flow from the last frame seen to the next one spans ``n + 1`` frame
+          periods; read as one frame's, it would give a force difference ``n + 1`` times too
+          large, and it is not simply that difference scaled: the magnitudes leave the
+          learned histogram limits (vectors outside them are dropped), large motions are
+          where the flow is least accurate, and the motion over the gap need not be uniform.
+          A temporal observation is skipped instead (the filter covers it with the spatial
+          stream and its prediction), which is what the training rows contain around a
+          failed frame.
+        - Every run of good frames ends, as at a failed frame: the features' causal low-pass
+          filters restart in steady state at the next good frame, the backward feature
+          changes and the leaky integrals of the temporal prediction start again. Their time
+          constants are in frames at the training rate; carrying their memory over a gap
+          would stretch them, and the rows would no longer be of the kind the stream models
+          were trained on.
+
+        What needs no change: the preprocessing searches the whole frame when the marker is
+        not near its last position, and its skin model adapts per frame seen (an appearance
+        model, not a motion one); the colour map aligns every frame to its reference frame
+        (not to the previous one), and its mm scale counts frames with a marker.
+
+        So the estimates after a gap are what the batch path (``ForceModel.predict_episode``,
+        the one ``rig predict`` runs) gives on the same frames' features with a row for each
+        dropped frame in which no stream found anything (tests/test_live_cli.py). ``n <= 0``
+        does nothing.
+        """
+        n = int(n)
+        if n <= 0:
+            return
+        self.featurizer.tex.reset()
+        for f in (self._f_s, self._f_t, self._f_c):
+            f.reset()
+        self._d_s.hist.clear()
+        self._d_c.hist.clear()
+        self._li = None
+        nothing = np.array([np.nan, np.nan])
+        for _ in range(n):
+            self._kf.step(nothing)
+        self.n += n
+
+    @property
+    def kalman_covariance(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(predicted, updated) covariance (2, 2) of the latest frame's state (force, force
+        difference), or None before the first force estimate."""
+        kf = self._kf
+        if kf.P is None or kf.P_pred is None:
+            return None
+        return kf.P_pred.copy(), kf.P.copy()
+
+    def push(self, frame_bgr: np.ndarray, index: int | None = None) -> FrameEstimate:
+        """Estimates of the next frame (BGR uint8). ``index``: the frame's index in the
+        source; frames between the last one pushed and this one are dropped ones
+        (``skip``). Without it, the frame follows the last one."""
         m, cfg, fp = self.model, self.cfg, self.cfg.features
+        gap = 0
+        if index is not None:
+            if int(index) < self.n:
+                raise UsageError(f"frame {int(index)} pushed after frame {self.n - 1}: frames "
+                                 "must come in the source's order")
+            gap = int(index) - self.n
+            self.skip(gap)
         sf, tf, ok_s_raw, ok_t_raw, _geom, reason, cm = self.featurizer.push(frame_bgr)
         k = self.n
         self.n += 1
@@ -219,5 +301,5 @@ class CausalPredictor:
         return FrameEstimate(
             frame=k, spatial_N=alone, stacked_N=stacked, temporal_dN=d, fused_N=fused,
             fused_dN=fused_d, ok_spatial=ok_s, ok_temporal=ok_t,
-            spatial_colour_only=colour_only, reason=why,
+            spatial_colour_only=colour_only, reason=why, dropped_before=gap,
         )

@@ -4,8 +4,12 @@ A capture thread reads frames (OpenCV: a camera index, a stream URL, or a video 
 hands the newest one to the estimating loop through a one-frame slot: when the loop is still
 busy with the previous frame, the waiting one is replaced and counted as dropped. Latency
 therefore never grows past about one frame's processing time, whatever the load; the cost is
-that a dropped frame is a frame the causal path did not see (the flow of the next one spans
-two frame periods), so the estimates then differ from ``rig predict``'s.
+that a dropped frame is a frame the causal path did not see. Frames keep their index in the
+source (a dropped one leaves a gap), and the predictor is told it: its Kalman filter
+predicts across the gap and the temporal stream does not read the motion over several frame
+periods as one frame's (``estimators.live.CausalPredictor.skip``). A camera that loses
+frames inside its driver, before OpenCV hands them over, leaves no gap in the index and is
+not seen.
 
 A video file is played as fast as the loop goes (every frame, nothing dropped: the same
 frames ``rig predict`` reads), or with ``realtime=True`` at its own frame rate, each frame
@@ -468,7 +472,7 @@ def run_live(
     source.start()
     try:
         for fr in source.frames(stop):
-            est = predictor.push(fr.image)
+            est = predictor.push(fr.image, fr.index)
             t_ready = time.monotonic()
             lat_ms = (t_ready - fr.t_capture_s) * 1e3
             lat.append(lat_ms)

@@ -149,6 +149,135 @@ def test_live_realtime_drops_instead_of_lagging(trained, tmp_path, capsys) -> No
         np.testing.assert_allclose(b[np.isfinite(b)], a[np.isfinite(a)], rtol=2e-5, atol=2e-6)
 
 
+#: frames dropped in the gap test: two before the first force estimate, then gaps of 5, 1
+#: and 12 frames (12 is what a loaded machine drops at 59.94 fps), and every other frame
+GAPS = (10, 11, *range(100, 105), 150, *range(200, 212), 250, 252, 254)
+
+
+def _gap_run(model, frames, n: int) -> tuple[list, list, dict]:
+    """The first ``n`` frames with ``GAPS`` left out, pushed with their indices: estimates,
+    the featurizer's rows, and the Kalman covariances (frame -> (predicted, updated))."""
+    from estimators.live import CausalPredictor
+
+    pred = CausalPredictor(model, 60000 / 1001)
+    feats: list = []
+    push = pred.featurizer.push
+    pred.featurizer.push = lambda img: feats.append(push(img)) or feats[-1]
+    ests, cov = [], {}
+    for i in range(n):
+        img = next(frames)
+        if i in GAPS:
+            continue
+        ests.append(pred.push(img, i))
+        if pred.kalman_covariance is not None:
+            cov[i] = pred.kalman_covariance
+    return ests, feats, cov
+
+
+def _episode_with_failed_frames(feats: list, seen: list[int], n: int, fps: float):
+    """An EpisodeData of ``n`` frames: the featurizer's rows at ``seen``, and rows in which
+    no stream found anything at the others (what ``rig predict`` has for a failed frame)."""
+    from estimators.features import RawFeatures
+    from estimators.train import EpisodeData
+
+    sp0, tf0, _, _, g0, _, cm0 = feats[0]
+    raw = RawFeatures(
+        spatial_fine=np.zeros((n, sp0.size), np.int64),
+        temporal_fine=np.zeros((n, tf0.size), np.int64),
+        ok_spatial=np.zeros(n, bool), ok_temporal=np.zeros(n, bool),
+        geometry=np.full((n, g0.size), np.nan), reason=np.full(n, 9, np.uint8),
+        colour_map=None if cm0 is None else np.full((n, cm0.size), np.nan, np.float32),
+    )
+    for i, (sp, tf, ok_s, ok_t, geom, reason, cm) in zip(seen, feats, strict=True):
+        raw.spatial_fine[i], raw.temporal_fine[i] = sp, tf
+        raw.ok_spatial[i], raw.ok_temporal[i], raw.geometry[i] = ok_s, ok_t, geom
+        raw.reason[i] = reason
+        if cm is not None:
+            raw.colour_map[i] = cm
+    return EpisodeData(name="gaps", fps=fps, raw=raw, force_mean_N=np.full(n, np.nan),
+                       dforce_raw_N=np.full(n, np.nan), usable=np.zeros(n, bool), train=[],
+                       test=[(0, n)])
+
+
+@pytest.mark.slow
+def test_live_dropped_frames_reach_the_filters(trained) -> None:
+    """Frames left out of the video (pushed with their indices) are frames in which no
+    stream found anything: (1) the Kalman estimate equals the causal filter run over all
+    frames with the dropped ones as missing observations, and its predicted variance grows
+    over each gap; (2) every estimate equals the batch path's (``predict_episode``, what
+    `rig predict` runs) on the same features with failed rows at the dropped frames; (3) the
+    frame after a gap has no temporal observation (a new flow pair), the next one has."""
+    from estimators.features import read_video_frames
+    from estimators.fusion import F, _first_force, _initial_state, kalman_filter
+    from estimators.train import ForceModel
+
+    model = ForceModel.load(trained["model"])
+    frames, fps, _ = read_video_frames(trained["video"])
+    n = 300
+    ests, feats, cov = _gap_run(model, iter(frames), n)
+    seen = [e.frame for e in ests]
+    assert seen == [i for i in range(n) if i not in GAPS]
+    assert [e.dropped_before for e in ests if e.dropped_before] == [2, 5, 1, 12, 1, 1, 1]
+
+    def full(key: str) -> np.ndarray:
+        out = np.full(n, np.nan)
+        out[seen] = [getattr(e, key) for e in ests]
+        return out
+
+    # (1) the filter over every frame, the dropped ones NaN rows (explicit missing)
+    fu = model.fusion
+    f_in = full("spatial_N" if model.config.kalman_input == "spatial" else "stacked_N")
+    z = np.column_stack([f_in, full("temporal_dN")])
+    res = kalman_filter(z, fu.Q_, fu.R_, *_initial_state(z, fu.R_, fu.diffuse_var))
+    ref = res.x_filt[:, 0].copy()
+    ref[: _first_force(z)] = np.nan
+    ref = np.maximum(ref, 0.0) if model.spatial.y_range_[0] >= 0 else ref
+    got = full("fused_N")
+    assert np.array_equal(np.isnan(got[seen]), np.isnan(ref[seen]))
+    ok = np.isfinite(got)
+    assert ok.sum() > 200 and _first_force(z) < 100
+    np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(full("fused_dN")[ok], res.x_filt[ok, 1], rtol=1e-9, atol=1e-9)
+    # without the missing rows (the gaps ignored) the filter gives other numbers: the check
+    # above tells the two apart
+    zc = z[seen]
+    naive = kalman_filter(zc, fu.Q_, fu.R_, *_initial_state(zc, fu.R_, fu.diffuse_var))
+    after = [seen.index(g) for g in (105, 151, 212)]
+    assert np.all(np.abs(naive.x_filt[after, 1] - res.x_filt[[105, 151, 212], 1]) > 1e-6)
+    for a, b in ((100, 105), (150, 151), (200, 212)):
+        v = res.P_pred[a - 1 : b + 1, 0, 0]
+        assert np.all(np.diff(v[1:]) > 0), (a, v)  # grows at every dropped frame
+        P_pred, _ = cov[b]
+        np.testing.assert_allclose(P_pred, res.P_pred[b], rtol=1e-9)
+        # b - a + 1 steps of the process model from the last frame seen, not one
+        P, one = cov[a - 1][1], None
+        for _ in range(b - a + 1):
+            P = F @ P @ F.T + fu.Q_
+            one = P if one is None else one
+        np.testing.assert_allclose(P_pred, P, rtol=1e-9)
+        assert P_pred[0, 0] > one[0, 0] * (1 + 1e-6)
+    # (2) the batch path on the same features, the dropped frames failed
+    ep = _episode_with_failed_frames(feats, seen, n, fps)
+    batch = model.predict_episode(ep, [(0, n)])
+    for key in ("spatial_N", "stacked_N", "temporal_dN", "fused_N", "fused_dN"):
+        a, b = batch[key][seen], full(key)[seen]
+        if key == "fused_dN":  # live gives it from the first force estimate on
+            a, b = a[ok[seen]], b[ok[seen]]
+        assert np.array_equal(np.isnan(a), np.isnan(b)), key
+        np.testing.assert_allclose(b[np.isfinite(b)], a[np.isfinite(a)], rtol=1e-9,
+                                   atol=1e-9, err_msg=key)
+    # (3) no flow across a gap: the frame after one has no temporal observation
+    by_frame = {e.frame: e for e in ests}
+    for g in (105, 151, 212, 251, 253, 255):
+        assert not by_frame[g].ok_temporal and np.isnan(by_frame[g].temporal_dN), g
+    for g in (106, 152, 213, 256):
+        assert by_frame[g].ok_temporal, g
+    print(f"gaps: predicted force variance at the frame after 12 dropped "
+          f"{cov[212][0][0, 0]:.4g} N^2, at an ordinary frame (230) "
+          f"{cov[230][0][0, 0]:.4g} N^2; max |live - batch| fused "
+          f"{np.nanmax(np.abs(batch['fused_N'][seen] - got[seen])):.2g} N")
+
+
 def test_live_refuses_bad_input(trained, tmp_path, capsys) -> None:
     m = str(trained["model"])
     assert run(["live", m, "--camera", str(tmp_path / "nope.mov")]) == 2
