@@ -70,30 +70,66 @@ def local_clock() -> float:
 
 
 class ClockMap:
-    """MCU time (us, unwrapped) -> host/LSL time (s): offset and drift from arrival times.
+    """MCU time (us, unwrapped) -> host/LSL time (s): the lower envelope of the arrivals.
 
-    Host arrival times are the MCU times plus a transport delay that is never negative but
-    jitters (USB frames, the reader's batches). Every ``block_s`` of MCU time the sample with
-    the smallest ``host - mcu`` is kept (the least delayed one); a least-squares line through
-    those minima over the last ``window_s`` gives the drift (slope) and the offset. Until two
-    blocks exist the slope is 1 and the offset the smallest delay seen.
+    A sample taken at MCU time ``x`` arrives at host time ``h = c + (1 + r) x + d``: an offset,
+    the MCU clock's drift ``r`` (a ceramic resonator: a few hundred ppm, at most 5000) and a
+    transport delay ``d >= 0`` that is small most of the time and sometimes large (USB
+    frames, the reader's batches, a reading thread that a loaded machine starves for a tenth
+    of a second: docs/results.md). A sample's time is ``c + (1 + r) x``, of which its arrival
+    is only an upper bound. So, as NTP's clock filters and the clock-skew estimators of
+    network measurement do, the map follows the least-delayed arrivals, never the typical
+    ones:
 
-    ``to_host_s`` maps an array of MCU times with the current line. The line moves a little
-    as blocks arrive; stamps move with it by much less than the arrival jitter (after a
-    second, below 0.1 ms on the virtual rig: tests/test_live_lsl.py).
+    1. Points: every ``block_s`` of MCU time, the sample with the smallest ``h - x`` (the
+       open block's running minimum included), over the last ``window_s``.
+    2. Line: of the lines below every point, the one closest to the points on average (the
+       linear programme of Moon, Skelly and Towsley, "Estimation and removal of clock skew
+       from network delay measurements", 1999), with two priors on the drift: it is bounded
+       to ``max_drift_ppm`` (a resonator's tolerance, the one ``rig dataset build`` allows),
+       and shrunk towards the nominal clock by ``prior_s`` (a line may lie ``prior_s * |r|``
+       further above the points on average to have a drift of zero), which holds it at zero
+       until the points span about ``2 * prior_s`` and then lets the points decide. The
+       solution is an edge of the points' lower convex hull (or the nominal clock, or the
+       bound); late points lie above the hull and do not enter it.
+    3. Rejection: points more than ``reject_s`` (or five times the median height, if that is
+       more) above that line are left out, so a late block at either end of the window
+       (where every point is on the hull) moves nothing. The closed blocks are fitted in
+       full once a second of MCU time (``REFRESH_S``); in between, each new block is checked
+       against that fit and appended to its hull.
+
+    ``to_host_s`` maps MCU times with the current line. ``stamp`` is what an outlet uses: the
+    batch goes into the map first (a sample waits for nothing later than its own batch),
+    then each sample gets the line's time, held monotonic (a stamp advances by at least half
+    its MCU interval, so a line that drops is caught up at half speed, never by a step back)
+    and causal (never after the sample's own arrival). One late batch changes neither the
+    line nor the stamps (tests/test_live_lsl.py).
     """
 
-    def __init__(self, *, block_s: float = 0.25, window_s: float = 60.0) -> None:
+    #: MCU seconds between full fits of the closed blocks (in between, blocks are appended)
+    REFRESH_S = 1.0
+
+    def __init__(self, *, block_s: float = 0.1, window_s: float = 60.0,
+                 max_drift_ppm: float = 5000.0, reject_s: float = 0.005,
+                 prior_s: float = 0.75) -> None:
         if not block_s > 0 or not window_s > block_s:
             raise UsageError(f"ClockMap needs 0 < block_s < window_s, got {block_s}, {window_s}")
+        if not max_drift_ppm >= 0 or not reject_s > 0 or not prior_s >= 0:
+            raise UsageError("ClockMap needs max_drift_ppm >= 0, reject_s > 0, prior_s >= 0")
         self.block_s = float(block_s)
         self.window_s = float(window_s)
+        self.max_drift = float(max_drift_ppm) * 1e-6
+        self.reject_s = float(reject_s)
+        self.prior_s = float(prior_s)
         self._mcu0: float | None = None  # reference, seconds (keeps the fit well conditioned)
-        self._blocks: list[tuple[float, float]] = []  # (mcu - mcu0, host) minima, seconds
-        self._cur: tuple[float, float] | None = None
+        self._blocks: list[tuple[float, float]] = []  # closed blocks: (x, h - x) minima, s
+        self._cur: tuple[float, float] | None = None  # the open block's minimum
         self._cur_block = -1
         self.slope = 1.0
         self.offset_s = 0.0  # host = offset_s + slope * (mcu - mcu0)
+        self.rejected = 0  # points left out of the latest fit
+        self._closed: dict | None = None  # the closed blocks' part of the fit (_refresh)
+        self._last: tuple[float, float] | None = None  # (x, stamp) of the last stamp
 
     def update(self, t_mcu_us: np.ndarray, t_host_s: np.ndarray) -> None:
         """Feed samples' MCU times (us, unwrapped) and their host arrival times (s)."""
@@ -103,32 +139,68 @@ class ClockMap:
             return
         if self._mcu0 is None:
             self._mcu0 = float(m[0])
-            self.offset_s = float(np.min(h - (m - self._mcu0)))
         x = m - self._mcu0
-        for xi, hi in zip(x, h, strict=True):
+        for xi, yi in zip(x.tolist(), (h - x).tolist(), strict=True):
+            if self._cur is not None and xi < self._cur[0] - self.block_s:
+                self._blocks, self._cur, self._cur_block = [], None, -1  # the MCU was reset
+                self._closed = None
             b = int(xi // self.block_s)
             if b != self._cur_block:
                 if self._cur is not None:
-                    self._blocks.append(self._cur)
-                self._cur_block, self._cur = b, (float(xi), float(hi))
-            elif hi - xi < self._cur[1] - self._cur[0]:
-                self._cur = (float(xi), float(hi))
-        while self._blocks and self._blocks[-1][0] - self._blocks[0][0] > self.window_s:
-            self._blocks.pop(0)
+                    self._close(self._cur)
+                self._cur_block, self._cur = b, (xi, yi)
+            elif yi < self._cur[1]:
+                self._cur = (xi, yi)
         self._fit()
 
+    def _close(self, pt: tuple[float, float]) -> None:
+        """A block's minimum is final: into the window, and into the closed blocks' fit
+        (in full about once a second, else appended to its hull)."""
+        self._blocks.append(pt)
+        st = self._closed
+        if st is None or pt[0] - st["t"] >= self.REFRESH_S:
+            while self._blocks and pt[0] - self._blocks[0][0] > self.window_s:
+                self._blocks.pop(0)
+            self._refresh()
+        elif _below(st, pt):
+            _push_hull(st["hx"], st["hy"], pt)
+            st["sum_x"] += pt[0]
+            st["n"] += 1
+        else:
+            st["rejected"] += 1
+
+    def _refresh(self) -> None:
+        """The closed blocks' part of the fit: their line, which of them are kept (not far
+        above it), the lower hull of those."""
+        pts = np.array(self._blocks, np.float64).reshape(-1, 2)
+        x, y = pts[:, 0], pts[:, 1]
+        r, c = _envelope(x, y, _lower_hull(x, y), float(np.mean(x)), self.max_drift,
+                         self.prior_s)
+        gap = y - (c + r * x)
+        limit = max(self.reject_s, 5 * float(np.median(gap)))
+        keep = gap <= limit
+        xk, yk = x[keep], y[keep]
+        hull = _lower_hull(xk, yk)
+        self._closed = {"t": float(x[-1]), "line": (r, c, limit), "hx": xk[hull].tolist(),
+                        "hy": yk[hull].tolist(), "sum_x": float(np.sum(xk)), "n": int(xk.size),
+                        "rejected": int((~keep).sum())}
+
     def _fit(self) -> None:
-        pts = list(self._blocks) + ([self._cur] if self._cur is not None else [])
-        if len(pts) < 2 or pts[-1][0] - pts[0][0] < self.block_s:
-            if pts:
-                self.offset_s = min(self.offset_s, min(h - x for x, h in pts))
+        """The line from the closed blocks' hull and the open block's minimum."""
+        st, cur = self._closed, self._cur
+        if st is None:
+            self.slope, self.offset_s, self.rejected = 1.0, cur[1], 0
             return
-        x = np.array([p[0] for p in pts])
-        h = np.array([p[1] for p in pts])
-        slope, icpt = np.polyfit(x, h, 1)
-        # the line through the minima, shifted down onto the lowest of them
-        self.slope = float(slope)
-        self.offset_s = float(icpt + np.min(h - (icpt + slope * x)))
+        hx, hy = list(st["hx"]), list(st["hy"])
+        sum_x, n, rejected = st["sum_x"], st["n"], st["rejected"]
+        if _below(st, cur):
+            _push_hull(hx, hy, cur)
+            sum_x, n = sum_x + cur[0], n + 1
+        else:
+            rejected += 1
+        r, c = _envelope(np.array(hx), np.array(hy), list(range(len(hx))), sum_x / n,
+                         self.max_drift, self.prior_s)
+        self.slope, self.offset_s, self.rejected = 1.0 + r, c, rejected
 
     def to_host_s(self, t_mcu_us: np.ndarray) -> np.ndarray:
         """Host/LSL times (s) of MCU times (us, unwrapped) with the current line."""
@@ -137,10 +209,80 @@ class ClockMap:
         x = np.asarray(t_mcu_us, dtype=np.float64) * 1e-6 - self._mcu0
         return self.offset_s + self.slope * x
 
+    def stamp(self, t_mcu_us: np.ndarray, t_host_s: np.ndarray) -> np.ndarray:
+        """Feed a batch and return its samples' stamps (s): the line's times, monotonic and
+        never after each sample's arrival (see the class doc)."""
+        self.update(t_mcu_us, t_host_s)
+        line = self.to_host_s(t_mcu_us).reshape(-1)
+        x = np.asarray(t_mcu_us, dtype=np.float64).reshape(-1) * 1e-6 - self._mcu0
+        h = np.asarray(t_host_s, dtype=np.float64).reshape(-1)
+        out = np.empty(line.size)
+        last = self._last
+        for i in range(line.size):
+            s = line[i]
+            if last is not None:
+                s = max(s, last[1] + 0.5 * max(x[i] - last[0], 0.0))
+            s = min(s, h[i])
+            if last is not None:
+                s = max(s, last[1])
+            out[i] = s
+            last = (x[i], s)
+        self._last = last
+        return out
+
     @property
     def drift_ppm(self) -> float:
         """Host seconds per MCU second, minus one, in parts per million."""
         return (self.slope - 1.0) * 1e6
+
+
+def _below(st: dict, pt: tuple[float, float]) -> bool:
+    """``pt`` is not far above the closed blocks' line (``ClockMap._refresh``)."""
+    r, c, limit = st["line"]
+    return pt[1] - (c + r * pt[0]) <= limit
+
+
+def _push_hull(hx: list[float], hy: list[float], pt: tuple[float, float]) -> None:
+    """Append ``pt`` (right of every vertex) to the lower hull ``hx, hy`` in place."""
+    x, y = pt
+    while len(hx) >= 2 and (hx[-1] - hx[-2]) * (y - hy[-2]) - (hy[-1] - hy[-2]) * (x - hx[-2]) <= 0:
+        hx.pop()
+        hy.pop()
+    hx.append(x)
+    hy.append(y)
+
+
+def _lower_hull(x: np.ndarray, y: np.ndarray) -> list[int]:
+    """Indices of the lower convex hull of points sorted by ``x`` (Andrew's monotone chain)."""
+    hull: list[int] = []
+    for i in range(len(x)):
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            # drop b unless it lies strictly below the segment a -> i
+            if (x[b] - x[a]) * (y[i] - y[a]) - (y[b] - y[a]) * (x[i] - x[a]) <= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(i)
+    return hull
+
+
+def _envelope(x: np.ndarray, y: np.ndarray, hull: list[int], mean_x: float, max_drift: float,
+              prior_s: float) -> tuple[float, float]:
+    """``(r, c)``: the line ``y = c + r x`` below every point with ``|r| <= max_drift``
+    minimising the points' mean height above it plus ``prior_s * |r|`` (see ClockMap);
+    ``hull``: the points' lower hull, ``mean_x`` their mean MCU time."""
+    hx, hy = x[hull], y[hull]
+    if hx.size == 1:
+        return 0.0, float(hy[0])
+    cands = np.concatenate([np.diff(hy) / np.maximum(np.diff(hx), 1e-12),
+                            [0.0, -max_drift, max_drift]])
+    cands = np.clip(cands, -max_drift, max_drift)
+    # c(r) = min(y - r x) (on the hull); cost = mean(y) - c(r) - r mean(x) + prior |r|
+    c = np.min(hy[None, :] - cands[:, None] * hx[None, :], axis=1)
+    cost = -c - cands * mean_x + prior_s * np.abs(cands)
+    k = int(np.argmin(cost))
+    return float(cands[k]), float(c[k])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -349,11 +491,11 @@ class FsrOutlet:
     def _convert(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n, 4) int64 rows (t_mcu_us raw, adc0, adc1, t_host_ns) -> samples, LSL stamps."""
         t_mcu = self._unwrap(rows[:, 0])
-        self.clock.update(t_mcu, rows[:, 3] * 1e-9)
+        stamps = self.clock.stamp(t_mcu, rows[:, 3] * 1e-9)
         counts = rows[:, 1:3]
         values = (np.asarray(self.to_newtons(counts), float) if self.to_newtons is not None
                   else counts.astype(float))
-        return values, self.clock.to_host_s(t_mcu)
+        return values, stamps
 
     def put(self, samples: Sequence[Any]) -> None:
         """Hand over a batch of samples (``t_mcu_us, adc0, adc1, t_host_ns``); never blocks."""

@@ -76,6 +76,79 @@ def test_clock_map_follows_mcu_not_arrival() -> None:
     assert np.std(arrival - true_host) > 1e-3  # the arrivals really were worse
 
 
+def _starved_arrivals(seed: int, seconds: float = 20.0, ppm: float = 300.0):
+    """100 Hz samples; arrival = MCU time * (1 + ppm) + 5 s + 0.2 ms + an exponential delay
+    (2 ms mean, in order), read in batches of 5; and the reading thread starved for 100 ms
+    at random (0.3 per second), once in the first second and once just after it: every batch
+    due in a starved tenth of a second arrives at its end."""
+    rng = np.random.default_rng(seed)
+    t_mcu_us = np.arange(0, int(seconds * 1e6), 10_000, dtype=np.int64) + 123_456
+    true_host = 5.0 + t_mcu_us * 1e-6 * (1 + ppm * 1e-6)
+    arrival = np.maximum.accumulate(true_host + 0.0002 + rng.exponential(0.002, t_mcu_us.size))
+    arrival = arrival.reshape(-1, 5)[:, -1:].repeat(5, 1).ravel()
+    starts = true_host[0] + np.concatenate([[0.3, 1.05], np.cumsum(rng.exponential(3.3, 20))])
+    for s0 in np.sort(starts):
+        arrival = np.where((arrival >= s0) & (arrival < s0 + 0.1), s0 + 0.1, arrival)
+    return t_mcu_us, true_host, arrival
+
+
+def _batches(arrival: np.ndarray) -> list[tuple[int, int]]:
+    edges = np.flatnonzero(np.diff(arrival) > 0) + 1
+    return list(zip(np.r_[0, edges].tolist(), np.r_[edges, arrival.size].tolist(), strict=True))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_clock_map_stamps_under_starvation(seed: int) -> None:
+    """Heavy load: exponential delays plus 100 ms starvation bursts (host arrivals up to
+    ~150 ms late). ``ClockMap.stamp`` follows the MCU line within 1 ms after 1 s (the
+    smallest delay, 0.2 ms, is not knowable), stays monotonic, is never after a sample's
+    arrival, and finds the drift; one late batch moves neither the line nor the stamps.
+    (The least-squares line through block minima that came before missed 1 ms on seed 3.)"""
+    t_mcu_us, true_host, arrival = _starved_arrivals(seed)
+    late = arrival - true_host
+    assert late.max() > 0.1 and np.mean(late > 0.02) > 0.3  # the arrivals really were bad
+    cm = ClockMap()
+    stamps = np.concatenate([cm.stamp(t_mcu_us[a:b], arrival[a:b])
+                             for a, b in _batches(arrival)])
+    after = t_mcu_us - t_mcu_us[0] >= 1_000_000
+    err = (stamps - true_host - 0.0002)[after]
+    print(f"clock map under starvation, seed {seed}: max |error| after 1 s "
+          f"{np.max(np.abs(err)) * 1e3:.3f} ms, arrivals late by up to "
+          f"{late.max() * 1e3:.0f} ms, drift {cm.drift_ppm:.1f} ppm")
+    assert np.max(np.abs(err)) < 1e-3
+    assert np.all(np.diff(stamps) >= 0) and np.all(stamps <= arrival)
+    assert abs(cm.drift_ppm - 300) < 30
+    # one batch 100 ms late, after 20 s of these: the line does not move, its samples are
+    # stamped on the line
+    line = (cm.slope, cm.offset_s)
+    nxt = t_mcu_us[-1] + 10_000 * np.arange(1, 6)
+    true_nxt = 5.0 + nxt * 1e-6 * (1 + 300e-6)
+    s = cm.stamp(nxt, np.full(5, true_nxt[-1] + 0.1))
+    assert (cm.slope, cm.offset_s) == line
+    assert np.max(np.abs(s - true_nxt)) < 1e-3
+
+
+def test_clock_map_bounds_the_drift() -> None:
+    """Two seconds of arrivals all 30..60 ms late but the first: the points allow any drift
+    from about zero up; the map's stays within its bound, so its stamps stay within that
+    bound times the elapsed time of the true line (the least-squares line through the
+    minima that came before had no bound)."""
+    rng = np.random.default_rng(1)
+    t_mcu_us = np.arange(0, 2_000_000, 10_000, dtype=np.int64)
+    true_host = 1.0 + t_mcu_us * 1e-6
+    arrival = true_host + 0.03 + rng.uniform(0, 0.03, t_mcu_us.size)
+    arrival[0] = true_host[0] + 0.0002  # the first sample came quickly
+    arrival = np.maximum.accumulate(arrival)
+    for bound in (1000.0, 5000.0):
+        cm = ClockMap(max_drift_ppm=bound)
+        stamps = np.concatenate([cm.stamp(t_mcu_us[i:i + 5], arrival[i:i + 5])
+                                 for i in range(0, t_mcu_us.size, 5)])
+        assert abs(cm.drift_ppm) <= bound + 1e-6
+        assert np.all(np.diff(stamps) >= 0) and np.all(stamps <= arrival)
+        elapsed = (t_mcu_us - t_mcu_us[0]) * 1e-6
+        assert np.all(np.abs(stamps - true_host) <= 0.0002 + bound * 1e-6 * elapsed + 1e-9)
+
+
 def _inlet_script(name: str, out: Path, seconds: float) -> str:
     return textwrap.dedent(f"""
         import sys, time, numpy as np, pylsl
