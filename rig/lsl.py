@@ -9,8 +9,9 @@ the outlet (``error`` says why) and leaves the producer untouched.
 
 Timestamps are on the LSL clock (``pylsl.local_clock()``: the host's monotonic clock, the one
 the recorder stamps arrival times with). The FSR samples are stamped from the MCU clock
-through :class:`ClockMap` (offset and drift fitted to the host arrival times), so the jitter
-of USB and of the reading loop's batches does not reach the stamps.
+through :class:`ClockMap` (offset and drift from the lower envelope of the host arrival
+times), so neither the jitter of USB and of the reading loop's batches nor a reading thread
+starved on a loaded machine reaches the stamps.
 
 Stream metadata follow LSL's conventions (``<desc><channels><channel>`` with ``label``,
 ``unit``, ``type``; ``<acquisition>`` with the manufacturer and model), so LabRecorder's XDF
@@ -462,8 +463,8 @@ class FsrOutlet:
         """Create the outlet; ``attrs`` are the recording's root attributes."""
         meta = {
             "recording_file": file_name,
-            "clock": "LSL local_clock, mapped from the MCU clock (offset and drift fitted to "
-                     "the host arrival times)",
+            "clock": "LSL local_clock, mapped from the MCU clock (offset and drift from the "
+                     "lower envelope of the host arrival times)",
             "firmware_version": str(attrs.get("firmware_version", "")),
             "port": str(attrs.get("port", "")),
             "subject": str(attrs.get("subject", "")),
