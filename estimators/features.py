@@ -138,14 +138,31 @@ class RawFeatures:
 
 
 class FrameFeaturizer:
-    """One frame in, one row of fine statistics out (stateful: flow needs the previous frame)."""
+    """One frame in, one row of fine statistics out (stateful: flow needs the previous frame).
 
-    def __init__(self, params: FeatureParams) -> None:
+    ``threads=2`` runs the temporal stream (the optical flow) in a second thread while this
+    one computes the spatial stream and the colour map: the same row, sooner (OpenCV and
+    numpy release the GIL). For a single stream of frames that must keep up (``rig live``);
+    where several processes share the cores already (training's workers) it only costs.
+    """
+
+    def __init__(self, params: FeatureParams, *, threads: int = 1) -> None:
         self.params = params
         self.pre = Preprocessor(params.preprocess)
         self.tex = TemporalFineExtractor(params.temporal)
         self.n_fine_t = params.temporal.n_fine
         self.cmap = ColourMapExtractor(params.colour) if params.colour.enabled else None
+        self._pool = None
+        if threads > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="gripforce-flow")
+
+    def close(self) -> None:
+        """Stop the second thread (``threads=2``); the featurizer is not used after."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def _pyramid(self, frame_bgr: np.ndarray, g: FrameGeometry) -> Pyramid | None:
         """One shared pyramid over every region this frame is resampled from."""
@@ -167,6 +184,9 @@ class FrameFeaturizer:
     ) -> tuple[np.ndarray, np.ndarray, bool, bool, np.ndarray, int, np.ndarray | None]:
         g = self.pre.process(frame_bgr)
         pyr = self._pyramid(frame_bgr, g)
+        flow = None
+        if self._pool is not None:
+            flow = self._pool.submit(self.tex.push, frame_bgr, g, pyr)
         geom = np.full(6, np.nan)
         sp = np.zeros(N_FINE_TOTAL, np.int64)
         ok_s = False
@@ -174,15 +194,15 @@ class FrameFeaturizer:
             geom[:] = (*g.m1_px, *g.m2_px, g.scale_px, g.angle_rad)
             sp = spatial_fine(frame_bgr, g, self.params.spatial, pyr)
             ok_s = bool(sp[:180].sum() > 0)
-        tf = self.tex.push(frame_bgr, g, pyr)
-        ok_t = tf is not None and bool(tf.sum() > 0)
-        if tf is None:
-            tf = np.zeros(self.n_fine_t, np.int64)
         cm = None
         if self.cmap is not None:
             cm = self.cmap.push(frame_bgr, g.m1_px, g.marker_radius_px, pyr)
             if cm is None:
                 cm = np.full(self.params.colour.n_raw, np.nan, np.float32)
+        tf = flow.result() if flow is not None else self.tex.push(frame_bgr, g, pyr)
+        ok_t = tf is not None and bool(tf.sum() > 0)
+        if tf is None:
+            tf = np.zeros(self.n_fine_t, np.int64)
         return sp, tf, ok_s, ok_t, geom, (0 if g.ok else reason_code(g.reason)), cm
 
 

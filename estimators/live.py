@@ -290,6 +290,10 @@ class CausalPredictor:
         fused, fused_d = self._kf.step(np.array([f_in, d], float))
         if self._clip0 and np.isfinite(fused):
             fused = max(fused, 0.0)
+        if not (ok_s_raw or ok_t_raw or colour_only):
+            # no stream found the hand: no number, as rig predict writes (the filter has
+            # stepped on; its prediction alone is not evidence)
+            alone = stacked = d = fused = float("nan")
         why = ""
         if not np.isfinite(fused):
             if reason:

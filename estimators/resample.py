@@ -4,6 +4,8 @@ markers), through one Gaussian pyramid per frame shared by every region that is 
 
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
 
@@ -23,6 +25,7 @@ class Pyramid:
         self.x1, self.y1 = max(min(int(x1), w), self.x0), max(min(int(y1), h), self.y0)
         self._frame_wh = (w, h)
         self._levels = [frame[self.y0 : self.y1, self.x0 : self.x1]]
+        self._lock = threading.Lock()
 
     def covers(self, x0: float, y0: float, x1: float, y1: float) -> bool:
         """True if the full-frame box lies inside (an edge on the frame's border counts as
@@ -38,8 +41,10 @@ class Pyramid:
         )
 
     def level(self, k: int) -> np.ndarray:
-        while len(self._levels) <= k:
-            self._levels.append(cv2.pyrDown(self._levels[-1]))
+        if len(self._levels) <= k:
+            with self._lock:  # the streams may read one pyramid from two threads
+                while len(self._levels) <= k:
+                    self._levels.append(cv2.pyrDown(self._levels[-1]))
         return self._levels[k]
 
     def warp(

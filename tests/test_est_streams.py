@@ -172,3 +172,23 @@ def test_temporal_limits_and_features() -> None:
     frac_inside = feats.sum(axis=1)
     assert np.all(np.abs(frac_inside - 0.95) < 0.03)
     assert np.isnan(temporal.temporal_features(np.zeros((1, tp.n_fine)), lim, tp)).all()
+
+
+def test_the_threaded_featurizer_gives_the_same_rows() -> None:
+    # threads=2 (rig live) runs the flow beside the spatial stream and the colour map: every
+    # row must be the one the plain featurizer gives, frame by frame
+    from estimators.features import FeatureParams, FrameFeaturizer
+
+    params = FeatureParams(preprocess=PreprocessParams(work_width_px=320))
+    frames = [draw_scene(0.5 + 0.4 * np.sin(k / 3), m1=(120.3 + 0.3 * k, 121.7), seed=k)
+              for k in range(12)]
+    plain, threaded = FrameFeaturizer(params), FrameFeaturizer(params, threads=2)
+    try:
+        for k, f in enumerate(frames):
+            a, b = plain.push(f), threaded.push(f)
+            for x, y in zip(a, b, strict=True):
+                np.testing.assert_array_equal(np.asarray(x, float), np.asarray(y, float),
+                                              err_msg=f"frame {k}")
+        assert a[3]  # the flow stream ran (ok_temporal) on the last frame
+    finally:
+        threaded.close()

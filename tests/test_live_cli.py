@@ -95,6 +95,42 @@ def test_live_file_equals_predict_causal_column(trained, tmp_path, capsys) -> No
 
 
 @pytest.mark.slow
+def test_live_and_predict_blank_the_frames_without_a_hand(trained, tmp_path, capsys) -> None:
+    """Frames in which no stream finds the hand (here blacked out) have no estimate in
+    either path: the filter steps on through them, but its prediction alone is not
+    written, by `rig live` as by `rig predict`."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(trained["video"]))
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    video = tmp_path / "gaps.mp4"
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (640, 360))
+    dark = set(range(300, 310)) | {450}
+    k = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        out.write(np.zeros_like(frame) if k in dark else frame)
+        k += 1
+    cap.release()
+    out.release()
+    pred, live = tmp_path / "pred.csv", tmp_path / "live.csv"
+    assert run(["predict", str(trained["model"]), "--video", str(video), "-o", str(pred)]) == 0
+    assert run(["live", str(trained["model"]), "--camera", str(video), "-o", str(live)]) == 0
+    capsys.readouterr()
+    p, q = _rows(pred), _rows(live)
+    assert len(p) == len(q) == k
+    for key in ("fused_N", "spatial_N", "stacked_N", "temporal_dN"):
+        a, b = _col(p, key), _col(q, key)
+        assert np.isnan(b[sorted(dark)]).all(), key
+        assert np.array_equal(np.isnan(a), np.isnan(b)), key
+        np.testing.assert_allclose(b[np.isfinite(b)], a[np.isfinite(a)], rtol=2e-5, atol=2e-6,
+                                   err_msg=key)
+    assert np.isfinite(_col(q, "fused_N")[320:440]).all()  # the filter picked up again
+
+
+@pytest.mark.slow
 def test_live_realtime_drops_instead_of_lagging(trained, tmp_path, capsys) -> None:
     """--realtime plays the file at its frame rate (59.94 fps, 640x360). Checked whatever the
     machine's load: every frame of the file is estimated or counted as dropped, the run
