@@ -49,8 +49,9 @@ class TemporalParams:
 
     # flow algorithm: "dis" (OpenCV DIS) or "farneback"
     method: str = "dis"
-    # DIS preset: ultrafast, fast or medium
-    dis_preset: str = "medium"
+    # DIS preset: ultrafast, fast or medium. fast: a quarter of medium's cost, with the same
+    # accuracy on the demo sessions (docs/results.md, 2026-12-22: the DIS preset)
+    dis_preset: str = "fast"
     # hand region in normalised units (marker 1 at 0, marker 2 at u = 2)
     u_range: tuple[float, float] = (-0.6, 2.0)
     v_range: tuple[float, float] = (-1.1, 1.1)
