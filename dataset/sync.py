@@ -245,6 +245,10 @@ MATCH_LENGTH_SLACK_S = 0.012
 #: A match needs at least this many marks, and this fraction of the video's marks.
 MIN_MATCHED_MARKS = 6
 MIN_MATCHED_FRACTION = 0.5
+#: The first line: pairs among this many edges timed inside an exposure, and the distance
+#: (s) within which an edge agrees with a pair's line.
+CONSENSUS_EDGES = 40
+CONSENSUS_TOL_S = 1e-3
 #: Residuals larger than this many sigma (after the robust fit) are outliers.
 OUTLIER_SIGMA = 5.0
 #: Most residuals kept in SyncResult.residuals_s (evenly spaced over the edges).
@@ -337,6 +341,38 @@ def _weighted_line(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> tuple[float, 
     return float(a), float(b)
 
 
+def _consensus_line(xr: np.ndarray, y: np.ndarray, s: np.ndarray,
+                    in_gap: np.ndarray) -> tuple[float, float]:
+    """A first line ``y = a + b xr`` that most edges agree with: through each pair of up to
+    :data:`CONSENSUS_EDGES` edges timed inside an exposure (evenly spaced), the one with the
+    most edges within :data:`CONSENSUS_TOL_S`, refitted by weighted least squares over them.
+    A video that dropped a frame halfway then starts from the larger side, not from a
+    compromise tilted across the step; the weighted least-squares line of all edges when
+    fewer than two are precise."""
+    precise = np.flatnonzero(~in_gap)
+    if precise.size < 2:
+        return _weighted_line(xr, y, 1 / s**2)
+    pick = precise[np.unique(np.linspace(0, precise.size - 1, min(precise.size,
+                                                                  CONSENSUS_EDGES)).astype(int))]
+    i, j = np.triu_indices(pick.size, k=1)
+    i, j = pick[i], pick[j]
+    dx = xr[j] - xr[i]
+    ok = np.abs(dx) > 1e-9
+    i, j, dx = i[ok], j[ok], dx[ok]
+    if i.size == 0:
+        return _weighted_line(xr, y, 1 / s**2)
+    b = (y[j] - y[i]) / dx
+    a = y[i] - b * xr[i]
+    resid = np.abs(a[:, None] + b[:, None] * xr[precise][None, :] - y[precise][None, :])
+    inl = resid <= CONSENSUS_TOL_S
+    score = inl.sum(axis=1) - np.where(inl, resid, 0.0).sum(axis=1) / CONSENSUS_TOL_S / 1e3
+    best = int(np.argmax(score))
+    sel = precise[inl[best]]
+    if sel.size < 2:
+        return float(a[best]), float(b[best])
+    return _weighted_line(xr[sel], y[sel], 1 / s[sel] ** 2)
+
+
 def residual_steps(t_video_s: np.ndarray, residuals_s: np.ndarray, *, min_step_s: float,
                    min_side: int = 4) -> list[tuple[float, float]]:
     """Steps in a residual series (time-ordered): where the video's clock jumps against the
@@ -390,11 +426,12 @@ def fit_coded(
     The video's marks are matched to the recording's schedule (:func:`match_marks`; a pair
     whose patterns do not line up is refused with :class:`SyncError`), every matched edge
     (each mark's start and end, and the LED window's start and end when both files show them)
-    is paired with its MCU tick, and ``t_video = offset + scale * t_mcu`` is fitted by robust
-    least squares (``scipy.optimize.least_squares``, soft-L1 loss, each edge weighted by its
-    timing uncertainty: an edge in the unexposed gap between exposures counts for little),
-    then by weighted least squares over the edges within :data:`OUTLIER_SIGMA` of the robust
-    fit. Steps in the residuals (dropped or duplicated frames) are reported as warnings.
+    is paired with its MCU tick, and ``t_video = offset + scale * t_mcu`` is fitted: from the
+    line most edges agree with (:func:`_consensus_line`), by robust least squares
+    (``scipy.optimize.least_squares``, Cauchy loss, each edge weighted by its timing
+    uncertainty: an edge in the unexposed gap between exposures counts for little), then by
+    weighted least squares over the edges within :data:`OUTLIER_SIGMA` of the robust fit.
+    Steps in the residuals (dropped or duplicated frames) are reported as warnings.
     """
     rec = np.asarray(rec_marks_mcu_us, dtype=np.int64).reshape(-1, 2)
     if match is None:
@@ -409,7 +446,7 @@ def fit_coded(
         )
     x, y, s, used = _paired_edges(video_edges, rec, match)
     x_ref = float(np.mean(x))
-    a0, b0 = _weighted_line((x - x_ref) * 1e-6, y, 1 / s**2)
+    a0, b0 = _consensus_line((x - x_ref) * 1e-6, y, s, np.array([e.in_gap for e in used]))
     x, y, s, used = _add_window_edges(video_edges.edges, x, y, s, used, x_ref=x_ref, a0=a0,
                                       b0=b0, on_mcu_us=on_mcu_us, off_mcu_us=off_mcu_us,
                                       frame_period_s=frame_period_s)
@@ -498,9 +535,14 @@ def _add_window_edges(edges, x: np.ndarray, y: np.ndarray, s: np.ndarray, used: 
 def _robust_line(xr: np.ndarray, y: np.ndarray, s: np.ndarray, gap: np.ndarray,
                  lo: np.ndarray, hi: np.ndarray, a0: float, b0: float
                  ) -> tuple[float, float, np.ndarray]:
-    """``y = a + b xr`` by soft-L1 least squares from ``(a0, b0)``, then weighted least squares
-    over the edges within :data:`OUTLIER_SIGMA`; refined with the in-gap edges (``gap``) as
-    intervals ``[lo, hi]`` when two other edges or more are kept. Returns (a, b, kept)."""
+    """``y = a + b xr`` by Cauchy-loss least squares from ``(a0, b0)`` over the edges timed
+    inside an exposure (all edges when fewer than 4 are), then weighted least squares over
+    the edges within :data:`OUTLIER_SIGMA` of that line; refined with the in-gap edges
+    (``gap``) as intervals ``[lo, hi]`` when two other edges or more are kept. The loss
+    redescends, so edges far off (such as those past a dropped frame) stop pulling; the edges
+    in a gap, uncertain by a few ms, would still pull a line across a step of one frame. An
+    edge in a gap is an outlier when that line leaves its gap by more than
+    :data:`OUTLIER_SIGMA` times the smallest edge sigma. Returns (a, b, kept)."""
     from scipy.optimize import least_squares
 
     floor = float(np.min(s))
@@ -508,9 +550,12 @@ def _robust_line(xr: np.ndarray, y: np.ndarray, s: np.ndarray, gap: np.ndarray,
     def fun(p: np.ndarray) -> np.ndarray:
         return (p[0] + p[1] * xr - y) / s
 
-    robust = least_squares(fun, x0=[a0, b0], loss="soft_l1", f_scale=2.0,
+    sel = ~gap if (~gap).sum() >= 4 else np.ones(gap.size, bool)
+    robust = least_squares(lambda p: fun(p)[sel], x0=[a0, b0], loss="cauchy", f_scale=2.0,
                            x_scale=[1e-3, 1e-6])
-    keep = np.abs(fun(robust.x)) <= OUTLIER_SIGMA
+    pred = robust.x[0] + robust.x[1] * xr
+    outside = np.maximum(lo - pred, 0.0) + np.maximum(pred - hi, 0.0)
+    keep = np.where(gap, outside <= OUTLIER_SIGMA * floor, np.abs(fun(robust.x)) <= OUTLIER_SIGMA)
     if keep.sum() < 2:
         keep[:] = True
     a, b = _weighted_line(xr[keep], y[keep], 1 / s[keep] ** 2)

@@ -131,6 +131,34 @@ def test_a_dropped_frame_shows_as_a_step() -> None:
     assert 29.0 < where < 31.5 and abs(step - T) < 1e-3
 
 
+def test_a_dropped_frame_in_a_trace_is_reported_and_the_larger_side_fitted() -> None:
+    """A video that lost a frame at 20 s of 60: every later frame comes one period early.
+    The fit starts from the line most edges agree with (not a compromise tilted across the
+    step), reports the step and follows the larger side."""
+    sid = 7
+    ticks = mark_schedule_ticks(sid, 10_000, 60_000)
+    scale, off = 1 - 350e-6, 2.0
+    t0_mcu_us = 1_000_000
+    rec_us = t0_mcu_us + ticks * 10_000
+    dark_v = off + scale * rec_us * 1e-6
+    t, b = _trace(dark_v, off + scale * 1.0, off + scale * 61.0, int(64 / T))
+    drop = int(20.0 / T)
+    b, t = np.delete(b, drop), t[:-1]
+    marks = find_led_marks(b, t, E)
+    s = fit_coded(video_edges=marks, rec_marks_mcu_us=rec_us, on_mcu_us=t0_mcu_us,
+                  off_mcu_us=t0_mcu_us + 60_000_000, led_ms=60_000, frame_period_s=T,
+                  session_id=sid)
+    assert len(s.residual_steps) == 1
+    where, step = s.residual_steps[0]
+    assert 19.0 < where < 21.5 and abs(abs(step) - T) < 1e-3
+    assert abs(s.drift_ppm - (scale - 1) * 1e6) < 3
+    # after the drop (the larger side): labels right to a fraction of a millisecond against
+    # the video's frames, which come one period early there
+    t_mcu = np.linspace(22.0, 58.0, 30) * 1e6
+    assert np.abs(s.mcu_to_video_s(t_mcu) - (off - T + scale * t_mcu * 1e-6)).max() < 0.3e-3
+    assert any("dropped or duplicated" in w for w in s.warnings)
+
+
 # ------------------------------------------------------------------ whole builds on a session
 
 session = pytest.importorskip("rig.sim.session")
