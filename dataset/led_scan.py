@@ -112,25 +112,51 @@ def _linear_blocks(step: np.ndarray, lit_max: np.ndarray) -> np.ndarray | None:
 
 
 def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, list[str]]:
-    """Choose the LED blocks whose brightness is linear in the lit fraction.
+    """The LED blocks whose brightness is linear in the lit fraction: the blocks with a
+    weight in :func:`block_weights`; returns (mask, warnings)."""
+    w, warnings = block_weights(grids, mask0)
+    return w.sum(axis=-1) > 0, warnings
+
+
+def block_weights(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Choose the LED blocks whose brightness is linear in the lit fraction, and weigh them.
 
     ``grids``: (F, bh, bw, 3) block means; ``mask0``: (bh, bw) provisional LED blocks. The
     edges come from the provisional trace; each block's step is measured locally at each edge
     (medians of 12 frames on either side, so a hand that covers a block for a while does not
     count), and blocks are kept when the step is >= 8 levels at every edge, the lit level
     near the edges stays below :data:`SATURATION_LEVEL` in every channel, and the step is at
-    least a fifth of the strongest such step. Returns (mask, warnings); falls back to
-    ``mask0`` when the provisional trace has no clear single step or nothing qualifies.
+    least a fifth of the strongest such step. Returns ((bh, bw, 3) weights of each block's
+    B, G, R means, 0 for those not used; warnings): the trace is ``sum(weights * grid)``.
+    For a trace with one step (the pulse) that is the chosen blocks' mean luma. For a trace
+    with many switches (the coded sync, :func:`_select_blocks_coded`) every block and colour
+    channel that steps and stays below saturation counts, weighted by its step, so the
+    trace's lit fraction is their least-squares estimate (on the benchmark's sessions the
+    codec's error on a partly lit frame is 6-52 % smaller than in the mean luma, docs/sync.md).
+    Falls back to ``mask0``'s mean luma when the provisional trace has no clear single step or
+    nothing qualifies.
     """
     y = grids @ LUMA_BGR  # (F, bh, bw)
-    n = y.shape[0]
     prov = y[:, mask0].mean(axis=1)
     lo, hi = two_levels(prov)
     if hi - lo < 4:
-        return mask0, []
+        return _equal(mask0), []
     rises, falls, initially_on = transitions(prov, lo, hi)
     if initially_on or len(rises) != 1 or len(falls) > 1:
         return _select_blocks_coded(grids, y, mask0, prov, lo, hi)
+    mask, warnings = _select_blocks_pulse(grids, y, mask0, rises, falls)
+    return _equal(mask), warnings
+
+
+def _equal(mask: np.ndarray) -> np.ndarray:
+    """(bh, bw, 3) weights of the mean luma of ``mask``'s blocks."""
+    return mask[..., None] * LUMA_BGR / max(int(mask.sum()), 1)
+
+
+def _select_blocks_pulse(grids: np.ndarray, y: np.ndarray, mask0: np.ndarray,
+                         rises: list[int], falls: list[int]) -> tuple[np.ndarray, list[str]]:
+    """:func:`block_weights`' blocks for a trace with one on (and at most one off) edge."""
+    n = y.shape[0]
     w = 12
 
     def med(i0: int, i1: int) -> np.ndarray | None:
@@ -160,11 +186,13 @@ def select_blocks(grids: np.ndarray, mask0: np.ndarray) -> tuple[np.ndarray, lis
 
 def _select_blocks_coded(grids: np.ndarray, y: np.ndarray, mask0: np.ndarray, prov: np.ndarray,
                          lo: float, hi: float) -> tuple[np.ndarray, list[str]]:
-    """:func:`select_blocks` for a trace with many switches (the coded sync's marks).
+    """:func:`block_weights` for a trace with many switches (the coded sync's marks).
 
     Each block's lit and dark levels are its medians over the frames that are clearly lit
     (two frames or more from any switch) and clearly dark (inside a dark run, away from its
-    ends); the same rules as for one edge then keep the unsaturated blocks that step."""
+    ends); the same rules as for one edge, applied to each block's B, G and R, keep the
+    channels that step and stay below saturation, each weighted by its step (a block whose
+    green clips on a bright background may keep its blue and red)."""
     n = prov.size
     state = prov > (lo + hi) / 2
     change = np.flatnonzero(state[1:] != state[:-1]) + 1
@@ -174,22 +202,24 @@ def _select_blocks_coded(grids: np.ndarray, y: np.ndarray, mask0: np.ndarray, pr
     lit_f = state & ~near
     dark_f = ~state & ~near
     if lit_f.sum() < 3 or dark_f.sum() < 3:
-        return mask0, []
+        return _equal(mask0), []
     lit = np.median(grids[lit_f], axis=0)  # (bh, bw, 3)
     dark = np.median(grids[dark_f], axis=0)
-    step = (lit - dark) @ LUMA_BGR
-    mask = _linear_blocks(step, lit.max(axis=-1))
-    if mask is None:
-        return mask0, [SATURATED_WARNING]
-    # the chosen blocks must switch with the provisional trace
-    tr = y[:, mask].mean(axis=1)
+    step = lit - dark
+    linear = _linear_blocks(step, lit)  # per channel
+    if linear is None:
+        return _equal(mask0), [SATURATED_WARNING]
+    w = np.where(linear, step, 0.0)
+    w /= w.sum()
+    # the chosen channels must switch with the provisional trace
+    tr = np.tensordot(grids, w, axes=3)
     lo2, hi2 = two_levels(tr)
-    if hi2 - lo2 < 4:
-        return mask0, []
+    if hi2 - lo2 < 2:
+        return _equal(mask0), []
     state2 = tr > (lo2 + hi2) / 2
     if np.mean(state2 != state) > 0.01:
-        return mask0, []
-    return mask, []
+        return _equal(mask0), []
+    return w, []
 
 
 def scan_video(
@@ -236,8 +266,9 @@ def scan_video(
     box, mask0 = rd.box, rd.mask0
     assert box is not None and mask0 is not None
     g = np.stack(rd.grids).astype(np.float32)
-    mask, warnings = select_blocks(g, mask0)
-    trace = (g[:, mask] @ LUMA_BGR).mean(axis=1)
+    weights, warnings = block_weights(g, mask0)
+    mask = weights.sum(axis=-1) > 0
+    trace = np.tensordot(g.astype(np.float64), weights, axes=3)
     return VideoScan(
         t_video_s=t,
         brightness=trace.astype(np.float64),

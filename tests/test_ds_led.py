@@ -198,3 +198,37 @@ def test_saturated_shaking_led_box_covers_core_and_trace_is_linear() -> None:
     e = find_led_edges(tr, t, T)
     # Blocks partly clipped at their edge still bias partial frames a little (~0.1 frame here).
     assert abs(e.on.t_video_s - on) < 0.15 * T and abs(e.off.t_video_s - off) < 0.15 * T
+
+
+def test_coded_trace_blocks_weighed_by_their_step() -> None:
+    """A trace with many switches: every block and channel that steps and stays below
+    saturation counts, weighted by its step; a trace with one step: the blocks' mean luma."""
+    from dataset.led import LUMA_BGR
+    from dataset.led_scan import block_weights
+
+    rng = np.random.default_rng(4)
+    n = 600
+    lit = np.ones(n, bool)
+    for a in range(40, n - 20, 60):
+        lit[a : a + 6] = False  # marks
+    steps = np.array([[0.0, 30.0, 60.0], [90.0, 120.0, 3.0]])  # block (1, 2): too weak
+    base = rng.uniform(30, 60, (2, 3))
+    y = base[None] + lit[:, None, None] * steps[None] + rng.normal(0, 0.3, (n, 2, 3))
+    grids = np.repeat(y[..., None], 3, axis=-1).astype(np.float32)  # grey: luma = value
+    w, warnings = block_weights(grids, np.ones((2, 3), bool))
+    assert not warnings
+    want = np.where(steps >= 0.2 * 120, steps, 0.0)
+    np.testing.assert_allclose(w.sum(axis=-1), want / want.sum(), atol=0.01)
+    # a channel that clips when lit drops out, the block's other channels stay
+    clipped = grids.copy()
+    clipped[:, 1, 1, 1] = np.minimum(clipped[:, 1, 1, 1] + 150 * lit, 255)
+    wc, _ = block_weights(clipped, np.ones((2, 3), bool))
+    assert wc[1, 1, 1] == 0 and wc[1, 1, 0] > 0 and wc[1, 1, 2] > 0
+    # one step only (the pulse): equal weights
+    one = np.zeros(n, bool)
+    one[100:500] = True
+    y1 = base[None] + one[:, None, None] * steps[None] + rng.normal(0, 0.3, (n, 2, 3))
+    w1, _ = block_weights(np.repeat(y1[..., None], 3, axis=-1).astype(np.float32),
+                          np.ones((2, 3), bool))
+    used = w1.sum(axis=-1) > 0
+    np.testing.assert_allclose(w1[used], np.tile(LUMA_BGR / used.sum(), (used.sum(), 1)))
