@@ -26,6 +26,10 @@ MAX_MARK_S = 0.25
 #: Floor of an edge's timing uncertainty (s) when it falls inside an exposure: the codec's
 #: error on the partly lit frames (a few % of the step) at a 1/120 s exposure.
 EDGE_SIGMA_FLOOR_S = 0.25e-3
+#: Frames kept around each switch for the trace fit: ``frame - WINDOW_BEFORE`` up to
+#: ``frame + WINDOW_AFTER - 1`` (``frame``: the first frame past half-way).
+WINDOW_BEFORE = 2
+WINDOW_AFTER = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,6 +54,12 @@ class TimedEdge:
     #: the noise) for an edge in a gap, else +/- 3 sigma around ``t_video_s``.
     lo_s: float = 0.0
     hi_s: float = 0.0
+    #: The frames around the switch the trace fit models (:mod:`dataset.sync_trace`): their
+    #: exposure starts (s) and lit fractions between this edge's dark and lit levels, frames
+    #: ``window_first .. window_first + len(window_p) - 1`` of the video.
+    window_first: int = 0
+    window_t_s: tuple[float, ...] = ()
+    window_p: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -65,6 +75,8 @@ class CodedMarks:
     on_level: float
     noise: float
     warnings: tuple[str, ...] = ()
+    #: The exposure the edges were timed with (s).
+    exposure_s: float | None = None
 
 
 def _runs(state: np.ndarray) -> list[tuple[int, int, bool]]:
@@ -116,7 +128,7 @@ def find_led_marks(
     return CodedMarks(edges=tuple(edges), marks_video_s=np.array(marks, np.float64).reshape(-1, 2),
                       mark_edges=np.array(mark_edges, np.int64).reshape(-1, 2),
                       off_level=float(global_dark), on_level=float(hi), noise=noise,
-                      warnings=tuple(warnings))
+                      warnings=tuple(warnings), exposure_s=float(exposure_s))
 
 
 def _hysteresis_state(b: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -190,9 +202,12 @@ class _MarkTrace:
         else:
             sigma = max(exposure_s * math.sqrt(2.0) * noise / span, EDGE_SIGMA_FLOOR_S)
             lo_s, hi_s = float(te) - 3 * sigma, float(te) + 3 * sigma
+        w0, w1 = max(k - WINDOW_BEFORE, 0), min(k + WINDOW_AFTER, p.size)
         return TimedEdge(kind=kind, role=role, t_video_s=float(te), frame=int(k),
                          p_prev=float(p[k - 1]), p_frame=float(p[k]), in_gap=bool(in_gap),
-                         sigma_s=float(sigma), lo_s=lo_s, hi_s=hi_s)
+                         sigma_s=float(sigma), lo_s=lo_s, hi_s=hi_s, window_first=int(w0),
+                         window_t_s=tuple(float(v) for v in t[w0:w1]),
+                         window_p=tuple(float(v) for v in p[w0:w1]))
 
 
 def _time_runs(tr: _MarkTrace, runs: list[tuple[int, int, bool]], global_dark: float,

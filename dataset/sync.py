@@ -64,6 +64,10 @@ class SyncResult:
     #: Coded sync: where the residuals step (a video that dropped or duplicated frames):
     #: (video time s, step s) of each step found.
     residual_steps: tuple[tuple[float, float], ...] = field(default_factory=tuple)
+    #: Coded sync: frames the trace fit modelled (0: the edge fit stands, see
+    #: :mod:`dataset.sync_trace`) and its standard deviation of the drift (ppm).
+    trace_frames: int = 0
+    drift_sd_ppm: float | None = None
 
     @property
     def drift_ppm(self) -> float:
@@ -251,6 +255,9 @@ CONSENSUS_EDGES = 40
 CONSENSUS_TOL_S = 1e-3
 #: Residuals larger than this many sigma (after the robust fit) are outliers.
 OUTLIER_SIGMA = 5.0
+#: The trace fit may move the edge fit's line by at most this much at any edge (s); more,
+#: and it is not trusted (the edge fit stands).
+TRACE_MAX_SHIFT_S = 1e-3
 #: Most residuals kept in SyncResult.residuals_s (evenly spaced over the edges).
 MAX_STORED_RESIDUALS = 1000
 
@@ -431,7 +438,9 @@ def fit_coded(
     (``scipy.optimize.least_squares``, Cauchy loss, each edge weighted by its timing
     uncertainty: an edge in the unexposed gap between exposures counts for little), then by
     weighted least squares over the edges within :data:`OUTLIER_SIGMA` of the robust fit.
-    Steps in the residuals (dropped or duplicated frames) are reported as warnings.
+    Steps in the residuals (dropped or duplicated frames) are reported as warnings; without
+    one, the kept edges' frames then refine the line through the camera's exposure model
+    (:func:`dataset.sync_trace.fit_trace`) when the marks carry their frames and exposure.
     """
     rec = np.asarray(rec_marks_mcu_us, dtype=np.int64).reshape(-1, 2)
     if match is None:
@@ -454,10 +463,16 @@ def fit_coded(
     gap = np.array([e.in_gap for e in used])
     a, b, keep = _robust_line(xr, y, s, gap, np.array([e.lo_s for e in used]),
                               np.array([e.hi_s for e in used]), a0, b0)
-    res = a + b * xr - y  # model minus measured (s)
-    offset = a - b * x_ref * 1e-6
     precise = s < 0.5 * frame_period_s / np.sqrt(3)  # not in an exposure gap
+    res = a + b * xr - y  # model minus measured (s)
     steps = residual_steps(y[precise], res[precise], min_step_s=max(0.4 * frame_period_s, 1e-3))
+    # one line through the frames only where the video's clock has no step
+    trace = None if steps else _trace_fit(used, xr, keep, 2 * match.score, a, b,
+                                          getattr(video_edges, "exposure_s", None))
+    if trace is not None:
+        a, b = trace.a, trace.b
+        res = a + b * xr - y
+    offset = a - b * x_ref * 1e-6
     warnings = [
         f"the edge residuals step by {step * 1e3:+.1f} ms near {t_s:.2f} s of video: the "
         "video dropped or duplicated frames there, labels on one side are off by that much"
@@ -491,7 +506,31 @@ def fit_coded(
         residual_rms_s=float(np.sqrt(np.mean(res[fine] ** 2))) if fine.any() else None,
         residual_max_s=float(np.abs(res[fine]).max()) if fine.any() else None,
         residual_steps=tuple((float(t_s), float(st)) for t_s, st in steps),
+        trace_frames=0 if trace is None else trace.n_frames,
+        drift_sd_ppm=None if trace is None else trace.drift_sd_ppm,
     )
+
+
+def _trace_fit(used: list, xr: np.ndarray, keep: np.ndarray, n_paired: int, a: float,
+               b: float, exposure_s: float | None):
+    """The trace fit (:func:`dataset.sync_trace.fit_trace`) over the kept edges, from the
+    edge fit's line: the first ``n_paired`` of ``used`` are the marks' (off, on) pairs, the
+    rest window edges. None without an exposure or the edges' frames, and when it would move
+    the line by more than :data:`TRACE_MAX_SHIFT_S` at any edge."""
+    from dataset.sync_trace import fit_trace
+
+    if exposure_s is None:
+        return None
+    groups: list[list[tuple[object, float]]] = []
+    for i in range(0, n_paired, 2):
+        g = [(used[j], float(xr[j])) for j in (i, i + 1) if keep[j]]
+        if g:
+            groups.append(g)
+    groups += [[(used[j], float(xr[j]))] for j in range(n_paired, len(used)) if keep[j]]
+    fit = fit_trace(groups, a0=a, b0=b, exposure_s=exposure_s)
+    if fit is None or np.abs(fit.a + fit.b * xr - (a + b * xr)).max() > TRACE_MAX_SHIFT_S:
+        return None
+    return fit
 
 
 def _paired_edges(video_edges, rec: np.ndarray, match: MarkMatch
