@@ -9,15 +9,19 @@ counts) and compared with the truth file:
 - mapping error: max over every frame of the video of |fitted - true| video time of the MCU
   time at that frame (ms), i.e. how far the labels' clock is off anywhere in the video;
 - drift error: fitted minus true drift (ppm);
-- edges: how many LED edges the fit used (and rejected as outliers), the residual RMS.
+- edges: how many LED edges the fit used (and rejected as outliers);
+- drift sd: the coded fit's own standard deviation of the drift (ppm), from its partly lit
+  frames and their scatter (``dataset.sync_trace``): what the stretch of video allows.
 
 Coded sessions are also cut (frames copied, re-encoded with the scene's encoder settings) to a
 video that starts 30 s after the recording, one that stops 30 s before its end, and a 20 s
 stretch from the middle; each cut is aligned against the full recording.
 
 Usage: .venv/bin/python benchmarks/bench_sync.py [--sessions DIR] [--seeds 10,13,...]
-       [--render-only [--modes coded,pulse]] [--quick]
-DIR keeps the rendered sessions (rendering takes minutes each); default: a temporary folder.
+       [--render-only [--modes coded,pulse]] [--quick] [--fresh]
+DIR keeps the rendered sessions (rendering takes minutes each) and the measured rows
+(DIR/results.json, reused by a rerun; ``--fresh`` measures again, after a change to the
+aligner); default: a temporary folder.
 """
 
 from __future__ import annotations
@@ -99,7 +103,7 @@ def measure(root: Path, rec: Path, video: Path, truth: dict, first_frame: int = 
     s = r.sync
     res = {"map_err_ms": m, "drift_err_ppm": dd, "frames": r.n_frames, "edges": s.n_edges,
            "rejected": s.n_rejected, "marks": list(s.marks_matched or (0, 0)),
-           "build_s": time.perf_counter() - t0}
+           "drift_sd_ppm": s.drift_sd_ppm, "build_s": time.perf_counter() - t0}
     out.unlink()
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     cache[key] = res
@@ -125,9 +129,9 @@ def report(root: Path, seeds: tuple[int, ...]) -> None:
     print(f"## Coded LED sync vs the pulse: {DURATION_S:.0f} s rig.sim.session sessions, "
           "640x360, 1/120 s shutter at 59.94 fps (scene defaults)")
     print("mapping error = max over every frame of |fitted - true video time| of the MCU time")
-    print("\n| seed | MCU ppm | coded: map err ms | coded: drift err ppm | coded: edges "
-          "(rejected) | pulse: map err ms | pulse: drift err ppm |")
-    print("|---|---|---|---|---|---|---|")
+    print("\n| seed | MCU ppm | coded: map err ms | coded: drift err ppm | coded: drift sd ppm "
+          "| coded: edges (rejected) | pulse: map err ms | pulse: drift err ppm |")
+    print("|---|---|---|---|---|---|---|---|")
     rows = []
     for seed in seeds:
         dc, dp = session_dir(root, seed, "coded"), session_dir(root, seed, "pulse")
@@ -142,16 +146,16 @@ def report(root: Path, seeds: tuple[int, ...]) -> None:
             pm = pd = "n/a"
             rows.append((c["map_err_ms"], c["drift_err_ppm"], np.nan, np.nan))
         print(f"| {seed} | {float(tc['mcu_clock_ppm']):+.0f} | {c['map_err_ms']:.3f} | "
-              f"{c['drift_err_ppm']:+.2f} | {c['edges']} ({c['rejected']}) | {pm} | {pd} |",
-              flush=True)
+              f"{c['drift_err_ppm']:+.2f} | {_sd(c)} | {c['edges']} ({c['rejected']}) | {pm} | "
+              f"{pd} |", flush=True)
     a = np.array(rows)
-    print(f"| **max** | | **{a[:, 0].max():.3f}** | **{np.abs(a[:, 1]).max():.2f}** | | "
+    print(f"| **max** | | **{a[:, 0].max():.3f}** | **{np.abs(a[:, 1]).max():.2f}** | | | "
           f"**{np.nanmax(a[:, 2]):.3f}** | **{np.nanmax(np.abs(a[:, 3])):.2f}** |")
 
     print("\n## Partial videos (coded sessions, cut and re-encoded), against the whole "
           "recording")
-    print("\n| seed | video | frames | marks matched | map err ms | drift err ppm |")
-    print("|---|---|---|---|---|---|")
+    print("\n| seed | video | frames | marks matched | map err ms | drift err ppm | drift sd ppm |")
+    print("|---|---|---|---|---|---|---|")
     worst: dict[str, list[tuple[float, float]]] = {}
     for seed in seeds:
         dc = session_dir(root, seed, "coded")
@@ -164,10 +168,16 @@ def report(root: Path, seeds: tuple[int, ...]) -> None:
             worst.setdefault(name, []).append((r["map_err_ms"], abs(r["drift_err_ppm"])))
             mk = r["marks"]
             print(f"| {seed} | {name} | {r['frames']} | {mk[0]}..{mk[1]} | "
-                  f"{r['map_err_ms']:.3f} | {r['drift_err_ppm']:+.2f} |", flush=True)
+                  f"{r['map_err_ms']:.3f} | {r['drift_err_ppm']:+.2f} | {_sd(r)} |", flush=True)
     for name, w in worst.items():
         print(f"| **max** | {name} | | | **{max(x for x, _ in w):.3f}** | "
-              f"**{max(y for _, y in w):.2f}** |")
+              f"**{max(y for _, y in w):.2f}** | |")
+
+
+def _sd(r: dict) -> str:
+    """The fit's drift sd (ppm) of one result, or n/a (the edge fit stood, or an old cache)."""
+    sd = r.get("drift_sd_ppm")
+    return "n/a" if sd is None else f"{sd:.2f}"
 
 
 def main() -> None:
@@ -179,6 +189,8 @@ def main() -> None:
     ap.add_argument("--no-render", action="store_true",
                     help="report on the sessions there are (pulse columns n/a if missing)")
     ap.add_argument("--modes", default=",".join(MODES), help="modes to render (coded,pulse)")
+    ap.add_argument("--fresh", action="store_true",
+                    help="measure every video again (drop DIR/results.json)")
     a = ap.parse_args()
     seeds = tuple(int(s) for s in a.seeds.split(","))[: 2 if a.quick else None]
     with tempfile.TemporaryDirectory() as tmp:
@@ -188,6 +200,8 @@ def main() -> None:
             render(root, seeds, tuple(a.modes.split(",")))
         if a.render_only:
             return
+        if a.fresh:
+            (root / "results.json").unlink(missing_ok=True)
         report(root, seeds)
 
 
