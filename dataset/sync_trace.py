@@ -17,14 +17,15 @@ darker at small fractions and brighter at large ones, which biases on and off ed
 opposite directions). Each frame counts with the same weight: a partly lit frame pins its
 switch to ``E * sigma_p``; a fully lit or dark frame has zero residual while the predicted
 switch stays in the gap next to it and a growing one when the line would move the switch into
-its exposure, so the edges in a gap enter as the intervals they are, with soft boundaries set
-by the trace's own noise. ``scipy.optimize.least_squares`` (soft-L1 loss at 3 sigma) from the
-edge fit's line.
+its exposure, so the edges in a gap enter as the intervals they are, with soft boundaries of
+about ``E * sigma_p``. ``scipy.optimize.least_squares`` (soft-L1 loss at 3 sigma) from the
+edge fit's line, twice: the second time with sigma the first fit's robust scatter of the
+partly lit frames.
 
 The information is in the partly lit frames: about one per switch that falls inside an
 exposure. :attr:`TraceFit.drift_sd_ppm` is the fit's own standard deviation of the drift
-(``E * sigma_p / sqrt(sum (x_i - mean x)^2)`` over the partly lit frames), the bound a
-stretch of video sets on the drift whatever the fit.
+(``E * sigma_p / sqrt(sum (x_i - mean x)^2)`` over the partly lit frames): what the stretch
+of video allows.
 """
 
 from __future__ import annotations
@@ -34,8 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: The trace's error on a partly lit frame (lit fraction, one sd) that sets the robust
-#: loss's scale: the codec's error at the default camera settings (docs/sync.md).
+#: The trace's error on a partly lit frame (lit fraction, one sd) that scales the first
+#: pass's robust loss: about the codec's error at the default camera settings (docs/sync.md).
 PARTIAL_SIGMA_P = 0.03
 #: The robust loss turns from squares to absolute values this many sigma out; sigma is the
 #: trace's own error on partly lit frames (a first fit's robust estimate, at least
