@@ -64,6 +64,10 @@ class SyncResult:
     #: Coded sync: where the residuals step (a video that dropped or duplicated frames):
     #: (video time s, step s) of each step found.
     residual_steps: tuple[tuple[float, float], ...] = field(default_factory=tuple)
+    #: Coded sync: frames the trace fit modelled (0: the edge fit stands, see
+    #: :mod:`dataset.sync_trace`) and its standard deviation of the drift (ppm).
+    trace_frames: int = 0
+    drift_sd_ppm: float | None = None
 
     @property
     def drift_ppm(self) -> float:
@@ -245,8 +249,15 @@ MATCH_LENGTH_SLACK_S = 0.012
 #: A match needs at least this many marks, and this fraction of the video's marks.
 MIN_MATCHED_MARKS = 6
 MIN_MATCHED_FRACTION = 0.5
+#: The first line: pairs among this many edges timed inside an exposure, and the distance
+#: (s) within which an edge agrees with a pair's line.
+CONSENSUS_EDGES = 40
+CONSENSUS_TOL_S = 1e-3
 #: Residuals larger than this many sigma (after the robust fit) are outliers.
 OUTLIER_SIGMA = 5.0
+#: The trace fit may move the edge fit's line by at most this much at any edge (s); more,
+#: and it is not trusted (the edge fit stands).
+TRACE_MAX_SHIFT_S = 1e-3
 #: Most residuals kept in SyncResult.residuals_s (evenly spaced over the edges).
 MAX_STORED_RESIDUALS = 1000
 
@@ -337,6 +348,38 @@ def _weighted_line(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> tuple[float, 
     return float(a), float(b)
 
 
+def _consensus_line(xr: np.ndarray, y: np.ndarray, s: np.ndarray,
+                    in_gap: np.ndarray) -> tuple[float, float]:
+    """A first line ``y = a + b xr`` that most edges agree with: through each pair of up to
+    :data:`CONSENSUS_EDGES` edges timed inside an exposure (evenly spaced), the one with the
+    most edges within :data:`CONSENSUS_TOL_S`, refitted by weighted least squares over them.
+    A video that dropped a frame halfway then starts from the larger side, not from a
+    compromise tilted across the step; the weighted least-squares line of all edges when
+    fewer than two are precise."""
+    precise = np.flatnonzero(~in_gap)
+    if precise.size < 2:
+        return _weighted_line(xr, y, 1 / s**2)
+    pick = precise[np.unique(np.linspace(0, precise.size - 1, min(precise.size,
+                                                                  CONSENSUS_EDGES)).astype(int))]
+    i, j = np.triu_indices(pick.size, k=1)
+    i, j = pick[i], pick[j]
+    dx = xr[j] - xr[i]
+    ok = np.abs(dx) > 1e-9
+    i, j, dx = i[ok], j[ok], dx[ok]
+    if i.size == 0:
+        return _weighted_line(xr, y, 1 / s**2)
+    b = (y[j] - y[i]) / dx
+    a = y[i] - b * xr[i]
+    resid = np.abs(a[:, None] + b[:, None] * xr[precise][None, :] - y[precise][None, :])
+    inl = resid <= CONSENSUS_TOL_S
+    score = inl.sum(axis=1) - np.where(inl, resid, 0.0).sum(axis=1) / CONSENSUS_TOL_S / 1e3
+    best = int(np.argmax(score))
+    sel = precise[inl[best]]
+    if sel.size < 2:
+        return float(a[best]), float(b[best])
+    return _weighted_line(xr[sel], y[sel], 1 / s[sel] ** 2)
+
+
 def residual_steps(t_video_s: np.ndarray, residuals_s: np.ndarray, *, min_step_s: float,
                    min_side: int = 4) -> list[tuple[float, float]]:
     """Steps in a residual series (time-ordered): where the video's clock jumps against the
@@ -390,11 +433,14 @@ def fit_coded(
     The video's marks are matched to the recording's schedule (:func:`match_marks`; a pair
     whose patterns do not line up is refused with :class:`SyncError`), every matched edge
     (each mark's start and end, and the LED window's start and end when both files show them)
-    is paired with its MCU tick, and ``t_video = offset + scale * t_mcu`` is fitted by robust
-    least squares (``scipy.optimize.least_squares``, soft-L1 loss, each edge weighted by its
-    timing uncertainty: an edge in the unexposed gap between exposures counts for little),
-    then by weighted least squares over the edges within :data:`OUTLIER_SIGMA` of the robust
-    fit. Steps in the residuals (dropped or duplicated frames) are reported as warnings.
+    is paired with its MCU tick, and ``t_video = offset + scale * t_mcu`` is fitted: from the
+    line most edges agree with (:func:`_consensus_line`), by robust least squares
+    (``scipy.optimize.least_squares``, Cauchy loss, each edge weighted by its timing
+    uncertainty: an edge in the unexposed gap between exposures counts for little), then by
+    weighted least squares over the edges within :data:`OUTLIER_SIGMA` of the robust fit.
+    Steps in the residuals (dropped or duplicated frames) are reported as warnings; without
+    one, the kept edges' frames then refine the line through the camera's exposure model
+    (:func:`dataset.sync_trace.fit_trace`) when the marks carry their frames and exposure.
     """
     rec = np.asarray(rec_marks_mcu_us, dtype=np.int64).reshape(-1, 2)
     if match is None:
@@ -409,7 +455,7 @@ def fit_coded(
         )
     x, y, s, used = _paired_edges(video_edges, rec, match)
     x_ref = float(np.mean(x))
-    a0, b0 = _weighted_line((x - x_ref) * 1e-6, y, 1 / s**2)
+    a0, b0 = _consensus_line((x - x_ref) * 1e-6, y, s, np.array([e.in_gap for e in used]))
     x, y, s, used = _add_window_edges(video_edges.edges, x, y, s, used, x_ref=x_ref, a0=a0,
                                       b0=b0, on_mcu_us=on_mcu_us, off_mcu_us=off_mcu_us,
                                       frame_period_s=frame_period_s)
@@ -417,10 +463,16 @@ def fit_coded(
     gap = np.array([e.in_gap for e in used])
     a, b, keep = _robust_line(xr, y, s, gap, np.array([e.lo_s for e in used]),
                               np.array([e.hi_s for e in used]), a0, b0)
-    res = a + b * xr - y  # model minus measured (s)
-    offset = a - b * x_ref * 1e-6
     precise = s < 0.5 * frame_period_s / np.sqrt(3)  # not in an exposure gap
+    res = a + b * xr - y  # model minus measured (s)
     steps = residual_steps(y[precise], res[precise], min_step_s=max(0.4 * frame_period_s, 1e-3))
+    # one line through the frames only where the video's clock has no step
+    trace = None if steps else _trace_fit(used, xr, keep, 2 * match.score, a, b,
+                                          getattr(video_edges, "exposure_s", None))
+    if trace is not None:
+        a, b = trace.a, trace.b
+        res = a + b * xr - y
+    offset = a - b * x_ref * 1e-6
     warnings = [
         f"the edge residuals step by {step * 1e3:+.1f} ms near {t_s:.2f} s of video: the "
         "video dropped or duplicated frames there, labels on one side are off by that much"
@@ -454,7 +506,31 @@ def fit_coded(
         residual_rms_s=float(np.sqrt(np.mean(res[fine] ** 2))) if fine.any() else None,
         residual_max_s=float(np.abs(res[fine]).max()) if fine.any() else None,
         residual_steps=tuple((float(t_s), float(st)) for t_s, st in steps),
+        trace_frames=0 if trace is None else trace.n_frames,
+        drift_sd_ppm=None if trace is None else trace.drift_sd_ppm,
     )
+
+
+def _trace_fit(used: list, xr: np.ndarray, keep: np.ndarray, n_paired: int, a: float,
+               b: float, exposure_s: float | None):
+    """The trace fit (:func:`dataset.sync_trace.fit_trace`) over the kept edges, from the
+    edge fit's line: the first ``n_paired`` of ``used`` are the marks' (off, on) pairs, the
+    rest window edges. None without an exposure or the edges' frames, and when it would move
+    the line by more than :data:`TRACE_MAX_SHIFT_S` at any edge."""
+    from dataset.sync_trace import fit_trace
+
+    if exposure_s is None:
+        return None
+    groups: list[list[tuple[object, float]]] = []
+    for i in range(0, n_paired, 2):
+        g = [(used[j], float(xr[j])) for j in (i, i + 1) if keep[j]]
+        if g:
+            groups.append(g)
+    groups += [[(used[j], float(xr[j]))] for j in range(n_paired, len(used)) if keep[j]]
+    fit = fit_trace(groups, a0=a, b0=b, exposure_s=exposure_s)
+    if fit is None or np.abs(fit.a + fit.b * xr - (a + b * xr)).max() > TRACE_MAX_SHIFT_S:
+        return None
+    return fit
 
 
 def _paired_edges(video_edges, rec: np.ndarray, match: MarkMatch
@@ -498,9 +574,14 @@ def _add_window_edges(edges, x: np.ndarray, y: np.ndarray, s: np.ndarray, used: 
 def _robust_line(xr: np.ndarray, y: np.ndarray, s: np.ndarray, gap: np.ndarray,
                  lo: np.ndarray, hi: np.ndarray, a0: float, b0: float
                  ) -> tuple[float, float, np.ndarray]:
-    """``y = a + b xr`` by soft-L1 least squares from ``(a0, b0)``, then weighted least squares
-    over the edges within :data:`OUTLIER_SIGMA`; refined with the in-gap edges (``gap``) as
-    intervals ``[lo, hi]`` when two other edges or more are kept. Returns (a, b, kept)."""
+    """``y = a + b xr`` by Cauchy-loss least squares from ``(a0, b0)`` over the edges timed
+    inside an exposure (all edges when fewer than 4 are), then weighted least squares over
+    the edges within :data:`OUTLIER_SIGMA` of that line; refined with the in-gap edges
+    (``gap``) as intervals ``[lo, hi]`` when two other edges or more are kept. The loss
+    redescends, so edges far off (such as those past a dropped frame) stop pulling; the edges
+    in a gap, uncertain by a few ms, would still pull a line across a step of one frame. An
+    edge in a gap is an outlier when that line leaves its gap by more than
+    :data:`OUTLIER_SIGMA` times the smallest edge sigma. Returns (a, b, kept)."""
     from scipy.optimize import least_squares
 
     floor = float(np.min(s))
@@ -508,9 +589,12 @@ def _robust_line(xr: np.ndarray, y: np.ndarray, s: np.ndarray, gap: np.ndarray,
     def fun(p: np.ndarray) -> np.ndarray:
         return (p[0] + p[1] * xr - y) / s
 
-    robust = least_squares(fun, x0=[a0, b0], loss="soft_l1", f_scale=2.0,
+    sel = ~gap if (~gap).sum() >= 4 else np.ones(gap.size, bool)
+    robust = least_squares(lambda p: fun(p)[sel], x0=[a0, b0], loss="cauchy", f_scale=2.0,
                            x_scale=[1e-3, 1e-6])
-    keep = np.abs(fun(robust.x)) <= OUTLIER_SIGMA
+    pred = robust.x[0] + robust.x[1] * xr
+    outside = np.maximum(lo - pred, 0.0) + np.maximum(pred - hi, 0.0)
+    keep = np.where(gap, outside <= OUTLIER_SIGMA * floor, np.abs(fun(robust.x)) <= OUTLIER_SIGMA)
     if keep.sum() < 2:
         keep[:] = True
     a, b = _weighted_line(xr[keep], y[keep], 1 / s[keep] ** 2)
