@@ -138,8 +138,7 @@ def flow_histogram_fine(
     mag[np.take(np.ravel(y), idx) * ang > 0] *= -1  # the sign rule (c_y = 0), as sign_rule
     d = ((ang + np.pi) / (2 * np.pi) * params.dir_bins).astype(np.intp)
     np.clip(d, 0, params.dir_bins - 1, out=d)
-    m = np.searchsorted(_fine_edges(params), mag, side="right") - 1
-    np.clip(m, 0, n_m - 1, out=m)
+    m = _fine_bins(mag, params)
     d *= n_m
     d += m
     return np.bincount(d, minlength=params.dir_bins * n_m).astype(np.int64)
@@ -149,6 +148,26 @@ def flow_histogram_fine(
 def _fine_edges(params: TemporalParams) -> np.ndarray:
     """``params.fine_edges()``, computed once per parameter set."""
     return params.fine_edges()
+
+
+def _fine_bins(mag: np.ndarray, params: TemporalParams) -> np.ndarray:
+    """The fine signed-magnitude bin of every value: ``searchsorted(fine_edges, mag,
+    "right") - 1`` clipped to the bins, in half the time. The edges are geometric, so a
+    logarithm places each value within a bin of its own; two comparisons with the edges
+    around that guess then make it exact (values on an edge included)."""
+    edges, half = _fine_edges(params), params.fine_half_bins
+    if not np.isfinite(mag).all():
+        return np.clip(np.searchsorted(edges, mag, side="right") - 1, 0, 2 * half)
+    step = np.log(params.fine_max / params.fine_min) / (half - 1)
+    with np.errstate(divide="ignore"):
+        j = np.floor((np.log(np.abs(mag)) - np.log(params.fine_min)) / step)
+    np.clip(j, -1, half - 1, out=j)
+    k = j.astype(np.intp)  # pos[k] <= |mag| < pos[k + 1], roughly (pos: the positive edges)
+    i = np.where(mag >= 0, half + 1 + k, half - 1 - k)
+    for _ in range(2):  # edges[i] <= mag < edges[i + 1]
+        i -= mag < edges[i]
+        i += mag >= edges[i + 1]
+    return i
 
 
 class FlowComputer:

@@ -192,3 +192,23 @@ def test_the_threaded_featurizer_gives_the_same_rows() -> None:
         assert a[3]  # the flow stream ran (ok_temporal) on the last frame
     finally:
         threaded.close()
+
+
+def test_fine_magnitude_bins_equal_searchsorted() -> None:
+    # the logarithmic guess and its correction give searchsorted's bin for every value,
+    # values on an edge and next to it included
+    tp = temporal.TemporalParams()
+    edges = tp.fine_edges()
+    rng = np.random.default_rng(0)
+    inner = edges[1:-1]
+    mag = np.concatenate([
+        rng.normal(size=100_000) * 10.0 ** rng.uniform(-6, 0.5, 100_000),
+        inner, np.nextafter(inner, np.inf), np.nextafter(inner, -np.inf),
+        [0.0, -0.0, 1e-300, -1e-300, 50.0, -50.0],
+    ])
+    ref = np.clip(np.searchsorted(edges, mag, side="right") - 1, 0, 2 * tp.fine_half_bins)
+    np.testing.assert_array_equal(temporal._fine_bins(mag, tp), ref)
+    with_nan = np.array([np.nan, 0.01, -0.01])
+    np.testing.assert_array_equal(
+        temporal._fine_bins(with_nan, tp),
+        np.clip(np.searchsorted(edges, with_nan, side="right") - 1, 0, 2 * tp.fine_half_bins))
