@@ -65,6 +65,7 @@ def _run(video: Path, model_dir: Path, realtime: bool) -> dict:
         res = run_live(pred, src, outlet=outlet)
     finally:
         outlet.close()
+        pred.close()
     wall, cpu = time.monotonic() - t0, time.process_time() - c0
     return {"res": res, "wall": wall, "cpu": cpu, "fps_file": src.fps}
 

@@ -30,6 +30,7 @@ zero-phase filtering, anti-causal integrals), so it is refused here.
 
 from __future__ import annotations
 
+import os
 from collections import deque
 from dataclasses import dataclass
 
@@ -137,7 +138,7 @@ class _Kalman:
 class CausalPredictor:
     """Frame in, estimates out: ``push(frame_bgr) -> FrameEstimate`` (see the module doc)."""
 
-    def __init__(self, model: ForceModel, fps: float) -> None:
+    def __init__(self, model: ForceModel, fps: float, *, threads: int | None = None) -> None:
         cfg = model.config
         if cfg.filter_mode != "causal":
             raise UsageError(
@@ -150,7 +151,9 @@ class CausalPredictor:
         self.model = model
         self.cfg = cfg
         self.fps = float(fps)
-        self.featurizer = FrameFeaturizer(cfg.features)
+        if threads is None:  # the flow beside the other streams where there is a second core
+            threads = 2 if len(os.sched_getaffinity(0)) >= 2 else 1
+        self.featurizer = FrameFeaturizer(cfg.features, threads=threads)
         self.n = 0
         self._f_s = _RunFilter(fps, cfg.cutoff_hz, cfg.filter_order)
         self._f_t = _RunFilter(fps, cfg.cutoff_hz, cfg.filter_order)
@@ -170,6 +173,10 @@ class CausalPredictor:
         # passes only finite rows on, so skipping them changes no number
         with sklearn.config_context(assume_finite=True, skip_parameter_validation=True):
             return float(est.predict(x[None, :])[0])
+
+    def close(self) -> None:
+        """Stop the featurizer's second thread (the predictor is not used after)."""
+        self.featurizer.close()
 
     def skip(self, n: int) -> None:
         """``n`` frames the source dropped (the pipeline was behind, or a file's frame came

@@ -108,6 +108,7 @@ def live_cmd(
     model = ForceModel.load(model_dir)
     source = FrameSource(src, realtime=realtime, stall_s=stall_s)
     sinks: list[Any] = []
+    predictor = None
     try:
         fps = source.fps if source.fps > 0 else 30.0
         predictor = CausalPredictor(model, fps)
@@ -132,6 +133,8 @@ def live_cmd(
             if s is not None:
                 s.close()
         source.close()
+        if predictor is not None:
+            predictor.close()
     lat = result.latency_ms
     lat_note = (f"latency median {np.median(lat):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms, "
                 f"max {np.max(lat):.1f} ms" if lat.size else "no frame estimated")
