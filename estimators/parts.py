@@ -8,6 +8,11 @@ sequential one up to the skin model's decayed memory; the colour map gets the mm
 the hand-tracking reference frame the video's first frames gave, and the skin model the veto
 table they first learned (:func:`plan_parts`, one pass over the first part's frames).
 
+A plain video (``rig predict --video``, no episode) is cut the same way
+(:class:`VideoFrames`): a part after the first seeks to its frames and knows each frame's
+index by its presentation time on the video's constant-rate grid (checked on every frame it
+decodes), and the last part reads to the video's end, as the one-process pass does.
+
 A part is a :class:`PartJob`: everything a worker needs, picklable. Two engines run the jobs,
 and both run the same per-part code (:func:`part_rows`), so their rows are the same to the
 bit:
@@ -68,12 +73,25 @@ class ColourStart:
 
 
 @dataclass(frozen=True)
-class PartJob:
-    """Frames ``[start, stop)`` of an episode: what a worker needs to extract them.
+class VideoGrid:
+    """A plain video's frame times: frame ``i`` is presented at ``t0_s + i / fps`` (a
+    constant rate); ``n_frames`` is the count its container states."""
 
-    ``episode`` is the episode file's path as the worker sees it; ``colour_start`` and
-    ``table`` are the state the video's first frames fixed (None for the first part, which
-    finds them itself, as the sequential pass does)."""
+    fps: float
+    t0_s: float
+    n_frames: int
+
+
+@dataclass(frozen=True)
+class PartJob:
+    """Frames ``[start, stop)`` of an episode or a plain video: what a worker needs to
+    extract them.
+
+    ``episode`` is the episode file's path as the worker sees it, or the video's when
+    ``video`` (its frame grid) is given; ``colour_start`` and ``table`` are the state the
+    video's first frames fixed (None for the first part, which finds them itself, as the
+    sequential pass does). ``to_end``: the part reads to the video's end (the last part of a
+    plain video, whose container's frame count may be an estimate)."""
 
     episode: str
     params_json: str
@@ -83,10 +101,107 @@ class PartJob:
     colour_start: ColourStart | None = None
     table: dict[str, np.ndarray] | None = None
     warmup: int = WARMUP_FRAMES
+    video: VideoGrid | None = None
+    to_end: bool = False
 
     @property
     def n_rows(self) -> int:
+        """The rows the part is planned to give (for ``to_end``: as the container says)."""
         return self.stop - self.start
+
+    def rows_ok(self, n: int) -> bool:
+        """Whether ``n`` rows are the whole part."""
+        return n == self.n_rows or (self.to_end and n > 0)
+
+    def source(self) -> Any:
+        """The episode or the video the part reads (opened here, in the worker)."""
+        if self.video is not None:
+            return VideoFrames(self.episode, self.video)
+        from dataset.episode import Episode
+
+        return Episode.open(self.episode)
+
+
+#: what a video's frame times may be off the constant-rate grid (a quarter of a frame)
+GRID_TOLERANCE = 0.25
+
+
+class VideoFrames:
+    """A plain video as the parts read it (``path``, ``len()``, ``iter_frames``, like an
+    ``Episode``): frame ``i`` is the ``i``-th frame decoded from its start. Without ``grid``
+    the video is probed (``info``: its ``dataset.video.VideoInfo``; a one-line error for
+    anything that is not a readable video)."""
+
+    def __init__(self, path: str | os.PathLike[str], grid: VideoGrid | None = None):
+        self.path = Path(path)
+        self.video_path = self.path
+        self.info: Any = None
+        self.grid = grid if grid is not None else self._grid()
+
+    def _grid(self) -> VideoGrid:
+        import cv2
+
+        from dataset.video import open_video, probe_video
+
+        info = self.info = probe_video(self.path)
+        cap = open_video(self.path)
+        try:
+            ok, _ = cap.read()
+            t0 = cap.get(cv2.CAP_PROP_POS_MSEC) * 1e-3 if ok else 0.0
+        finally:
+            cap.release()
+        return VideoGrid(float(info.fps), float(t0), int(info.n_frames))
+
+    def __len__(self) -> int:
+        return self.grid.n_frames
+
+    def _index(self, t_s: float) -> int:
+        g = self.grid
+        i = int(round((t_s - g.t0_s) * g.fps))
+        if abs(t_s - g.t0_s - i / g.fps) > GRID_TOLERANCE / g.fps:
+            raise FormatError(
+                f"{self.path}: a frame at {t_s:.4f} s is off the video's {g.fps:.3f} fps grid "
+                "(a variable frame rate); extract it in one process with --workers 1"
+            )
+        return i
+
+    def iter_frames(self, start: int = 0, stop: int | None = None) -> Iterator[tuple]:
+        """``(index, frame_bgr)`` for ``start <= index < stop`` (``stop`` None: to the
+        video's end). A part after the first seeks a little before ``start`` and walks
+        forward; every frame's time must fall on the grid, one frame after the other."""
+        import cv2
+
+        from dataset.video import open_video
+
+        cap = open_video(self.path)
+        try:
+            seek = start > 0
+            if seek:  # seeks can land early, or late: then read from the beginning
+                cap.set(cv2.CAP_PROP_POS_FRAMES, max(0, start - 3))
+            last = None
+            while stop is None or last is None or last + 1 < stop:
+                ok, frame = cap.read()
+                if not ok:
+                    if stop is None and last is not None and last >= start:
+                        return
+                    raise FormatError(f"{self.path}: the video ended before frame "
+                                      f"{start if stop is None else stop - 1}")
+                i = self._index(cap.get(cv2.CAP_PROP_POS_MSEC) * 1e-3)
+                if seek:
+                    seek = False
+                    if i > start:
+                        cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                        continue
+                elif i != (0 if last is None else last + 1):
+                    raise FormatError(
+                        f"{self.path}: frame {i} follows frame {last} (frames missing or "
+                        "repeated); extract it in one process with --workers 1"
+                    )
+                last = i
+                if i >= start:
+                    yield i, frame
+        finally:
+            cap.release()
 
 
 def _starts(
@@ -130,21 +245,22 @@ def plan_parts(episode: Any, params: FeatureParams, workers: int,
     parts = split_parts(len(episode), workers)
     pj = json.dumps(params.to_dict(), sort_keys=True)
     where = str(episode.path) if path is None else path
+    grid = episode.grid if isinstance(episode, VideoFrames) else None
     if len(parts) == 1:
-        return [PartJob(where, pj, 0, parts[0][1], 0, warmup=WARMUP_FRAMES)]
+        return [PartJob(where, pj, 0, parts[0][1], 0, warmup=WARMUP_FRAMES, video=grid,
+                        to_end=grid is not None)]
     colour, table = _starts(episode, params, parts[1][0])
     if params.colour.enabled and colour is None:
         return None
     return [PartJob(where, pj, a, b, k, colour if k else None, table if k else None,
-                    WARMUP_FRAMES) for k, (a, b) in enumerate(parts)]
+                    WARMUP_FRAMES, grid, grid is not None and k == len(parts) - 1)
+            for k, (a, b) in enumerate(parts)]
 
 
 def part_rows(job: PartJob, episode: Any | None = None) -> Iterator[tuple]:
     """The feature rows of ``job``'s frames, in order (the code every engine runs)."""
-    from dataset.episode import Episode
-
     params = FeatureParams.from_dict(json.loads(job.params_json))
-    ep = Episode.open(job.episode) if episode is None else episode
+    ep = job.source() if episode is None else episode
     fz = FrameFeaturizer(params)
     if job.table is not None:
         fz.pre.set_table_state(dict(job.table))
@@ -157,7 +273,7 @@ def part_rows(job: PartJob, episode: Any | None = None) -> Iterator[tuple]:
             if fz.cmap.reference_center is None:  # else its rows would not match
                 raise FormatError(f"cannot decode the reference frame {cs.ref_index}")
     first = max(0, job.start - job.warmup)
-    for i, frame in ep.iter_frames(first, job.stop):
+    for i, frame in ep.iter_frames(first, None if job.to_end else job.stop):
         row = fz.push(frame)
         if i >= job.start:
             yield row
@@ -173,7 +289,7 @@ def run_part(job: PartJob) -> RawFeatures:
     for row in part_rows(job):
         sink.add(row)
     res = sink.result()
-    if len(res) != job.n_rows:
+    if not job.rows_ok(len(res)):
         raise FormatError(f"{job.episode}: frames {job.start}-{job.stop} gave {len(res)} rows")
     return res
 
@@ -195,7 +311,7 @@ def _extract_part(job: PartJob, out_path: str, messages: Any) -> None:
                     messages.put(("progress", job.part, j + 1))
             sink.flush()
             fh.attrs["n_rows"] = sink.n
-        messages.put(("done", job.part, job.n_rows))
+        messages.put(("done", job.part, sink.n))
     except BaseException as exc:  # reported by the parent, which removes the part files
         messages.put(("error", job.part, f"{type(exc).__name__}: {exc}"))
 
@@ -205,6 +321,7 @@ def job_to_json(job: PartJob, table_path: str | None) -> str:
     through ``table_path``, an .npz file)."""
     d = asdict(job)
     d["colour_start"] = asdict(job.colour_start) if job.colour_start else None
+    d["video"] = asdict(job.video) if job.video else None
     d["table"] = table_path if job.table is not None else None
     return json.dumps(d)
 
@@ -214,6 +331,8 @@ def job_from_json(text: str) -> PartJob:
     if d["colour_start"] is not None:
         cs = d["colour_start"]
         d["colour_start"] = ColourStart(cs["px_per_mm"], cs["ref_index"], tuple(cs["ref_center"]))
+    if d.get("video") is not None:
+        d["video"] = VideoGrid(**d["video"])
     if d["table"] is not None:
         with np.load(d["table"]) as z:
             d["table"] = {k: z[k] for k in z.files}
@@ -291,7 +410,7 @@ def run_local(
         sink = _Sink(params.temporal.n_fine, h5, params.n_colour)
         for job, q in zip(jobs, paths, strict=True):
             with h5py.File(q, "r") as ph:
-                if int(ph.attrs.get("n_rows", -1)) != job.n_rows:
+                if not job.rows_ok(int(ph.attrs.get("n_rows", -1))):
                     raise GripforceError(f"feature part {job.start}-{job.stop} is incomplete")
                 append_rows(h5, ph, sink)
         return _read(h5)
@@ -325,3 +444,13 @@ def append_rows(h5: Any, part: Any, sink: _Sink, block: int = 4096) -> None:
         for i in range(0, m, block):
             dst[n0 + i : n0 + min(m, i + block)] = src[i : i + block]
     sink.n += m
+
+
+def concat_rows(parts: list[RawFeatures]) -> RawFeatures:
+    """The rows of a source's parts, in order, as one :class:`RawFeatures` (the same arrays
+    as the parts appended to a cache and read back)."""
+    cm = [p.colour_map for p in parts]
+    return RawFeatures(
+        *(np.concatenate([getattr(p, k) for p in parts]) for k in _FIELDS[:-1]),
+        np.concatenate(cm) if all(c is not None for c in cm) else None,
+    )
