@@ -42,7 +42,8 @@ def print_json(obj: Any) -> None:
 
 # Options shared by the commands that extract features (train, evaluate, predict): declared
 # once, so their flags and help read the same everywhere.
-NO_CACHE_OPTION = typer.Option(False, "--no-cache", help="Do not read/write feature caches.")
+NO_CACHE_OPTION = typer.Option(
+    False, "--no-cache", help="Do not read/write the feature caches next to the episodes.")
 WORKERS_OPTION = typer.Option(
     0, "--workers", help="Feature extraction processes per video (0: the usable cores, at "
     "most 4; 1: one process); with --cluster, parts per video (0: the cluster's threads).",
@@ -55,7 +56,7 @@ CLUSTER_OPTION = typer.Option(
 )
 SHIP_VIDEOS_OPTION = typer.Option(
     False, "--ship-videos",
-    help="With --cluster: send each episode and its video to the workers (default: the "
+    help="With --cluster: send each video (and its episode) to the workers (default: the "
     "workers open them at the same path, on storage they all see).",
 )
 

@@ -319,35 +319,62 @@ def evaluate_cmd(
     if json_out:
         _common.print_json(summary)
 
+#: What ``rig predict --videos DIR`` takes for a video (the name's ending, any case).
+VIDEO_SUFFIXES = (".avi", ".m2ts", ".m4v", ".mkv", ".mov", ".mp4", ".mts")
+
+
 def predict_cmd(
     model_dir: Path = typer.Argument(..., help="Model directory (rig train)."),
-    video: Path = typer.Option(..., "--video", help="Video file to estimate force from."),
-    output: Path = typer.Option(..., "-o", "--output", help="CSV file to write."),
+    video: Path | None = typer.Option(
+        None, "--video", help="Video file to estimate force from."),
+    videos: Path | None = typer.Option(
+        None, "--videos", metavar="DIR", help="Every video in this folder (" +
+        ", ".join(VIDEO_SUFFIXES) + ", any case; not its subfolders): one CSV per video "
+        "in the -o folder, named after the video."),
+    episode: Path | None = typer.Option(
+        None, "--episode", metavar="EP.h5", help="An episode's video (rig dataset build), "
+        "through the episode's feature cache: the one rig train writes and reads."),
+    output: Path = typer.Option(
+        ..., "-o", "--output", help="CSV file to write (with --videos: the folder of the "
+        "CSVs, created if needed)."),
     force: bool = typer.Option(
-        False, "--force", help="Estimate even when the video's size or frame rate differs "
+        False, "--force", help="Estimate even when a video's size or frame rate differs "
         "from the training videos' (the numbers are then not to be trusted).",
     ),
+    no_cache: bool = _common.NO_CACHE_OPTION,
+    workers: int = _common.WORKERS_OPTION,
+    cluster: str | None = _common.CLUSTER_OPTION,
+    ship_videos: bool = _common.SHIP_VIDEOS_OPTION,
 ) -> None:
     """Estimate grip force from a video alone; one CSV row per frame.
 
-    Frames in which no stream found the hand get empty force cells.
+    Frames in which no stream found the hand get empty force cells. An existing CSV is
+    never overwritten.
 
-    Example: rig predict model/ --video MVI_0001.MOV -o forces.csv
+    Example: rig predict model/ --video MVI_0001.MOV -o forces.csv  (a folder: --videos DIR)
     """
     from dataset.errors import UsageError
-    from dataset.video import probe_video
-    from estimators.predict import (
-        predict_video,
-        summary_counts,
-        video_mismatch,
-        write_forces_csv,
-    )
-    from estimators.train import ForceModel
 
-    if output.exists():
-        raise UsageError(f"{str(output)!r} exists; choose another -o or remove it")
-    info = probe_video(video)
-    model = ForceModel.load(model_dir)
+    given = [f for f, v in (("--video", video), ("--videos", videos), ("--episode", episode))
+             if v is not None]
+    if not given:
+        raise UsageError("rig predict needs what to estimate from: --video FILE, --videos DIR "
+                         "(every video in a folder) or --episode EP.h5")
+    if len(given) > 1:
+        raise UsageError(f"{' and '.join(given)} are exclusive; give only one of them")
+    if videos is not None:
+        _predict_batch(model_dir, videos, output, force=force, workers=workers,
+                       cluster=cluster, ship_videos=ship_videos)
+        return
+    _predict_one(model_dir, video, episode, output, force=force, cache=not no_cache,
+                 workers=workers, cluster=cluster, ship_videos=ship_videos)
+
+
+def _mismatch(model: Any, video: Path, info: Any, force: bool) -> None:
+    """Refuse a video whose size or rate is not the training videos' (warn with --force)."""
+    from dataset.errors import UsageError
+    from estimators.predict import video_mismatch
+
     why = video_mismatch(model, info.width, info.height, info.fps)
     if why and not force:
         raise UsageError(f"{video}: {why}; record at the training settings or pass --force "
@@ -355,9 +382,53 @@ def predict_cmd(
     if why:
         _common.say(f"[yellow]warning[/yellow]: {video}: {why}; the estimates are not to "
                     "be trusted")
-    with _progress() as factory:
-        res = predict_video(model, video, progress=factory(video.name, info.n_frames))
+
+
+def _predict_one(
+    model_dir: Path, video: Path | None, episode: Path | None, output: Path, *, force: bool,
+    cache: bool, workers: int, cluster: str | None, ship_videos: bool,
+) -> None:
+    """`rig predict --video FILE` or `--episode EP.h5`."""
+    from dataset.episode import Episode
+    from dataset.errors import UsageError
+    from dataset.video import probe_video
+    from estimators.parts import VideoFrames
+    from estimators.predict import predict_episode_file, predict_video, write_forces_csv
+    from estimators.train import ForceModel
+
+    if output.exists():
+        raise UsageError(f"{str(output)!r} exists; choose another -o or remove it")
+    src: Any = None
+    if episode is not None:
+        video = Episode.open(episode).video_path
+        info = probe_video(video)
+    else:
+        assert video is not None
+        src = VideoFrames(video)  # probes: an unreadable or truncated video is refused here
+        info = src.info
+    model = ForceModel.load(model_dir)
+    _mismatch(model, video, info, force)
+    grid = _common.connect_cluster(cluster, ship_videos)
+    try:
+        with _progress() as factory:
+            cb = factory(video.name, info.n_frames)
+            if episode is not None:
+                res = predict_episode_file(model, episode, progress=cb, workers=workers or None,
+                                           cluster=grid, cache=cache)
+            else:
+                res = predict_video(model, src, progress=cb, workers=workers or None,
+                                    cluster=grid)
+    finally:
+        if grid is not None:
+            grid.close()
     write_forces_csv(res, output)
+    _report_predicted(res, output, video)
+
+
+def _report_predicted(res: dict[str, Any], output: Path, video: Path) -> None:
+    """The CSV's counts in one line (and a warning when no frame has a hand)."""
+    from estimators.predict import summary_counts
+
     c = summary_counts(res)
     n = c["frames"]
 
@@ -376,6 +447,118 @@ def predict_cmd(
     if n and c["empty"] == n:
         _common.say(f"[yellow]warning[/yellow]: no hand found in any frame of {video}: "
                     "every force cell is empty")
+
+
+def batch_plan(videos: Path, output: Path) -> list[tuple[Path, Path]]:
+    """The (video, CSV) pairs of `rig predict --videos DIR -o OUTDIR`, checked before any
+    work: DIR a folder holding videos, OUTDIR a folder (or a new one), no two videos writing
+    the same CSV and no CSV there already."""
+    from dataset.errors import UsageError
+
+    if not videos.exists():
+        raise UsageError(f"folder {str(videos)!r} (--videos) does not exist; check the path")
+    if not videos.is_dir():
+        raise UsageError(f"{str(videos)!r} is a file, not a folder; give a video with --video "
+                         "or a folder of videos with --videos")
+    found = sorted(p for p in videos.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES
+                   and p.is_file() and not p.name.startswith("."))
+    if not found:
+        raise UsageError(f"no videos ({', '.join(VIDEO_SUFFIXES)}) in {str(videos)!r}; give "
+                         "the folder that holds the videos")
+    if output.exists() and not output.is_dir():
+        raise UsageError(f"{str(output)!r} is a file; with --videos, -o names the folder of "
+                         "the CSVs: choose another -o")
+    pairs: list[tuple[Path, Path]] = []
+    by_csv: dict[str, Path] = {}
+    for v in found:
+        csv = output / f"{v.stem}.csv"
+        if csv.name in by_csv:
+            raise UsageError(f"{by_csv[csv.name].name!r} and {v.name!r} would both write "
+                             f"{csv.name}; move one of them to another folder")
+        by_csv[csv.name] = v
+        pairs.append((v, csv))
+    there = [c.name for _, c in pairs if c.exists() or c.is_symlink()]
+    if there:
+        names = ", ".join(there[:3]) + (", ..." if len(there) > 3 else "")
+        raise UsageError(f"{len(there)} of the {len(pairs)} CSVs exist already in "
+                         f"{str(output)!r} ({names}); remove them or choose another -o (a CSV "
+                         "is never overwritten)")
+    return pairs
+
+
+def _predict_batch(
+    model_dir: Path, videos: Path, output: Path, *, force: bool, workers: int,
+    cluster: str | None, ship_videos: bool,
+) -> None:
+    """`rig predict --videos DIR -o OUTDIR`: every check first (the folders, the outputs,
+    the model, every video's size and rate), then the videos' features (locally one after
+    the other, or all as a cluster's tasks), each CSV written as soon as its video is done."""
+    from estimators.parts import VideoFrames
+    from estimators.predict import predict_videos, write_forces_csv
+    from estimators.train import ForceModel
+
+    pairs = batch_plan(videos, output)
+    model = ForceModel.load(model_dir)
+    srcs = []
+    for v, _ in pairs:
+        src = VideoFrames(v)  # probes: an unreadable or truncated video is refused here
+        _mismatch(model, v, src.info, force)
+        srcs.append(src)
+    output.mkdir(parents=True, exist_ok=True)
+    grid = _common.connect_cluster(cluster, ship_videos)
+    try:
+        with _batch_progress([len(s) for s in srcs]) as bars:
+
+            def written(k: int, res: dict[str, Any]) -> None:
+                bars.finish(k)
+                write_forces_csv(res, pairs[k][1])
+                _report_predicted(res, pairs[k][1], pairs[k][0])
+
+            predict_videos(model, srcs, written, workers=workers or None, cluster=grid,
+                           progress=[bars.video(k, v.name) for k, (v, _) in enumerate(pairs)])
+    finally:
+        if grid is not None:
+            grid.close()
+    _common.say(f"{len(pairs)} CSVs written to {output}")
+
+
+class _Bars:
+    """The bars of a batch: one for all videos' frames, and one per video while it runs."""
+
+    def __init__(self, prog: Progress, totals: list[int]) -> None:
+        self.prog, self.totals = prog, totals
+        self.done = [0] * len(totals)
+        self.tasks: dict[int, Any] = {}
+        self.overall = prog.add_task(f"features, {len(totals)} videos", total=sum(totals))
+
+    def video(self, k: int, name: str) -> Callable[[int, int | None], None]:
+        def update(done: int, total: int | None) -> None:
+            if k not in self.tasks:
+                self.tasks[k] = self.prog.add_task(f"  {name}", total=total or self.totals[k])
+            self.prog.update(self.tasks[k], completed=done, total=total or self.totals[k])
+            self.done[k] = done
+            self.prog.update(self.overall, completed=sum(self.done))
+
+        return update
+
+    def finish(self, k: int) -> None:
+        self.done[k] = max(self.done[k], self.totals[k])
+        self.prog.update(self.overall, completed=sum(self.done))
+        if k in self.tasks:
+            self.prog.remove_task(self.tasks.pop(k))
+
+
+@contextmanager
+def _batch_progress(totals: list[int]) -> Iterator[_Bars]:
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} frames"),
+        TimeRemainingColumn(),
+        console=_common.err_console,
+        transient=False,
+    ) as prog:
+        yield _Bars(prog, totals)
 
 
 def register(app: typer.Typer) -> None:
