@@ -1,17 +1,32 @@
-"""Feature extraction speed on a 1080p H.264 clip at 59.94 fps, DIS vs Farneback.
+"""Feature extraction throughput at 1080p 59.94 fps: decoding alone against the extraction
+`rig train` and `rig predict` run, at the source's bitrate and at a camcorder's, and on a
+Dask cluster of 1 and 2 worker processes.
 
-Renders a short synthetic clip with rig.sim.scene (the estimators never import rig; the
-benchmark may), encodes it with ffmpeg (H.264 High, 60000/1001 fps, ~8 Mb/s), then times:
-decoding alone, the full streaming extraction (decode thread + preprocessing + spatial +
-temporal fine features) with DIS (default) and with Farneback, and reports frames/s, the
-real-time factor (1.0 = 59.94 frames/s), CPU time per frame and peak memory.
+One run prints, for the same 1080p 59.94 fps file (a rendered clip by default, or an
+episode's video, or any video):
 
-    .venv/bin/python benchmarks/bench_features.py [--frames 300] [--size 1920x1080]
-        [--episode demo-output/<run>/episode1.h5] [--dask]
+- decoding alone (OpenCV's FFmpeg backend, every frame read as BGR), and the full
+  extraction with the default settings: the video in contiguous parts, one local worker
+  process per part, as many parts as usable cores (at most 4; 2 on 2 cores), the code
+  `rig train` runs on an episode and `rig predict` on a video (``estimators.parts``); as
+  frames/s, x real time (59.94 frames/s = 1.0) and the ratio extraction / decoding;
+- the same on a copy re-encoded at a camcorder's bitrate (H.264 High, 1080p60, 40 Mb/s,
+  maxrate 50 Mb/s, buffer 80 Mb, as a Canon or Sony camcorder writes);
+- the extraction as the tasks of a Dask ``LocalCluster`` of 1 and 2 worker processes (one
+  thread each, the cluster's start not timed), on the source file, and from those figures
+  the time an archive of 500 video-hours takes on N machines like this one;
+- the load averages at the start and the end: above the number of cores, other work shared
+  the machine and the figures are low.
 
-With ``--episode`` it also times the extraction `rig train` runs on that episode with 1 and 2
-local worker processes, and with ``--dask`` the same on a Dask ``LocalCluster`` of 1 and 2
-worker processes (one thread each, on this machine).
+    .venv/bin/python benchmarks/bench_features.py [--episode EP.h5 | --video FILE]
+        [--frames N] [--bitrate-mbps 40] [--no-dask] [--variants]
+
+Without ``--episode`` or ``--video`` a clip of ``--frames`` (default 2400, the shortest
+video cut into two parts) 1920x1080 frames is rendered with rig.sim.scene and encoded with
+ffmpeg (H.264 High, 8 Mb/s). With ``--frames`` an episode's video or ``--video`` is cut to
+its first N frames by a stream copy (not re-encoded). ``--variants`` also times the
+one-process streaming extraction with DIS (default and ultrafast) and Farneback, and its
+Python heap peak.
 """
 
 from __future__ import annotations
@@ -30,6 +45,14 @@ from pathlib import Path
 import numpy as np
 
 FPS = 60000 / 1001
+#: the camcorder-like re-encode (H.264 High at 1080p60, as a Canon or Sony camcorder writes)
+CAMERA = ["-c:v", "libx264", "-profile:v", "high", "-pix_fmt", "yuv420p", "-preset", "veryfast"]
+
+
+def _ffmpeg(*args: str) -> None:
+    if shutil.which("ffmpeg") is None:
+        sys.exit("ffmpeg not found (make install installs it)")
+    subprocess.run(["ffmpeg", "-loglevel", "error", "-y", *args], check=True)
 
 
 def render_clip(path: Path, n: int, size: tuple[int, int], seed: int = 0) -> None:
@@ -58,6 +81,47 @@ def render_clip(path: Path, n: int, size: tuple[int, int], seed: int = 0) -> Non
         sys.exit("ffmpeg failed")
 
 
+def source_video(args: argparse.Namespace, td: Path) -> Path:
+    """The file every figure is measured on: rendered, an episode's video or ``--video``,
+    cut to ``--frames`` by a stream copy when asked."""
+    if args.episode is None and args.video is None:
+        path = td / "clip.mov"
+        w, h = (int(v) for v in args.size.split("x"))
+        t0 = time.perf_counter()
+        render_clip(path, args.frames or 2400, (w, h))
+        print(f"rendered + encoded {args.frames or 2400} frames {w}x{h} in "
+              f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)
+        return path
+    if args.episode is not None:
+        from dataset.episode import Episode
+
+        src = Episode.open(args.episode).video_path
+    else:
+        src = args.video
+    if not args.frames:
+        return Path(src)
+    cut = td / f"first{args.frames}{Path(src).suffix}"
+    _ffmpeg("-i", str(src), "-map", "0:v:0", "-c", "copy", "-frames:v", str(args.frames),
+            str(cut))
+    return cut
+
+
+def camera_copy(src: Path, dst: Path, mbps: float) -> Path:
+    """``src`` re-encoded at a camcorder's bitrate (constant frame rate kept)."""
+    _ffmpeg("-i", str(src), "-map", "0:v:0", *CAMERA, "-b:v", f"{mbps:g}M",
+            "-maxrate", f"{1.25 * mbps:g}M", "-bufsize", f"{2 * mbps:g}M", str(dst))
+    return dst
+
+
+def describe(path: Path) -> str:
+    """Size, rate, frames and bitrate of a video, as its container says."""
+    from dataset.video import probe_video
+
+    info = probe_video(path)
+    mbps = path.stat().st_size * 8 / (info.n_frames / info.fps) / 1e6
+    return f"{info.describe()}, {info.n_frames} frames, {mbps:.1f} Mb/s"
+
+
 def time_decode(path: Path) -> tuple[int, float, float]:
     from estimators.features import read_video_frames
 
@@ -67,10 +131,87 @@ def time_decode(path: Path) -> tuple[int, float, float]:
     return n, time.perf_counter() - t0, time.process_time() - c0
 
 
+def _children_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def time_default(path: Path, cluster=None) -> tuple[int, float, int, float]:
+    """The default extraction (``rig predict``'s and ``rig train``'s parts: the usable
+    cores' worker processes, or the cluster's threads as tasks): frames, wall s, parts, and
+    CPU s of this process and its local workers (not a cluster's: those are not its
+    children)."""
+    from estimators.features import FeatureParams
+    from estimators.parts import VideoFrames
+    from estimators.predict import n_parts_for, video_features
+
+    src = VideoFrames(path)
+    c0, t0 = time.process_time() + _children_cpu_s(), time.perf_counter()
+    raw, _ = video_features(FeatureParams(), src, workers=None, cluster=cluster)
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() + _children_cpu_s() - c0
+    return len(raw), wall, n_parts_for(None, cluster), cpu
+
+
+def load() -> str:
+    """The machine's state: its load averages against its cores (a load above the cores
+    means other work shared them, and the figures are low)."""
+    import os
+
+    one, five, _ = os.getloadavg()
+    return f"load average {one:.1f} (1 min), {five:.1f} (5 min) on {os.cpu_count()} cores"
+
+
+def rate(n: int, wall: float) -> str:
+    return f"{n / wall:7.1f} frames/s ({n / wall / FPS:.2f}x real time)"
+
+
+def bench_file(label: str, path: Path) -> tuple[float, float]:
+    """Decoding alone and the default extraction of one file; their frames/s."""
+    print(f"{label}: {describe(path)}")
+    n, wall, cpu = time_decode(path)
+    dec = n / wall
+    print(f"  decode only             : {rate(n, wall)}, {1e3 * cpu / n:.1f} CPU-ms/frame")
+    n, wall, parts, cpu = time_default(path)
+    ext = n / wall
+    print(f"  extraction, {parts} process{'es' if parts > 1 else '  '}: {rate(n, wall)}, "
+          f"{ext / dec:.2f} of decoding alone, {1e3 * cpu / n:.1f} CPU-ms/frame")
+    return dec, ext
+
+
+def bench_dask(path: Path) -> dict[int, float]:
+    """The default extraction as tasks of a LocalCluster of 1 and 2 worker processes (one
+    thread each; the cluster's start is not timed); frames/s per worker count."""
+    from distributed import LocalCluster
+
+    from estimators.cluster import Cluster
+
+    out = {}
+    for n_workers in (1, 2):
+        with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                          host="127.0.0.1", dashboard_address=None, silence_logs=50) as lc, \
+                Cluster(lc.scheduler_address) as grid:
+            n, wall, parts, _ = time_default(path, cluster=grid)
+        out[n_workers] = n / wall
+        print(f"  Dask, {n_workers} worker{'s' if n_workers > 1 else ' '} ({parts} "
+              f"part{'s' if parts > 1 else ''}): {rate(n, wall)}")
+    return out
+
+
+def archive_note(per_machine_fps: float, hours: float = 500.0) -> None:
+    """What an archive of ``hours`` video-hours takes on N machines like this one, if the
+    cluster scales linearly with machines (each extracting at ``per_machine_fps``)."""
+    x = per_machine_fps / FPS
+    est = ", ".join(f"{n} machine{'s' if n > 1 else ''}: {hours / (n * x):.0f} h"
+                    for n in (1, 10, 50))
+    print(f"estimate, {hours:.0f} video-hours at {x:.2f}x real time per machine (2 Dask "
+          f"workers, linear in machines): {est}")
+
+
 def time_extract(path: Path, params, *, heap: bool = False) -> tuple[int, float, float, float]:
     """Frames, wall s, CPU s and (with ``heap``) the Python heap peak in MB of one streaming
-    extraction. ``tracemalloc`` slows Python down, so the heap is measured in a pass of its
-    own and that pass's times are not reported."""
+    extraction in this process. ``tracemalloc`` slows Python down, so the heap is measured in
+    a pass of its own and that pass's times are not reported."""
     from estimators.features import extract_frames, read_video_frames
 
     frames, _, _ = read_video_frames(path)
@@ -86,100 +227,60 @@ def time_extract(path: Path, params, *, heap: bool = False) -> tuple[int, float,
     return len(raw), wall, cpu, peak / 1e6
 
 
-def time_episode(episode_path: Path, workers: int,
-                 cluster=None) -> tuple[int, float, float]:
-    """``extract_episode`` (the path `rig train` takes) on a copy of the episode in a
-    temporary folder (the video is linked), with ``workers`` processes (or parts, on
-    ``cluster``); wall s, RSS MB of the children (the workers) at their peak."""
-    import shutil as sh
+def bench_variants(path: Path) -> None:
+    """The one-process streaming extraction with DIS (default, ultrafast) and Farneback."""
+    from estimators.features import FeatureParams
+    from estimators.temporal import TemporalParams
 
-    from dataset.episode import Episode
-    from estimators.features import FeatureParams, extract_episode
-
-    with tempfile.TemporaryDirectory() as td:
-        ep = Episode.open(episode_path)
-        dst = Path(td) / episode_path.name
-        sh.copyfile(episode_path, dst)
-        rel = Path(str(ep.attrs["video_relpath"]))
-        (Path(td) / rel).parent.mkdir(parents=True, exist_ok=True)
-        (Path(td) / rel).symlink_to(ep.video_path.resolve())
-        t0 = time.perf_counter()
-        raw = extract_episode(Episode.open(dst), FeatureParams(), workers=workers,
-                              cluster=cluster)
-        wall = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    return len(raw), wall, rss
-
-
-def time_dask(episode_path: Path) -> None:
-    """The episode's extraction as tasks of a LocalCluster with 1 and 2 worker processes
-    (one thread each; the cluster's start is not timed)."""
-    from distributed import LocalCluster
-
-    from estimators.cluster import Cluster
-
-    for n_workers in (1, 2):
-        with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                          host="127.0.0.1", dashboard_address=None, silence_logs=50) as lc, \
-                Cluster(lc.scheduler_address) as grid:
-            n, wall, _ = time_episode(episode_path, n_workers, cluster=grid)
-        print(f"episode, Dask {n_workers} worker{'s' if n_workers > 1 else ''}: {n} frames in "
-              f"{wall:.1f} s = {n / wall:7.1f} frames/s ({n / wall / FPS:.2f}x real time)")
+    base = FeatureParams()
+    variants = [("DIS " + base.temporal.dis_preset, base),
+                ("DIS ultrafast", replace(base, temporal=replace(base.temporal,
+                                                                 dis_preset="ultrafast"))),
+                ("Farneback", replace(base, temporal=TemporalParams(
+                    method="farneback", px_per_unit=base.temporal.px_per_unit)))]
+    for name, params in variants:
+        n, wall, cpu, _ = time_extract(path, params)
+        print(f"  one process, {name:<13}: {rate(n, wall)}, {1e3 * cpu / n:.1f} CPU-ms/frame")
+    *_, peak = time_extract(path, base, heap=True)
+    print(f"  Python heap peak (one process, DIS {base.temporal.dis_preset}): {peak:.1f} MB")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--size", default="1920x1080")
-    ap.add_argument("--video", type=Path, help="use this video instead of rendering one")
-    ap.add_argument("--no-farneback", action="store_true")
-    ap.add_argument("--episode", type=Path, help="also time `rig train`'s extraction of this "
-                    "episode (e.g. one of `rig demo --full`) with 1 and 2 worker processes")
-    ap.add_argument("--dask", action="store_true", help="with --episode: also on a Dask "
-                    "LocalCluster of 1 and 2 worker processes")
+    src = ap.add_mutually_exclusive_group()
+    src.add_argument("--episode", type=Path, help="measure on this episode's video (e.g. one "
+                     "of `rig demo --full`)")
+    src.add_argument("--video", type=Path, help="measure on this video")
+    ap.add_argument("--frames", type=int, default=0, help="frames to render (default 2400), "
+                    "or the first N frames of --episode / --video (default: all)")
+    ap.add_argument("--size", default="1920x1080", help="size of the rendered clip")
+    ap.add_argument("--bitrate-mbps", type=float, default=40.0,
+                    help="bitrate of the camcorder-like copy, Mb/s (default 40)")
+    ap.add_argument("--no-dask", action="store_true", help="skip the Dask LocalCluster runs")
+    ap.add_argument("--variants", action="store_true", help="also the one-process DIS / "
+                    "Farneback variants and the heap peak")
     args = ap.parse_args()
-    from estimators.features import FeatureParams
-    from estimators.temporal import TemporalParams
-
-    if args.episode is not None:
-        # first, while the only child processes are the extraction workers (the clip's ffmpeg
-        # encoder would otherwise count in RUSAGE_CHILDREN's peak)
-        for workers in (1, 2):
-            n, wall, crss = time_episode(args.episode, workers)
-            extra = f", worker max RSS {crss:.0f} MB" if workers > 1 else ""
-            print(f"episode, {workers} process{'es' if workers > 1 else ''}: {n} frames in "
-                  f"{wall:.1f} s = {n / wall:7.1f} frames/s ({n / wall / FPS:.2f}x real time)"
-                  f"{extra}")
-        if args.dask:
-            time_dask(args.episode)
-    w, h = (int(v) for v in args.size.split("x"))
-    with tempfile.TemporaryDirectory() as td:
-        path = args.video
-        if path is None:
-            path = Path(td) / "clip.mov"
-            t0 = time.perf_counter()
-            render_clip(path, args.frames, (w, h))
-            print(f"rendered + encoded {args.frames} frames {w}x{h} in "
-                  f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)
-        n, wall, cpu = time_decode(path)
-        print(f"decode only        : {n / wall:7.1f} frames/s  ({n / wall / FPS:.2f}x real "
-              f"time), {1e3 * cpu / n:.1f} CPU-ms/frame")
-        base = FeatureParams()
-        variants = [("DIS " + base.temporal.dis_preset, base)]
-        for preset in ("ultrafast",):
-            variants.append((f"DIS {preset}", replace(
-                base, temporal=replace(base.temporal, dis_preset=preset))))
-        if not args.no_farneback:
-            variants.append(("Farneback", replace(base, temporal=TemporalParams(
-                method="farneback", px_per_unit=base.temporal.px_per_unit))))
-        for name, params in variants:
-            n, wall, cpu, _ = time_extract(path, params)
-            print(f"features {name:<10}: {n / wall:7.1f} frames/s  ({n / wall / FPS:.2f}x real "
-                  f"time), {1e3 * cpu / n:.1f} CPU-ms/frame")
-        *_, peak = time_extract(path, base, heap=True)
-        print(f"Python heap peak (DIS {base.temporal.dis_preset}, separate pass): {peak:.1f} MB")
+    print(f"{load()} at the start")
+    with tempfile.TemporaryDirectory() as tdir:
+        td = Path(tdir)
+        path = source_video(args, td)
+        t0 = time.perf_counter()
+        cam = camera_copy(path, td / "camera.mp4", args.bitrate_mbps)
+        print(f"re-encoded at {args.bitrate_mbps:g} Mb/s in {time.perf_counter() - t0:.1f} s",
+              file=sys.stderr)
+        bench_file("source", path)
+        bench_file(f"camcorder copy ({args.bitrate_mbps:g} Mb/s H.264 High)", cam)
+        if not args.no_dask:
+            print("source on a Dask LocalCluster (processes, 1 thread each):")
+            archive_note(bench_dask(path)[2])
+        if args.variants:
+            print("source, one process:")
+            bench_variants(path)
+    print(f"{load()} at the end")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"process max RSS {rss:.0f} MB (includes the renderer when it ran)")
+    crss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(f"max RSS: this process {rss:.0f} MB (the renderer when it ran), a child "
+          f"{crss:.0f} MB (worker processes, ffmpeg)")
 
 
 if __name__ == "__main__":
