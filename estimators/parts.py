@@ -55,10 +55,20 @@ def default_workers() -> int:
     return max(1, min(n, 4))
 
 
-def split_parts(n_frames: int, workers: int) -> list[tuple[int, int]]:
-    """Contiguous [start, stop) parts for ``workers`` processes (one part if too short)."""
+def split_parts(n_frames: int, workers: int,
+                warmup: int | None = None) -> list[tuple[int, int]]:
+    """Contiguous [start, stop) parts for ``workers`` processes (one part if too short).
+
+    Every part after the first also runs ``warmup`` frames before its start, so the parts
+    are cut for equal work, not equal length: the first is ``warmup`` frames longer than
+    the others (2400 frames in 2 parts: 1350 + 1050, each worker running 1350 frames; equal
+    halves would leave the first worker idle for 300 of them)."""
+    warmup = WARMUP_FRAMES if warmup is None else int(warmup)
     k = max(1, min(int(workers), n_frames // MIN_PART_FRAMES))
-    cuts = np.linspace(0, n_frames, k + 1).round().astype(int)
+    if k == 1:
+        return [(0, n_frames)]
+    each = (n_frames + (k - 1) * warmup) / k  # the frames every worker runs
+    cuts = [0] + [round(each + j * (each - warmup)) for j in range(k - 1)] + [n_frames]
     return [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
 
 

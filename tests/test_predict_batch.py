@@ -127,3 +127,17 @@ def test_a_video_with_a_gap_in_its_frame_times_is_refused_in_parts(tmp_path) -> 
     v = VideoFrames(_clip(tmp_path / "gap.mp4", 60, drop=30))
     with pytest.raises(FormatError, match="--workers 1"):
         list(v.iter_frames(20, 40))
+
+
+def test_parts_are_cut_for_equal_work() -> None:
+    # every part after the first also runs the warm-up frames before its start: the parts
+    # are cut so that every worker runs the same number of frames
+    from estimators import parts as P
+
+    for n, k, warm in ((2400, 2, 300), (6607, 2, 300), (6607, 4, 300), (5000, 3, 150)):
+        cuts = P.split_parts(n, k, warm)
+        assert len(cuts) == k and cuts[0][0] == 0 and cuts[-1][1] == n
+        assert all(a[1] == b[0] for a, b in zip(cuts[:-1], cuts[1:], strict=True))
+        work = [b - a + (warm if j else 0) for j, (a, b) in enumerate(cuts)]
+        assert max(work) - min(work) <= 1, (n, k, work)
+    assert P.split_parts(P.MIN_PART_FRAMES * 2 - 1, 2) == [(0, P.MIN_PART_FRAMES * 2 - 1)]
