@@ -13,17 +13,23 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rig.cli import _common
 
 
-@contextmanager
-def _progress() -> Iterator[Callable[[str, int], Callable[[int, int | None], None]]]:
-    """A rich progress bar factory on stderr: one task per video."""
-    with Progress(
+def _frame_bars() -> Progress:
+    """The rich progress display of the feature extraction on stderr: a bar per task, its
+    frames done and the time left."""
+    return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         TextColumn("{task.completed}/{task.total} frames"),
         TimeRemainingColumn(),
         console=_common.err_console,
         transient=False,
-    ) as prog:
+    )
+
+
+@contextmanager
+def _progress() -> Iterator[Callable[[str, int], Callable[[int, int | None], None]]]:
+    """A rich progress bar factory on stderr: one task per video."""
+    with _frame_bars() as prog:
 
         def factory(name: str, total: int) -> Callable[[int, int | None], None]:
             task = prog.add_task(f"features {name}", total=total or None)
@@ -550,14 +556,7 @@ class _Bars:
 
 @contextmanager
 def _batch_progress(totals: list[int]) -> Iterator[_Bars]:
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} frames"),
-        TimeRemainingColumn(),
-        console=_common.err_console,
-        transient=False,
-    ) as prog:
+    with _frame_bars() as prog:
         yield _Bars(prog, totals)
 
 
