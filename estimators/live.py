@@ -30,7 +30,6 @@ zero-phase filtering, anti-causal integrals), so it is refused here.
 
 from __future__ import annotations
 
-import os
 from collections import deque
 from dataclasses import dataclass
 
@@ -152,7 +151,9 @@ class CausalPredictor:
         self.cfg = cfg
         self.fps = float(fps)
         if threads is None:  # the flow beside the other streams where there is a second core
-            threads = 2 if len(os.sched_getaffinity(0)) >= 2 else 1
+            from estimators.parts import default_workers
+
+            threads = 2 if default_workers() >= 2 else 1
         self.featurizer = FrameFeaturizer(cfg.features, threads=threads)
         self.n = 0
         self._f_s = _RunFilter(fps, cfg.cutoff_hz, cfg.filter_order)
