@@ -76,16 +76,21 @@ def test_known_mapping_recovered_through_a_nonlinear_response() -> None:
     assert sync.drift_sd_ppm is not None and 0 < sync.drift_sd_ppm < 0.5
 
 
-def test_the_response_that_biases_the_edges_is_fitted() -> None:
+def _matched_edges(**session) -> tuple[list, np.ndarray, float]:
+    """A synthetic session's timed edges matched to its schedule: the edges, their MCU times
+    (s, from their mean) and the true video time at that mean."""
     from dataset.sync import _paired_edges, match_marks
 
-    t, b, rec_us, led_s = _session(c=(0.15, 0.35), noise=0.2)
+    t, b, rec_us, _led_s = _session(**session)
     marks = find_led_marks(b, t, E)
     m = match_marks(marks.marks_video_s, rec_us * 1e-6)
     x, _, _, used = _paired_edges(marks, rec_us, m)
     x_ref = float(np.mean(x))
-    xr = (x - x_ref) * 1e-6
-    truth_a = OFFSET + SCALE * x_ref * 1e-6
+    return used, (x - x_ref) * 1e-6, OFFSET + SCALE * x_ref * 1e-6
+
+
+def test_the_response_that_biases_the_edges_is_fitted() -> None:
+    used, xr, truth_a = _matched_edges(c=(0.15, 0.35), noise=0.2)
     groups = [[(used[i], xr[i]), (used[i + 1], xr[i + 1])] for i in range(0, len(used), 2)]
     # start 1 ms and 40 ppm away from the truth
     fit = fit_trace(groups, a0=truth_a + 1e-3, b0=SCALE + 40e-6, exposure_s=E)
@@ -104,15 +109,7 @@ def test_edges_in_the_gap_are_honoured_as_intervals() -> None:
     """Only the edges that fell in the unexposed gap between exposures: each one bounds the
     line to its gap; the fit ends with every switch predicted inside its gap (no frame of a
     gap edge predicted partly lit), from a start that violates many of them."""
-    t, b, rec_us, led_s = _session(noise=0.2)
-    marks = find_led_marks(b, t, E)
-    from dataset.sync import _paired_edges, match_marks
-
-    m = match_marks(marks.marks_video_s, rec_us * 1e-6)
-    x, _, _, used = _paired_edges(marks, rec_us, m)
-    x_ref = float(np.mean(x))
-    xr = (x - x_ref) * 1e-6
-    truth_a = OFFSET + SCALE * x_ref * 1e-6
+    used, xr, truth_a = _matched_edges(noise=0.2)
     # the edges whose switch fell in a gap, 0.1 ms or more from either exposure
     true_s = truth_a + SCALE * xr
     gaps = [(e.window_t_s[1] + E + 1e-4 < ts < e.window_t_s[2] - 1e-4)
