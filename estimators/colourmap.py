@@ -17,8 +17,9 @@ while it holds the tool, which slides skin texture, creases and shading across t
 buries the blanching that changes a cell by a level or two. So the grid follows the hand's
 rigid motion: the back of the hand (``track_box_mm``, well behind the fingertips, where force
 hardly blanches or compresses the skin) is aligned to the same box in a reference frame by
-OpenCV's ECC (``findTransformECC``, Euclidean: shift + rotation; started from a phase
-correlation shift, so a frame's result does not depend on the frames before it), and the
+OpenCV's ECC (``findTransformECC``, Euclidean: shift + rotation; run from rest and from a
+phase correlation shift, the higher correlation kept, so a frame's result does not depend on
+the frames before it), and the
 grid, laid out around marker 1 in the reference frame, is carried by that motion. The
 reference is the frame at which the mm scale is fixed; rows before it, and frames whose
 alignment fails, are NaN (marked, never filled).
@@ -180,18 +181,26 @@ class ColourMapExtractor:
         if ref.template is None:
             return None
         img = ref.cut(frame_bgr)
-        # start from the whole-pixel phase correlation shift (ECC refines it), else from rest
+        # ECC from rest and from the whole-pixel phase correlation shift; the alignment with
+        # the higher correlation wins. Neither start is safe alone: with the hand turned by a
+        # few degrees the phase correlation can peak 10-15 px away, and ECC from there settles
+        # in a wrong optimum (a grid off by px for a frame: a force spike); a hand that moved
+        # further than ECC's reach from rest needs the shift.
         (dx, dy), _ = cv2.phaseCorrelate(ref.template, img, ref.window)
-        warp = None
-        for sx, sy in ((round(dx), round(dy)), (0, 0)):
+        starts = [(0, 0)]
+        if (round(dx), round(dy)) != (0, 0):
+            starts.append((round(dx), round(dy)))
+        best_cc, warp = -np.inf, None
+        for sx, sy in starts:
             start = np.array([[1, 0, sx], [0, 1, sy]], np.float32)
             try:
-                _, warp = cv2.findTransformECC(
+                cc, w = cv2.findTransformECC(
                     ref.template, img, start, cv2.MOTION_EUCLIDEAN, self.ECC_CRITERIA, None, 3
                 )
-                break
             except cv2.error:  # did not converge
                 continue
+            if np.all(np.isfinite(w)) and cc > best_cc:
+                best_cc, warp = cc, w
         if warp is None:
             return None
         # tracking-image coords -> frame px: x = o + u / f

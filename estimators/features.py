@@ -43,7 +43,8 @@ from estimators.resample import Pyramid, norm_box, pyramid_for
 from estimators.spatial import N_FINE_TOTAL, SpatialParams, roi_ranges, spatial_fine
 from estimators.temporal import TemporalFineExtractor, TemporalParams
 
-FEATURE_CODE_VERSION = 6  # 6: the work image is shrunk in halvings (preprocess.shrink)
+FEATURE_CODE_VERSION = 7  # 7: the hand tracking keeps the better of two ECC starts
+# 6: the work image is shrunk in halvings (preprocess.shrink)
 CACHE_SCHEMA = "gripforce.features"
 CACHE_SCHEMA_VERSION = 1
 _BLOCK = 256

@@ -162,6 +162,34 @@ def test_the_grid_follows_the_hand(stabilise: bool) -> None:
         assert max(drift) > 4.0
 
 
+def test_the_alignment_keeps_the_better_of_two_starts(monkeypatch) -> None:
+    """The phase correlation of a turned hand can peak far from the true shift, and ECC
+    started there settles in a wrong optimum: the start from rest keeps the alignment. A
+    turn that carries the tracking box out of ECC's reach from rest needs the phase
+    correlation's start."""
+    ppm = 3.0
+    render, c, r = _hand_scene(ppm, np.random.default_rng(6))
+    ex = ColourMapExtractor(ColourMapParams(half_size_mm=(20.0, 20.0), cell_mm=2.0,
+                                            scale_frames=1))
+    ex.push(render(0.0, 0.0, 0.0), c, r)  # the reference
+    q = np.array([c[0] + 10 * ppm, c[1] + 6 * ppm, 1.0])
+
+    def error_px(move: tuple[float, float, float]) -> float:
+        dx, dy, deg = move
+        want = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), -deg, 1.0)
+        want[:, 2] += (dx, dy)
+        motion = ex.track(render(*move))
+        assert motion is not None
+        return float(np.abs(motion @ q - want @ q).max())
+
+    assert error_px((3.0, -2.0, 4.5)) < 0.15  # 13 px at the box: rest alone fails here
+    phase = cv2.phaseCorrelate
+    for shift in ((15.0, -12.0), (-15.0, 12.0), (9.0, 3.0)):
+        monkeypatch.setattr(cv2, "phaseCorrelate", lambda *a, s=shift: (s, 0.05))
+        assert error_px((0.5, -0.5, 0.3)) < 0.15, shift
+    monkeypatch.setattr(cv2, "phaseCorrelate", phase)
+
+
 def test_frames_before_the_reference_are_nan() -> None:
     render, c, r = _hand_scene(3.0, np.random.default_rng(5))
     ex = ColourMapExtractor(ColourMapParams(scale_frames=3))
