@@ -17,9 +17,9 @@ while it holds the tool, which slides skin texture, creases and shading across t
 buries the blanching that changes a cell by a level or two. So the grid follows the hand's
 rigid motion: the back of the hand (``track_box_mm``, well behind the fingertips, where force
 hardly blanches or compresses the skin) is aligned to the same box in a reference frame by
-OpenCV's ECC (``findTransformECC``, Euclidean: shift + rotation; run from rest and from a
-phase correlation shift, the higher correlation kept, so a frame's result does not depend on
-the frames before it), and the
+OpenCV's ECC (``findTransformECC``, Euclidean: shift + rotation; run from rest and, where it
+disagrees with that, from a phase correlation shift, the higher correlation kept, so a
+frame's result does not depend on the frames before it), and the
 grid, laid out around marker 1 in the reference frame, is carried by that motion. The
 reference is the frame at which the mm scale is fixed; rows before it, and frames whose
 alignment fails, are NaN (marked, never filled).
@@ -110,6 +110,9 @@ class ColourMapExtractor:
 
     #: ECC: at most this many iterations, stop when the warp changes by less than this
     ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 1e-3)
+    #: a phase correlation shift this close (px at the tracking resolution) to where ECC
+    #: from rest moved the box centre is not tried as a second start
+    AGREE_PX = 1.5
     #: the smallest tracking image side (px at the tracking resolution) worth aligning
     MIN_TRACK_PX = 24
 
@@ -181,17 +184,18 @@ class ColourMapExtractor:
         if ref.template is None:
             return None
         img = ref.cut(frame_bgr)
-        # ECC from rest and from the whole-pixel phase correlation shift; the alignment with
-        # the higher correlation wins. Neither start is safe alone: with the hand turned by a
-        # few degrees the phase correlation can peak 10-15 px away, and ECC from there settles
-        # in a wrong optimum (a grid off by px for a frame: a force spike); a hand that moved
-        # further than ECC's reach from rest needs the shift.
+        # ECC from rest, and from the whole-pixel phase correlation shift unless that shift
+        # agrees with where the first alignment moved the box; the higher correlation wins.
+        # Neither start is safe alone: with the hand turned by a few degrees the phase
+        # correlation can peak 10-15 px away, and ECC from there settles in a wrong optimum
+        # (a grid off by px for a frame: a force spike); a hand that moved further than ECC's
+        # reach from rest needs the shift.
         (dx, dy), _ = cv2.phaseCorrelate(ref.template, img, ref.window)
-        starts = [(0, 0)]
-        if (round(dx), round(dy)) != (0, 0):
-            starts.append((round(dx), round(dy)))
         best_cc, warp = -np.inf, None
-        for sx, sy in starts:
+        for k, (sx, sy) in enumerate(((0, 0), (round(dx), round(dy)))):
+            if k and ((sx, sy) == (0, 0) or (warp is not None
+                                             and _agrees(warp, img.shape, dx, dy))):
+                break
             start = np.array([[1, 0, sx], [0, 1, sy]], np.float32)
             try:
                 cc, w = cv2.findTransformECC(
@@ -266,6 +270,15 @@ class ColourMapExtractor:
         )
         cells = cv2.resize(fine, (cols, rows), interpolation=cv2.INTER_AREA)
         return cells.reshape(-1).astype(np.float32)
+
+
+def _agrees(warp: np.ndarray, shape: tuple[int, ...], dx: float, dy: float) -> bool:
+    """Whether ``warp`` (2x3, template -> image) moves the template's centre by the shift
+    (dx, dy) to within ``ColourMapExtractor.AGREE_PX`` (ECC from that shift would land in the
+    same place)."""
+    c = np.array([(shape[1] - 1) / 2, (shape[0] - 1) / 2])
+    moved = warp[:, :2].astype(np.float64) @ c + warp[:, 2] - c
+    return bool(np.hypot(moved[0] - dx, moved[1] - dy) <= ColourMapExtractor.AGREE_PX)
 
 
 class _Reference:
