@@ -289,6 +289,26 @@ def test_predict_videos_on_the_cluster_equals_the_local_run(
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary CSV left
 
 
+def test_skip_existing_finishes_an_interrupted_batch(local, local_predictions, videos,
+                                                    tmp_path, capsys, monkeypatch) -> None:
+    """A batch stopped after its first CSV, run again with --skip-existing: the finished
+    video is left out (its CSV untouched) and the other one gets the CSV of a whole run."""
+    want, want_out = local_predictions
+    out = tmp_path / "forces"
+    out.mkdir()
+    kept = b"frame,t_s\n"  # stands for the CSV the interrupted run put there
+    (out / "ep1.csv").write_bytes(kept)
+    got = _Spy(monkeypatch)
+    rc = run(["predict", str(local.parent / "model"), "--videos", str(videos), "-o", str(out),
+              "--skip-existing", "--workers", "2"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "1 video left out" in err and "1 CSV written to" in err
+    assert sorted(got.res) == ["ep2"]  # ep1 was not read
+    assert (out / "ep1.csv").read_bytes() == kept
+    assert (out / "ep2.csv").read_bytes() == (want_out / "ep2.csv").read_bytes()
+
+
 def test_predict_episode_reads_the_training_cache(local, local_predictions, small_parts,
                                                   tmp_path, monkeypatch) -> None:
     """`--episode` gives `--video`'s numbers for the episode's video from the cache that

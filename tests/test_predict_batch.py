@@ -74,7 +74,8 @@ def test_existing_outputs_are_refused_before_any_work(tmp_path, capfd) -> None:
     out.mkdir()
     (out / "B.csv").write_text("kept\n")
     line = _refused(["predict", m, "--videos", d, "-o", str(out)], capfd,
-                    "1 of the 3 CSVs exist already", "B.csv", "remove them or choose another -o")
+                    "1 of the 3 CSVs exist already", "B.csv", "remove them, choose another -o",
+                    "--skip-existing")
     assert str(out) in line
     assert sorted(p.name for p in out.iterdir()) == ["B.csv"]
     assert (out / "B.csv").read_text() == "kept\n"
@@ -85,6 +86,35 @@ def test_existing_outputs_are_refused_before_any_work(tmp_path, capfd) -> None:
     _refused(["predict", m, "--videos", d, "-o", str(tmp_path / "new")], capfd,
              "'a.mov' and 'a.mp4' would both write a.csv", "move one of them")
     assert not (tmp_path / "new").exists()
+
+
+def test_skip_existing_leaves_the_finished_videos_alone(tmp_path, capfd) -> None:
+    """--skip-existing: the videos whose CSV is there are left out (the run on the rest is in
+    tests/test_est_cluster.py); with every CSV there nothing is read, not even the model."""
+    d = str(_videos(tmp_path / "d", "a.mov", "b.mov"))
+    out = tmp_path / "out"
+    out.mkdir()
+    for n in ("a.csv", "b.csv"):
+        (out / n).write_text("kept\n")
+    capfd.readouterr()
+    rc = run(["predict", str(tmp_path / "no-model"), "--videos", d, "-o", str(out),
+              "--skip-existing"])
+    err = capfd.readouterr().err
+    assert rc == 0, err
+    assert "2 videos left out" in err and "nothing to do" in err
+    assert sorted(p.name for p in out.iterdir()) == ["a.csv", "b.csv"]
+    assert all((out / n).read_text() == "kept\n" for n in ("a.csv", "b.csv"))
+    # one CSV missing: the other video is left out, and the missing one needs the model
+    (out / "b.csv").unlink()
+    rc = run(["predict", str(tmp_path / "no-model"), "--videos", d, "-o", str(out),
+              "--skip-existing"])
+    err = capfd.readouterr().err
+    assert rc == 2 and "1 video left out: its CSV is in" in err
+    assert "no-model' is not a model directory" in err and "Traceback" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["a.csv"]
+    _refused(["predict", str(tmp_path / "no-model"), "--video", f"{d}/a.mov", "-o",
+              str(out / "x.csv"), "--skip-existing"], capfd,
+             "--skip-existing goes with --videos DIR")
 
 
 # -- a plain video read in parts ------------------------------------------------------------

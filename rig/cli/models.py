@@ -347,6 +347,10 @@ def predict_cmd(
         False, "--force", help="Estimate even when a video's size or frame rate differs "
         "from the training videos' (the numbers are then not to be trusted).",
     ),
+    skip_existing: bool = typer.Option(
+        False, "--skip-existing", help="With --videos: leave out the videos whose CSV is "
+        "in the -o folder already (a CSV is only ever put there complete), to finish an "
+        "interrupted batch."),
     no_cache: bool = _common.NO_CACHE_OPTION,
     workers: int = _common.WORKERS_OPTION,
     cluster: str | None = _common.CLUSTER_OPTION,
@@ -370,8 +374,11 @@ def predict_cmd(
         raise UsageError(f"{' and '.join(given)} are exclusive; give only one of them")
     if videos is not None:
         _predict_batch(model_dir, videos, output, force=force, workers=workers,
-                       cluster=cluster, ship_videos=ship_videos)
+                       cluster=cluster, ship_videos=ship_videos, skip_existing=skip_existing)
         return
+    if skip_existing:
+        raise UsageError("--skip-existing goes with --videos DIR (a batch); with "
+                         f"{given[0]} an existing CSV is refused, never overwritten")
     _predict_one(model_dir, video, episode, output, force=force, cache=not no_cache,
                  workers=workers, cluster=cluster, ship_videos=ship_videos)
 
@@ -455,10 +462,12 @@ def _report_predicted(res: dict[str, Any], output: Path, video: Path) -> None:
                     "every force cell is empty")
 
 
-def batch_plan(videos: Path, output: Path) -> list[tuple[Path, Path]]:
-    """The (video, CSV) pairs of `rig predict --videos DIR -o OUTDIR`, checked before any
-    work: DIR a folder holding videos, OUTDIR a folder (or a new one), no two videos writing
-    the same CSV and no CSV there already."""
+def batch_plan(videos: Path, output: Path,
+               skip_existing: bool = False) -> tuple[list[tuple[Path, Path]], int]:
+    """The (video, CSV) pairs of `rig predict --videos DIR -o OUTDIR` still to do, and how
+    many were left out, checked before any work: DIR a folder holding videos, OUTDIR a folder
+    (or a new one), no two videos writing the same CSV and no CSV there already (with
+    ``skip_existing``: those videos are left out)."""
     from dataset.errors import UsageError
 
     if not videos.exists():
@@ -484,17 +493,20 @@ def batch_plan(videos: Path, output: Path) -> list[tuple[Path, Path]]:
         by_csv[csv.name] = v
         pairs.append((v, csv))
     there = [c.name for _, c in pairs if c.exists() or c.is_symlink()]
+    if there and skip_existing:
+        todo = [(v, c) for v, c in pairs if c.name not in there]
+        return todo, len(pairs) - len(todo)
     if there:
         names = ", ".join(there[:3]) + (", ..." if len(there) > 3 else "")
         raise UsageError(f"{len(there)} of the {len(pairs)} CSVs exist already in "
-                         f"{str(output)!r} ({names}); remove them or choose another -o (a CSV "
-                         "is never overwritten)")
-    return pairs
+                         f"{str(output)!r} ({names}); remove them, choose another -o (a CSV "
+                         "is never overwritten) or pass --skip-existing to finish the batch")
+    return pairs, 0
 
 
 def _predict_batch(
     model_dir: Path, videos: Path, output: Path, *, force: bool, workers: int,
-    cluster: str | None, ship_videos: bool,
+    cluster: str | None, ship_videos: bool, skip_existing: bool = False,
 ) -> None:
     """`rig predict --videos DIR -o OUTDIR`: every check first (the folders, the outputs,
     the model, every video's size and rate), then the videos' features (locally one after
@@ -503,7 +515,13 @@ def _predict_batch(
     from estimators.predict import predict_videos, write_forces_csv
     from estimators.train import ForceModel
 
-    pairs = batch_plan(videos, output)
+    pairs, skipped = batch_plan(videos, output, skip_existing)
+    if skipped:
+        _common.say(f"{skipped} video{'s' * (skipped != 1)} left out: "
+                    f"{'their CSVs are' if skipped != 1 else 'its CSV is'} in {output} already")
+    if not pairs:
+        _common.say("nothing to do")
+        return
     model = ForceModel.load(model_dir)
     srcs = []
     for v, _ in pairs:
@@ -525,7 +543,7 @@ def _predict_batch(
     finally:
         if grid is not None:
             grid.close()
-    _common.say(f"{len(pairs)} CSVs written to {output}")
+    _common.say(f"{len(pairs)} CSV{'s' * (len(pairs) != 1)} written to {output}")
 
 
 class _Bars:
