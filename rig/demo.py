@@ -18,6 +18,7 @@ them; the command lines are printed before each stage.
 from __future__ import annotations
 
 import datetime as _dt
+import math
 import subprocess
 import sys
 import time
@@ -266,16 +267,27 @@ def paper_table_rows(metrics_csv: Path) -> tuple[list[str], list[list[str]]]:
             r = by.get((ep, stream))
             for _, key, nd in TABLE_COLUMNS:
                 v = r.get(key, "") if r else ""
-                line.append(f"{float(v):.{nd}f}" if v not in ("", None) else "-")
+                x = float(v) if v not in ("", None) else None
+                line.append("-" if x is None else "n/a" if math.isnan(x) else f"{x:.{nd}f}")
         table.append(line)
-    covered = []
+    covered, missing = [], []
     for ep in episodes:
-        r = by.get((ep, "fused"))
-        if r and r.get("n_covered") not in (None, ""):
+        # the stream scored on the most test frames (all of them but where no stream could)
+        scored = [r for (e, _), r in by.items() if e == ep and r.get("n_covered") not in
+                  (None, "")]
+        if scored:
+            r = max(scored, key=lambda r: int(r["n_frames"]))
             covered.append(f"{ep} {r['n_covered']} of {r['n_frames']}")
+        none = [label for stream, label in PAPER_ROWS
+                if by.get((ep, stream)) and by[(ep, stream)].get("n_frames") == "0"]
+        if none:
+            missing.append(f"{ep}: {', '.join(none)}")
+    pad = [""] * (len(header) - 1)
     if covered:
-        table.append(["(covered test frames: " + ", ".join(covered) + ")"]
-                     + [""] * (len(header) - 1))
+        table.append(["(covered test frames: " + ", ".join(covered) + ")"] + pad)
+    if missing:
+        table.append(["(n/a: no estimate on any test frame, " + "; ".join(missing) + ")"]
+                     + pad)
     return header, table
 
 

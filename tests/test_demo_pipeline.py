@@ -68,3 +68,29 @@ def test_demo_config_refuses_too_short_sessions() -> None:
 
     with pytest.raises(UsageError, match="too short"):
         DemoConfig(out_dir=".", duration_s=20.0)
+
+
+def test_the_table_says_n_a_for_a_stream_without_estimates(tmp_path) -> None:
+    """A stream with no estimate on a block (the paper's fixed skin threshold can find no
+    fingertip skin at all) reads n/a, is named under the table, and the covered count is
+    that of the streams that were scored."""
+    cols = "episode,stream,n_frames,coverage,mse_N2,r2,mse_adc,n_covered,r2_covered"
+    rows = [cols]
+    for stream in ("spatial", "temporal_cumsum", "stacked", "fused", "fused_smooth"):
+        rows.append(f"ep1,{stream},1499,1.0,0.5,0.97,3000,1499,0.97")
+        if stream in ("temporal_cumsum", "fused_smooth"):
+            rows.append(f"ep2,{stream},1499,1.0,54.9,-1.29,256850,1490,-1.3")
+        else:
+            rows.append(f"ep2,{stream},0,0.0,nan,nan,nan,0,nan")
+    csv_path = tmp_path / "metrics.csv"
+    csv_path.write_text("\n".join(rows) + "\n")
+    header, table = paper_table_rows(csv_path)
+    spatial = table[0]
+    assert spatial[0] == "Spatial"
+    assert spatial[1:5] == ["0.500", "3000", "0.970", "0.970"]
+    assert spatial[5:9] == ["n/a"] * 4
+    assert table[4][5] == "54.900"  # the smoother carries the temporal stream through
+    notes = [r[0] for r in table[5:]]
+    assert notes == ["(covered test frames: ep1 1499 of 1499, ep2 1490 of 1499)",
+                     "(n/a: no estimate on any test frame, ep2: Spatial, "
+                     "Spatial + temporal integrals, Fused (Kalman, causal))"]

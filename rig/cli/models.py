@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -303,21 +304,29 @@ def evaluate_cmd(
     train_range = training_label_range(eps)
     results = [evaluate_episode(model, ep, train_range) for ep in eps]
     summary = write_report(results, model, output, plots=not no_plots)
+    def num(v: float, unit: str = "") -> str:
+        return "n/a" if not math.isfinite(v) else f"{v:.3f}{unit}"
+
     for r in results:
         m = r.metrics
         _common.say(
-            f"{r.name}: r2 spatial {m['spatial']['r2']:.3f}, temporal cumsum "
-            f"{m['temporal_cumsum']['r2']:.3f}, stacked {m['stacked']['r2']:.3f}, "
-            f"fused {m['fused']['r2']:.3f} "
-            f"(smoothed {m['fused_smooth']['r2']:.3f}); fused RMSE "
-            f"{m['fused']['rmse_N']:.3f} N"
+            f"{r.name}: r2 spatial {num(m['spatial']['r2'])}, temporal cumsum "
+            f"{num(m['temporal_cumsum']['r2'])}, stacked {num(m['stacked']['r2'])}, "
+            f"fused {num(m['fused']['r2'])} "
+            f"(smoothed {num(m['fused_smooth']['r2'])}); fused RMSE "
+            f"{num(m['fused']['rmse_N'], ' N')}"
         )
-        f = m["fused"]
+        f = max((m["fused"], m["fused_smooth"]), key=lambda s: s["n_frames"])
         _common.say(
             f"  on the {f['n_covered']} of {f['n_frames']} test frames inside the training "
-            f"labels' range: r2 spatial {m['spatial']['r2_covered']:.3f}, fused "
-            f"{f['r2_covered']:.3f}"
+            f"labels' range: r2 spatial {num(m['spatial']['r2_covered'])}, fused "
+            f"{num(m['fused']['r2_covered'])}"
         )
+        none = [k for k in ("spatial", "stacked", "fused") if m[k]["n_frames"] == 0]
+        if none:
+            _common.err(f"{r.name}: no {', '.join(none)} estimate on any test frame (n/a): "
+                        "the model's preprocessing found no marker with fingertip skin in "
+                        "any frame of the block")
         note = beyond_training(r, model)
         if note:
             _common.err(note)
