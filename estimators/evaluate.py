@@ -315,7 +315,8 @@ def write_report(
     return summary
 
 
-def _fmt(v: float, nd: int = 3) -> str:
+def fmt(v: float, nd: int = 3) -> str:
+    """A figure for a report: ``nd`` decimals, or n/a where there is none (NaN)."""
     return "n/a" if not np.isfinite(v) else f"{v:.{nd}f}"
 
 
@@ -350,7 +351,7 @@ def _paper_table(results: list[EpisodeResult], model: ForceModel) -> list[str]:
     observes_stacked = _observes_stacked(model)
     for k in _table_streams(model):
         cells = "|".join(
-            f" {_fmt(r.metrics[k]['mse_N2'], 4)} | {_fmt(r.metrics[k]['r2'])} " for r in results
+            f" {fmt(r.metrics[k]['mse_N2'], 4)} | {fmt(r.metrics[k]['r2'])} " for r in results
         )
         title = STREAM_TITLES[k]
         if k == "stacked" and observes_stacked:
@@ -368,7 +369,7 @@ def _paper_table(results: list[EpisodeResult], model: ForceModel) -> list[str]:
     ]
     for k in _table_streams(model):
         cells = "|".join(
-            f" {_fmt(r.metrics[k]['mse_N2_covered'], 4)} | {_fmt(r.metrics[k]['r2_covered'])} "
+            f" {fmt(r.metrics[k]['mse_N2_covered'], 4)} | {fmt(r.metrics[k]['r2_covered'])} "
             for r in results
         )
         lines.append(f"| {STREAM_TITLES[k]} |{cells}|")
@@ -433,7 +434,7 @@ def _band_section(results: list[EpisodeResult], model: ForceModel) -> list[str]:
     for r in results:
         for i, b in enumerate((r.bands or {}).get(BAND_STREAMS[0], [])):
             cells = " | ".join(
-                f"{_fmt(r.bands[k][i]['mean_error_N'], 2)} | {_fmt(r.bands[k][i]['rmse_N'], 2)}"
+                f"{fmt(r.bands[k][i]['mean_error_N'], 2)} | {fmt(r.bands[k][i]['rmse_N'], 2)}"
                 for k in BAND_STREAMS
             )
             lines.append(
@@ -454,8 +455,8 @@ def _units_section(results: list[EpisodeResult]) -> list[str]:
         for k in STREAMS:
             m = r.metrics[k]
             lines.append(
-                f"| {r.name} | {k} | {m['n_frames']} | {_fmt(m['rmse_N'])} | "
-                f"{_fmt(m['rmse_pct_range'], 1)} | {_fmt(m['mse_adc'], 1)} |"
+                f"| {r.name} | {k} | {m['n_frames']} | {fmt(m['rmse_N'])} | "
+                f"{fmt(m['rmse_pct_range'], 1)} | {fmt(m['mse_adc'], 1)} |"
             )
     return lines + [
         "",
@@ -536,7 +537,7 @@ def _plots(results: list[EpisodeResult], out: Path) -> None:
             ax.plot(r.truth_N[m], r.estimates[k][m], ".", ms=2, alpha=0.4)
             lo, hi = np.nanmin(r.truth_N[m], initial=0), np.nanmax(r.truth_N[m], initial=1)
             ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
-            ax.set_title(f"{k}: r2 {_fmt(r.metrics[k]['r2'])}")
+            ax.set_title(f"{k}: r2 {fmt(r.metrics[k]['r2'])}")
             ax.set_xlabel("truth (N)")
         axes[0].set_ylabel("estimate (N)")
         fig.tight_layout()

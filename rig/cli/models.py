@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -283,6 +282,7 @@ def evaluate_cmd(
         check_report_output,
         check_split_for_model,
         evaluate_episode,
+        fmt,
         training_label_range,
         write_report,
     )
@@ -304,23 +304,20 @@ def evaluate_cmd(
     train_range = training_label_range(eps)
     results = [evaluate_episode(model, ep, train_range) for ep in eps]
     summary = write_report(results, model, output, plots=not no_plots)
-    def num(v: float, unit: str = "") -> str:
-        return "n/a" if not math.isfinite(v) else f"{v:.3f}{unit}"
-
     for r in results:
         m = r.metrics
         _common.say(
-            f"{r.name}: r2 spatial {num(m['spatial']['r2'])}, temporal cumsum "
-            f"{num(m['temporal_cumsum']['r2'])}, stacked {num(m['stacked']['r2'])}, "
-            f"fused {num(m['fused']['r2'])} "
-            f"(smoothed {num(m['fused_smooth']['r2'])}); fused RMSE "
-            f"{num(m['fused']['rmse_N'], ' N')}"
+            f"{r.name}: r2 spatial {fmt(m['spatial']['r2'])}, temporal cumsum "
+            f"{fmt(m['temporal_cumsum']['r2'])}, stacked {fmt(m['stacked']['r2'])}, "
+            f"fused {fmt(m['fused']['r2'])} "
+            f"(smoothed {fmt(m['fused_smooth']['r2'])}); fused RMSE "
+            f"{fmt(m['fused']['rmse_N'])}{' N' * bool(m['fused']['n_frames'])}"
         )
         f = max((m["fused"], m["fused_smooth"]), key=lambda s: s["n_frames"])
         _common.say(
             f"  on the {f['n_covered']} of {f['n_frames']} test frames inside the training "
-            f"labels' range: r2 spatial {num(m['spatial']['r2_covered'])}, fused "
-            f"{num(m['fused']['r2_covered'])}"
+            f"labels' range: r2 spatial {fmt(m['spatial']['r2_covered'])}, fused "
+            f"{fmt(m['fused']['r2_covered'])}"
         )
         none = [k for k in ("spatial", "stacked", "fused") if m[k]["n_frames"] == 0]
         if none:
