@@ -19,7 +19,13 @@ episode's video, or any video):
   the machine and the figures are low.
 
     .venv/bin/python benchmarks/bench_features.py [--episode EP.h5 | --video FILE]
-        [--frames N] [--bitrate-mbps 40] [--no-dask] [--variants]
+        [--frames N] [--bitrate-mbps 40] [--no-dask] [--variants] [--contend F]
+
+``--contend F`` measures a slow machine state on purpose: while the files are timed, one
+background process per core is busy a fraction F of every 20 ms (at the same priority), as
+other tenants of a shared machine or virtual host are. F = 0.25 takes about a quarter of
+the machine, which brings decoding alone down by about as much as the slow states seen on
+2-core virtual machines (decoding alone 133-160 frames/s against 186-211 when idle).
 
 Without ``--episode`` or ``--video`` a clip of ``--frames`` (default 2400, the shortest
 video cut into two parts) 1920x1080 frames is rendered with rig.sim.scene and encoded with
@@ -32,6 +38,7 @@ Python heap peak.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import resource
 import shutil
 import subprocess
@@ -153,6 +160,45 @@ def time_default(path: Path, cluster=None) -> tuple[int, float, int, float]:
     return len(raw), wall, n_parts_for(None, cluster), cpu
 
 
+#: a background process busy ``sys.argv[1]`` of every 20 ms until it is stopped
+_CONTENDER = """
+import sys, time
+busy = 0.02 * float(sys.argv[1])
+while True:
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < busy:
+        pass
+    time.sleep(max(0.02 - busy, 0.0))
+"""
+
+
+class Contention:
+    """One background process per core, each busy ``fraction`` of the time (a slow machine
+    state on purpose); stopped on leaving the block."""
+
+    def __init__(self, fraction: float) -> None:
+        if not 0 < fraction <= 1:
+            raise SystemExit(f"--contend must be in (0, 1], got {fraction:g}")
+        self.fraction = fraction
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> Contention:
+        import os
+
+        n = os.cpu_count() or 1
+        self.procs = [subprocess.Popen([sys.executable, "-c", _CONTENDER, str(self.fraction)])
+                      for _ in range(n)]
+        print(f"contention: {n} background processes, each busy {self.fraction:.0%} of the "
+              "time")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            p.terminate()
+        for p in self.procs:
+            p.wait()
+
+
 def load() -> str:
     """The machine's state: its load averages against its cores (a load above the cores
     means other work shared them, and the figures are low)."""
@@ -259,6 +305,10 @@ def main() -> None:
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask LocalCluster runs")
     ap.add_argument("--variants", action="store_true", help="also the one-process DIS / "
                     "Farneback variants and the heap peak")
+    ap.add_argument("--contend", type=float, default=0.0, metavar="F",
+                    help="a slow machine state on purpose: one background process per core "
+                    "busy F of the time (0.25: about a quarter of the machine) while the "
+                    "files are timed")
     args = ap.parse_args()
     print(f"{load()} at the start")
     with tempfile.TemporaryDirectory() as tdir:
@@ -268,14 +318,15 @@ def main() -> None:
         cam = camera_copy(path, td / "camera.mp4", args.bitrate_mbps)
         print(f"re-encoded at {args.bitrate_mbps:g} Mb/s in {time.perf_counter() - t0:.1f} s",
               file=sys.stderr)
-        bench_file("source", path)
-        bench_file(f"camcorder copy ({args.bitrate_mbps:g} Mb/s H.264 High)", cam)
-        if not args.no_dask:
-            print("source on a Dask LocalCluster (processes, 1 thread each):")
-            archive_note(bench_dask(path)[2])
-        if args.variants:
-            print("source, one process:")
-            bench_variants(path)
+        with Contention(args.contend) if args.contend else contextlib.nullcontext():
+            bench_file("source", path)
+            bench_file(f"camcorder copy ({args.bitrate_mbps:g} Mb/s H.264 High)", cam)
+            if not args.no_dask:
+                print("source on a Dask LocalCluster (processes, 1 thread each):")
+                archive_note(bench_dask(path)[2])
+            if args.variants:
+                print("source, one process:")
+                bench_variants(path)
     print(f"{load()} at the end")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     crss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024

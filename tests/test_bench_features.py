@@ -1,0 +1,42 @@
+"""benchmarks/bench_features.py's ``--contend``: the background load that measures a slow
+machine state on purpose starts one busy process per core and leaves none behind."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+from helpers.benchmarks import load_benchmark
+
+
+def _cpu_ticks(pid: int) -> int:
+    """User + system clock ticks a process has used (Linux ``/proc``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])
+
+
+def test_contention_runs_one_busy_process_per_core_and_stops_them():
+    bench = load_benchmark("bench_features")
+    with bench.Contention(0.5) as c:
+        assert len(c.procs) == (os.cpu_count() or 1)
+        time.sleep(1.0)
+        assert all(p.poll() is None for p in c.procs)  # still running inside the block
+        assert all(_cpu_ticks(p.pid) > 0 for p in c.procs)  # and busy, not only sleeping
+    assert all(p.returncode is not None for p in c.procs)
+
+
+def test_contention_stops_its_processes_when_the_run_fails():
+    bench = load_benchmark("bench_features")
+    c = bench.Contention(0.1)
+    with pytest.raises(RuntimeError), c:
+        raise RuntimeError("a benchmark failed")
+    assert c.procs and all(p.returncode is not None for p in c.procs)
+
+
+@pytest.mark.parametrize("fraction", [0.0, -0.1, 1.5])
+def test_contention_refuses_a_fraction_outside_0_1(fraction):
+    bench = load_benchmark("bench_features")
+    with pytest.raises(SystemExit, match="--contend must be in"):
+        bench.Contention(fraction)
