@@ -19,7 +19,11 @@ episode's video, or any video):
   the machine and the figures are low.
 
     .venv/bin/python benchmarks/bench_features.py [--episode EP.h5 | --video FILE]
-        [--frames N] [--bitrate-mbps 40] [--no-dask] [--variants] [--contend F]
+        [--frames N] [--bitrate-mbps 40] [--no-dask] [--variants] [--ceiling] [--contend F]
+
+``--ceiling`` also runs, side by side, one whole-file extraction per core, each in one
+process decoding inline as a part's worker does (no parts, warm-up frames, start-up or
+merge): the most the default extraction could reach on this machine with these features.
 
 ``--contend F`` measures a slow machine state on purpose: while the files are timed, one
 background process per core is busy a fraction F of every 20 ms (at the same priority), as
@@ -273,6 +277,41 @@ def time_extract(path: Path, params, *, heap: bool = False) -> tuple[int, float,
     return len(raw), wall, cpu, peak / 1e6
 
 
+def _whole_file(path: str) -> tuple[int, float, float]:
+    """One process: every frame of ``path`` decoded inline and through the featurizer, as a
+    part's worker runs them (one OpenCV thread): frames, wall s, CPU s."""
+    import cv2
+
+    from estimators.features import FeatureParams, FrameFeaturizer, read_video_frames
+
+    cv2.setNumThreads(1)
+    frames, _, _ = read_video_frames(path)
+    fz = FrameFeaturizer(FeatureParams())
+    c0, t0 = time.process_time(), time.perf_counter()
+    n = 0
+    for frame in frames:
+        fz.push(frame)
+        n += 1
+    return n, time.perf_counter() - t0, time.process_time() - c0
+
+
+def bench_ceiling(path: Path, dec: float) -> None:
+    """One whole-file extraction per core, side by side: the frames/s they give together
+    (the default extraction's ceiling with these features on this machine)."""
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    k = max(1, min(os.cpu_count() or 1, 4))
+    with ProcessPoolExecutor(k, mp_context=mp.get_context("spawn")) as ex:
+        runs = list(ex.map(_whole_file, [str(path)] * k))
+    fps = sum(n / wall for n, wall, _ in runs)
+    cpu_ms = 1e3 * sum(c for _, _, c in runs) / sum(n for n, _, _ in runs)
+    print(f"  ceiling, {k} whole-file extractions side by side: {fps:7.1f} frames/s together "
+          f"({fps / FPS:.2f}x real time), {fps / dec:.2f} of decoding alone, {cpu_ms:.1f} "
+          "CPU-ms/frame")
+
+
 def bench_variants(path: Path) -> None:
     """The one-process streaming extraction with DIS (default, ultrafast) and Farneback."""
     from estimators.features import FeatureParams
@@ -305,6 +344,8 @@ def main() -> None:
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask LocalCluster runs")
     ap.add_argument("--variants", action="store_true", help="also the one-process DIS / "
                     "Farneback variants and the heap peak")
+    ap.add_argument("--ceiling", action="store_true", help="also one whole-file extraction "
+                    "per core side by side (no parts): the most the extraction could reach")
     ap.add_argument("--contend", type=float, default=0.0, metavar="F",
                     help="a slow machine state on purpose: one background process per core "
                     "busy F of the time (0.25: about a quarter of the machine) while the "
@@ -319,8 +360,12 @@ def main() -> None:
         print(f"re-encoded at {args.bitrate_mbps:g} Mb/s in {time.perf_counter() - t0:.1f} s",
               file=sys.stderr)
         with Contention(args.contend) if args.contend else contextlib.nullcontext():
-            bench_file("source", path)
-            bench_file(f"camcorder copy ({args.bitrate_mbps:g} Mb/s H.264 High)", cam)
+            dec, _ = bench_file("source", path)
+            if args.ceiling:
+                bench_ceiling(path, dec)
+            dec, _ = bench_file(f"camcorder copy ({args.bitrate_mbps:g} Mb/s H.264 High)", cam)
+            if args.ceiling:
+                bench_ceiling(cam, dec)
             if not args.no_dask:
                 print("source on a Dask LocalCluster (processes, 1 thread each):")
                 archive_note(bench_dask(path)[2])
