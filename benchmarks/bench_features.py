@@ -153,15 +153,17 @@ def time_default(path: Path, cluster=None) -> tuple[int, float, int, float]:
     CPU s of this process and its local workers (not a cluster's: those are not its
     children)."""
     from estimators.features import FeatureParams
-    from estimators.parts import VideoFrames
+    from estimators.parts import VideoFrames, plan_parts
     from estimators.predict import n_parts_for, video_features
 
     src = VideoFrames(path)
+    # the parts the run will have (a video shorter than two parts is extracted in one)
+    jobs = plan_parts(src, FeatureParams(), n_parts_for(None, cluster))
     c0, t0 = time.process_time() + _children_cpu_s(), time.perf_counter()
     raw, _ = video_features(FeatureParams(), src, workers=None, cluster=cluster)
     wall = time.perf_counter() - t0
     cpu = time.process_time() + _children_cpu_s() - c0
-    return len(raw), wall, n_parts_for(None, cluster), cpu
+    return len(raw), wall, len(jobs) if jobs else 1, cpu
 
 
 #: a background process busy ``sys.argv[1]`` of every 20 ms until it is stopped
