@@ -286,6 +286,9 @@ def test_realtime_overflow_when_host_does_not_read(virtual_firmware: Make) -> No
         deadline = time.monotonic() + 15
         while fw.stats.samples_dropped < 300 and time.monotonic() < deadline:
             time.sleep(0.05)
+        # says which step failed if the ring did not overflow in time (seen once, not repeated)
+        assert fw.stats.samples_dropped >= 300, (
+            f"no overflow within 15 s: {fw.stats}, {len(rig.read(timeout_s=0.0))} queued")
         got = rig.read(timeout_s=0.0)
         got += collect(rig, n=500, timeout_s=10)
         stop = rig.stop()
