@@ -28,8 +28,9 @@ merge): the most the default extraction could reach on this machine with these f
 ``--contend F`` measures a slow machine state on purpose: while the files are timed, one
 background process per core is busy a fraction F of every 20 ms (at the same priority), as
 other tenants of a shared machine or virtual host are. F = 0.25 takes about a quarter of
-the machine, which brings decoding alone down by about as much as the slow states seen on
-2-core virtual machines (decoding alone 133-160 frames/s against 186-211 when idle).
+the machine: it brought decoding alone down by 12-24 % in the measured runs, a milder state
+than the slow ones seen on 2-core virtual machines (decoding alone at 125-160 frames/s
+against 186-211 when idle, 25-40 % down). F must be in [0, 1]; 0 (the default) is none.
 
 Without ``--episode`` or ``--video`` a clip of ``--frames`` (default 2400, the shortest
 video cut into two parts) 1920x1080 frames is rendered with rig.sim.scene and encoded with
@@ -184,7 +185,7 @@ class Contention:
 
     def __init__(self, fraction: float) -> None:
         if not 0 < fraction <= 1:
-            raise SystemExit(f"--contend must be in (0, 1], got {fraction:g}")
+            raise ValueError(f"the busy fraction must be in (0, 1], got {fraction:g}")
         self.fraction = fraction
         self.procs: list[subprocess.Popen] = []
 
@@ -353,6 +354,9 @@ def main() -> None:
                     "busy F of the time (0.25: about a quarter of the machine) while the "
                     "files are timed")
     args = ap.parse_args()
+    if not 0 <= args.contend <= 1:
+        ap.error(f"--contend must be between 0 and 1 (a fraction of each core), got "
+                 f"{args.contend:g}")
     print(f"{load()} at the start")
     with tempfile.TemporaryDirectory() as tdir:
         td = Path(tdir)

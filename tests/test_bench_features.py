@@ -4,11 +4,15 @@ machine state on purpose starts one busy process per core and leaves none behind
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
-from helpers.benchmarks import load_benchmark
+from helpers.benchmarks import BENCHMARKS, load_benchmark
+
+BENCH = BENCHMARKS / "bench_features.py"
 
 
 def _cpu_ticks(pid: int) -> int:
@@ -38,5 +42,14 @@ def test_contention_stops_its_processes_when_the_run_fails():
 @pytest.mark.parametrize("fraction", [0.0, -0.1, 1.5])
 def test_contention_refuses_a_fraction_outside_0_1(fraction):
     bench = load_benchmark("bench_features")
-    with pytest.raises(SystemExit, match="--contend must be in"):
+    with pytest.raises(ValueError, match="must be in"):
         bench.Contention(fraction)
+
+
+@pytest.mark.parametrize("value", ["-0.1", "1.5"])
+def test_the_benchmark_refuses_a_contention_outside_0_1_with_status_2(value):
+    res = subprocess.run([sys.executable, str(BENCH), "--contend", value],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert "--contend must be between 0 and 1" in res.stderr
+    assert "Traceback" not in res.stderr
