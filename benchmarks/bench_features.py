@@ -261,17 +261,20 @@ def archive_note(per_machine_fps: float, hours: float = 500.0) -> None:
           f"workers, linear in machines): {est}")
 
 
-def time_extract(path: Path, params, *, heap: bool = False) -> tuple[int, float, float, float]:
+def time_extract(path: Path, params, *, heap: bool = False,
+                 decode_thread: bool = True) -> tuple[int, float, float, float]:
     """Frames, wall s, CPU s and (with ``heap``) the Python heap peak in MB of one streaming
-    extraction in this process. ``tracemalloc`` slows Python down, so the heap is measured in
-    a pass of its own and that pass's times are not reported."""
+    extraction in this process (``decode_thread``: decoding ahead in a thread, as the
+    one-process path does, or inline, as a part's worker does). ``tracemalloc`` slows Python
+    down, so the heap is measured in a pass of its own and that pass's times are not
+    reported."""
     from estimators.features import extract_frames, read_video_frames
 
     frames, _, _ = read_video_frames(path)
     if heap:
         tracemalloc.start()
     c0, t0 = time.process_time(), time.perf_counter()
-    raw = extract_frames(frames, params)
+    raw = extract_frames(frames, params, decode_thread=decode_thread)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = 0.0
     if heap:
@@ -285,17 +288,11 @@ def _whole_file(path: str) -> tuple[int, float, float]:
     part's worker runs them (one OpenCV thread): frames, wall s, CPU s."""
     import cv2
 
-    from estimators.features import FeatureParams, FrameFeaturizer, read_video_frames
+    from estimators.features import FeatureParams
 
     cv2.setNumThreads(1)
-    frames, _, _ = read_video_frames(path)
-    fz = FrameFeaturizer(FeatureParams())
-    c0, t0 = time.process_time(), time.perf_counter()
-    n = 0
-    for frame in frames:
-        fz.push(frame)
-        n += 1
-    return n, time.perf_counter() - t0, time.process_time() - c0
+    n, wall, cpu, _ = time_extract(Path(path), FeatureParams(), decode_thread=False)
+    return n, wall, cpu
 
 
 def bench_ceiling(path: Path, dec: float) -> None:

@@ -15,10 +15,10 @@ from helpers.benchmarks import BENCHMARKS, load_benchmark
 BENCH = BENCHMARKS / "bench_features.py"
 
 
-def _cpu_ticks(pid: int) -> int:
-    """User + system clock ticks a process has used (Linux ``/proc``)."""
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used (Linux ``/proc``)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return int(fields[11]) + int(fields[12])
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def test_contention_runs_one_busy_process_per_core_and_stops_them():
@@ -27,7 +27,8 @@ def test_contention_runs_one_busy_process_per_core_and_stops_them():
         assert len(c.procs) == (os.cpu_count() or 1)
         time.sleep(1.0)
         assert all(p.poll() is None for p in c.procs)  # still running inside the block
-        assert all(_cpu_ticks(p.pid) > 0 for p in c.procs)  # and busy, not only sleeping
+        # and busy about half the time: a Python start alone uses a few hundredths of a second
+        assert all(_cpu_s(p.pid) >= 0.15 for p in c.procs), [_cpu_s(p.pid) for p in c.procs]
     assert all(p.returncode is not None for p in c.procs)
 
 
